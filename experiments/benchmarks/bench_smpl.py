@@ -1,0 +1,167 @@
+"""SMPL forward / forward+backward / joints throughput, against smplx when present.
+
+    python experiments/benchmarks/bench_smpl.py --model SMPL_NEUTRAL.pkl
+    python experiments/benchmarks/bench_smpl.py --model random   # SMPL-sized random model
+
+Prints samples/s for `smpl.forward` (batch 1, 64, 256, 1024), forward+backward
+at 256 (gradient of a loss on the vertices w.r.t. betas and pose), and
+`smpl.joints` at 256 and 4096. When torch and smplx import, smplx runs on the
+same file in the same process, the two implementations alternating
+repetition by repetition, and the ratios (ours / smplx) are printed. Each
+figure is the median over the repetitions. Results also go to --out as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+
+# torch's OpenMP workers otherwise spin for a while after each call, stealing
+# the cores from XLA's threads in the repetition that follows.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import smpl
+
+
+def _time(fn, reps: int) -> list[float]:
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def _jax_cases(model, key):
+    fwd = jax.jit(smpl.forward)
+    jnt = jax.jit(smpl.joints)
+
+    def loss(model, betas, pose):
+        return jnp.sum(smpl.forward(model, betas, pose).vertices ** 2)
+
+    grad = jax.jit(jax.value_and_grad(loss, argnums=(1, 2)))
+
+    def inputs(b):
+        k1, k2 = jax.random.split(jax.random.fold_in(key, b))
+        return jax.random.normal(k1, (b, 10)), 0.3 * jax.random.normal(k2, (b, 24, 3))
+
+    cases = {}
+    for b in (1, 64, 256, 1024):
+        betas, pose = inputs(b)
+        cases[f"forward@{b}"] = (b, lambda betas=betas, pose=pose: fwd(model, betas, pose).vertices.block_until_ready())
+    betas, pose = inputs(256)
+    cases["fwd+bwd@256"] = (256, lambda betas=betas, pose=pose: jax.block_until_ready(grad(model, betas, pose)))
+    for b in (256, 4096):
+        betas, pose = inputs(b)
+        cases[f"joints@{b}"] = (b, lambda betas=betas, pose=pose: jnt(model, betas, pose).block_until_ready())
+    return cases
+
+
+def _smplx_cases(pkl_path: str, seed: int):
+    try:
+        import torch
+        import smplx
+    except Exception as e:  # noqa: BLE001 - optional comparison
+        print(f"(smplx comparison skipped: {type(e).__name__}: {e})")
+        return {}
+    import warnings
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(os.cpu_count() or 1)
+    g = torch.Generator().manual_seed(seed)
+    cases = {}
+    bodies = {}
+
+    def body(b):
+        if b not in bodies:
+            bodies[b] = smplx.SMPL(model_path=pkl_path, batch_size=b, num_betas=10)
+        return bodies[b]
+
+    def inputs(b, grad=False):
+        betas = torch.randn(b, 10, generator=g)
+        go = 0.3 * torch.randn(b, 3, generator=g)
+        bp = 0.3 * torch.randn(b, 69, generator=g)
+        if grad:
+            for t in (betas, go, bp):
+                t.requires_grad_(True)
+        return betas, go, bp
+
+    for b in (1, 64, 256, 1024):
+        m, (betas, go, bp) = body(b), inputs(b)
+
+        def f(m=m, betas=betas, go=go, bp=bp):
+            with torch.no_grad():
+                m(betas=betas, global_orient=go, body_pose=bp)
+        cases[f"forward@{b}"] = (b, f)
+    m, (betas, go, bp) = body(256), inputs(256, grad=True)
+
+    def fb():
+        out = m(betas=betas, global_orient=go, body_pose=bp)
+        (out.vertices ** 2).sum().backward()
+    cases["fwd+bwd@256"] = (256, fb)
+    return cases
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--model", default="random",
+                   help="SMPL .pkl/.npz file, or 'random' for an SMPL-sized random model")
+    p.add_argument("--reps", type=int, default=15, help="timed repetitions per case")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default="out/bench_smpl", help="folder for results.json")
+    args = p.parse_args(argv)
+
+    tmp = tempfile.TemporaryDirectory()
+    if args.model == "random":
+        from smpl.testing import random_model
+        model = random_model(seed=args.seed)
+        src = "random SMPL-sized model (6890 vertices, 207 pose directions)"
+    else:
+        model = smpl.load(args.model)
+        src = args.model
+    pkl = str(smpl.save_pkl(model, Path(tmp.name) / "SMPL_NEUTRAL.pkl"))
+    print(f"model: {src}: {model}")
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} CPUs")
+
+    ours = _jax_cases(model, jax.random.PRNGKey(args.seed))
+    ref = _smplx_cases(pkl, args.seed)
+    # warm up (compile) everything first
+    for cases in (ours, ref):
+        for _, fn in cases.values():
+            fn()
+            fn()
+
+    results = {}
+    print(f"\n{'case':<14}{'patient-jax /s':>16}{'smplx /s':>12}{'ratio':>8}")
+    for name, (b, fn) in ours.items():
+        t_ours, t_ref = [], []
+        for _ in range(args.reps):  # alternate the two implementations
+            t_ours += _time(fn, 1)
+            if name in ref:
+                t_ref += _time(ref[name][1], 1)
+        r = {"batch": b, "ours_samples_per_s": b / statistics.median(t_ours)}
+        line = f"{name:<14}{r['ours_samples_per_s']:>16,.0f}"
+        if t_ref:
+            r["smplx_samples_per_s"] = b / statistics.median(t_ref)
+            r["ratio"] = r["ours_samples_per_s"] / r["smplx_samples_per_s"]
+            line += f"{r['smplx_samples_per_s']:>12,.0f}{r['ratio']:>8.2f}"
+        print(line)
+        results[name] = r
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps({"model": src, "results": results}, indent=2))
+    print(f"\nwrote {out / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,305 @@
+"""SMPL forward pass: shape and pose blend shapes, kinematic chain, skinning.
+
+Letters used in shapes: `...` any leading (batch) dims, V vertices,
+J joints, S shape coefficients (S' <= S given), P = 9 (J - 1).
+
+All functions are pure and compose with `jax.jit`, `jax.vmap` and
+`jax.grad`; the model is an ordinary argument. `forward` and `joints` are
+jitted already (one compile per input shape when called eagerly; inside an
+outer `jit` they are inlined).
+Leading dims of `betas`, `pose` and `transl` broadcast against each other.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from smpl.model import BodyModel
+from smpl.rotations import _rodrigues, axis_angle_to_matrix
+
+__all__ = ["Output", "forward", "joints", "pose_to_matrices", "rest_joints"]
+
+
+class Output(NamedTuple):
+    """What `forward` returns.
+
+    vertices   [..., V, 3]    posed vertices (+ transl).
+    joints     [..., J, 3]    posed joints (+ transl).
+    transforms [..., J, 4, 4] world transform of each joint: rotation = the
+               joint's global orientation, translation = its posed position.
+               The skinning transform of joint j is
+               `transforms[j] @ [[I, -rest_joint_j], [0, 1]]`.
+    """
+
+    vertices: jax.Array
+    joints: jax.Array
+    transforms: jax.Array
+
+
+def _float_dtype(*xs) -> jnp.dtype:
+    return jnp.result_type(*xs, jnp.result_type(float))
+
+
+def pose_to_matrices(pose: ArrayLike, num_joints: int) -> jax.Array:
+    """`pose` as `[..., J, 3]` or `[..., J*3]` axis-angle, or `[..., J, 3, 3]` matrices -> `[..., J, 3, 3]`."""
+    pose = jnp.asarray(pose)
+    J = num_joints
+    kind = _pose_kind(pose, J)
+    if not jnp.issubdtype(pose.dtype, jnp.floating):
+        pose = pose.astype(_float_dtype(pose))
+    if kind == "matrix":
+        return pose
+    if kind == "flat":
+        pose = pose.reshape(pose.shape[:-1] + (J, 3))
+    return axis_angle_to_matrix(pose)
+
+
+def _check_betas(model: BodyModel, betas: ArrayLike) -> jax.Array:
+    betas = jnp.asarray(betas)
+    S = model.num_betas
+    if betas.ndim < 1 or betas.shape[-1] > S:
+        raise ValueError(f"betas: expected shape [..., S'] with S' <= {S} (the model's shape "
+                         f"coefficients); got {tuple(betas.shape)}")
+    return betas
+
+
+def _check_transl(transl) -> jax.Array | None:
+    if transl is None:
+        return None
+    transl = jnp.asarray(transl)
+    if transl.ndim < 1 or transl.shape[-1] != 3:
+        raise ValueError(f"transl: expected shape [..., 3], got {tuple(transl.shape)}")
+    return transl
+
+
+def rest_joints(model: BodyModel, betas: ArrayLike) -> jax.Array:
+    """Rest (T-pose) joints for `betas [..., S']` -> `[..., J, 3]`, without touching the vertices."""
+    betas = _check_betas(model, betas)
+    s = betas.shape[-1]
+    dtype = _float_dtype(betas, model.j_template)
+    jd = model.j_shapedirs[..., :s].astype(dtype)
+    return model.j_template.astype(dtype) + jnp.einsum("...s,jcs->...jc", betas.astype(dtype), jd)
+
+
+# Internally the batch dim n is the last (minor) axis, so every step of the
+# chain and of the skinning is an elementwise expression over contiguous
+# vectors that XLA fuses into a few vectorised loops: rotations are
+# [3, 3, J, n], joint positions [3, J, n], vertices [n, 3, V] (planar).
+
+
+def _mat3(a: jax.Array, b: jax.Array) -> jax.Array:
+    """[3, 3, n] @ [3, 3, n] written out (no reduce op)."""
+    return a[:, 0, None] * b[None, 0] + a[:, 1, None] * b[None, 1] + a[:, 2, None] * b[None, 2]
+
+
+def _mat3_vec(a: jax.Array, v: jax.Array) -> jax.Array:
+    """[3, 3, ...] @ [3, ...] written out."""
+    return a[:, 0] * v[0] + a[:, 1] * v[1] + a[:, 2] * v[2]
+
+
+def _chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array):
+    """rot [3, 3, J, n] local rotations, j_rest [3, J, n] rest joints ->
+    global rotations [3, 3, J, n] and posed joints [3, J, n]."""
+    g_rot = [rot[:, :, 0]]
+    g_pos = [j_rest[:, 0]]
+    for j in range(1, len(parents)):
+        p = parents[j]
+        g_rot.append(_mat3(g_rot[p], rot[:, :, j]))
+        g_pos.append(g_pos[p] + _mat3_vec(g_rot[p], j_rest[:, j] - j_rest[:, p]))
+    return jnp.stack(g_rot, axis=2), jnp.stack(g_pos, axis=1)
+
+
+def _local_rotations(pose: jax.Array, num_joints: int, n: int, batch: tuple[int, ...], dtype) -> jax.Array:
+    """Validated pose of any accepted form -> [3, 3, J, n]."""
+    J = num_joints
+    kind = _pose_kind(pose, J)
+    if kind == "matrix":
+        m = jnp.broadcast_to(pose.astype(dtype), batch + (J, 3, 3)).reshape(n, J, 3, 3)
+        return jnp.transpose(m, (2, 3, 1, 0))
+    aa = jnp.broadcast_to(pose.astype(dtype).reshape(pose.shape[:-1] + (J, 3)) if kind == "flat"
+                          else pose.astype(dtype), batch + (J, 3)).reshape(n, J, 3)
+    aa = jnp.transpose(aa, (2, 1, 0))  # [3, J, n]
+    r = _rodrigues(aa[0], aa[1], aa[2])
+    return jnp.stack(r, axis=0).reshape(3, 3, J, n)
+
+
+def _pose_kind(pose: jax.Array, J: int) -> str:
+    shape = tuple(pose.shape)
+    if pose.ndim >= 3 and shape[-3:] == (J, 3, 3):
+        return "matrix"
+    if pose.ndim >= 2 and shape[-2:] == (J, 3):
+        return "axis_angle"
+    if pose.ndim >= 1 and shape[-1] == 3 * J:
+        return "flat"
+    raise ValueError(
+        f"pose: expected axis-angle [..., {J}, 3] or [..., {3 * J}], or rotation matrices "
+        f"[..., {J}, 3, 3]; got shape {shape}")
+
+
+def _prepare(model: BodyModel, betas, pose, transl):
+    """Validates the inputs; returns betas [n, S'], rot [3, 3, J, n], transl [n, 3] | None, batch, dtype."""
+    betas = _check_betas(model, betas)
+    pose = jnp.asarray(pose)
+    J = model.num_joints
+    kind = _pose_kind(pose, J)
+    pose_batch = {"matrix": pose.shape[:-3], "axis_angle": pose.shape[:-2], "flat": pose.shape[:-1]}[kind]
+    transl = _check_transl(transl)
+    shapes = [betas.shape[:-1], pose_batch] + ([] if transl is None else [transl.shape[:-1]])
+    try:
+        batch = tuple(np.broadcast_shapes(*shapes))
+    except ValueError:
+        raise ValueError(
+            f"leading dims do not broadcast: betas {tuple(betas.shape)}, pose {tuple(pose.shape)}, "
+            f"transl {None if transl is None else tuple(transl.shape)}") from None
+    dtype = _float_dtype(betas, pose, model.v_template, *(() if transl is None else (transl,)))
+    n = int(np.prod(batch, dtype=np.int64))
+    betas = jnp.broadcast_to(betas.astype(dtype), batch + betas.shape[-1:]).reshape(n, -1)
+    rot = _local_rotations(pose, J, n, batch, dtype)
+    if transl is not None:
+        transl = jnp.broadcast_to(transl.astype(dtype), batch + (3,)).reshape(n, 3)
+    return betas, rot, transl, batch, dtype
+
+
+# Linear blend skinning. a [J, 12, n]: per joint and example, the skinning
+# transform (rotation row-major, then translation); w [J, V]; vp [n, 3, V].
+# out[n, v, c] = sum_j w[j, v] (sum_d R[j, c, d] vp[n, d, v] + t[j, c]).
+#
+# The forward is written out per joint so that it fuses into one pass over the
+# vertices (no [n, V, 12] blended-transform array). Autodiff of that form
+# would become hundreds of separate reductions over V, so the VJP is written
+# by hand: one fused pass for the vertex cotangent and two dense contractions
+# over V for the transforms' and the weights' (XLA drops what is not used).
+# Being a custom VJP, it supports reverse mode (grad, vjp, jacrev), not jvp.
+
+
+def _skin_primal(a: jax.Array, w: jax.Array, vp: jax.Array) -> jax.Array:
+    x, y, z = vp[:, 0], vp[:, 1], vp[:, 2]
+    acc = [None, None, None]
+    for j in range(w.shape[0]):
+        for c in range(3):
+            term = w[j] * (a[j, 3 * c][:, None] * x + a[j, 3 * c + 1][:, None] * y
+                           + a[j, 3 * c + 2][:, None] * z + a[j, 9 + c][:, None])
+            acc[c] = term if acc[c] is None else acc[c] + term
+    return jnp.stack(acc, axis=-1)
+
+
+@jax.custom_vjp
+def _skin(a: jax.Array, w: jax.Array, vp: jax.Array) -> jax.Array:
+    return _skin_primal(a, w, vp)
+
+
+def _skin_fwd(a, w, vp):
+    return _skin_primal(a, w, vp), (a, w, vp)
+
+
+def _skin_bwd(res, g):
+    a, w, vp = res
+    J, _, n = a.shape
+    V = w.shape[1]
+    gp = jax.lax.optimization_barrier(jnp.transpose(g, (0, 2, 1)))  # [n, 3, V]
+    # vertex cotangent: the blended rotation, transposed, applied to g.
+    acc = [None, None, None]
+    for j in range(J):
+        for d in range(3):
+            term = w[j] * (a[j, d][:, None] * gp[:, 0] + a[j, 3 + d][:, None] * gp[:, 1]
+                           + a[j, 6 + d][:, None] * gp[:, 2])
+            acc[d] = term if acc[d] is None else acc[d] + term
+    d_vp = jnp.stack(acc, axis=1)
+    # outer products g_c * (vp_d, 1), in a's 12-entry order -> contractions over V.
+    x = jnp.stack([gp[:, c] * vp[:, d] for c in range(3) for d in range(3)]
+                  + [gp[:, c] for c in range(3)], axis=1).reshape(n * 12, V)
+    d_a = (w @ x.T).reshape(J, n, 12).transpose(0, 2, 1)
+    d_w = jnp.transpose(a, (0, 2, 1)).reshape(J, n * 12) @ x
+    return d_a, d_w, d_vp
+
+
+_skin.defvjp(_skin_fwd, _skin_bwd)
+
+
+def _rest_joints_t(model: BodyModel, betas: jax.Array) -> jax.Array:
+    """betas [n, S'] -> rest joints [3, J, n]."""
+    s = betas.shape[-1]
+    jd = model.j_shapedirs[..., :s].astype(betas.dtype)
+    return (jnp.transpose(model.j_template.astype(betas.dtype))[..., None]
+            + jnp.einsum("ns,jcs->cjn", betas, jd))
+
+
+@jax.jit
+def joints(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLike | None = None) -> jax.Array:
+    """Posed joints `[..., J, 3]` only: rest joints from the cached regressed
+    template and shape directions, then the kinematic chain. Equal to
+    `forward(...).joints`, at a small fraction of the cost. Arguments as in
+    `forward`."""
+    betas, rot, transl, batch, dtype = _prepare(model, betas, pose, transl)
+    _, pos = _chain(model.parents, rot, _rest_joints_t(model, betas))
+    pos = jnp.transpose(pos, (2, 1, 0))  # [n, J, 3]
+    if transl is not None:
+        pos = pos + transl[:, None, :]
+    return pos.reshape(batch + (model.num_joints, 3))
+
+
+@jax.jit
+def forward(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLike | None = None) -> Output:
+    """The SMPL function.
+
+    Args:
+      model: a `BodyModel`.
+      betas: `[..., S']` shape coefficients, S' <= S (missing ones are zero).
+      pose: axis-angle `[..., J, 3]` or `[..., J*3]`, or rotation matrices
+        `[..., J, 3, 3]`; joint 0 is the global orientation.
+      transl: optional `[..., 3]` global translation.
+
+    Returns:
+      `Output(vertices [..., V, 3], joints [..., J, 3], transforms [..., J, 4, 4])`.
+
+    Raises:
+      ValueError: at trace time, for shapes that do not fit the model.
+    """
+    betas, rot, transl, batch, dtype = _prepare(model, betas, pose, transl)
+    V, J = model.num_vertices, model.num_joints
+    n, s = betas.shape
+
+    # 1.-4. shape and pose blend shapes, one matmul straight into the planar
+    # [n, 3, V] layout: [betas, (R_j - I) for joints 1.., row-major] @ dirs.
+    dirs = [jnp.transpose(model.shapedirs[..., :s].astype(dtype), (2, 1, 0)).reshape(s, 3 * V)]
+    coeffs = [betas]
+    if model.posedirs is not None:
+        eye = jnp.eye(3, dtype=dtype)[:, :, None, None]
+        coeffs.append(jnp.transpose(rot[:, :, 1:] - eye, (3, 2, 0, 1)).reshape(n, 9 * (J - 1)))
+        dirs.append(model.posedirs.astype(dtype).reshape(9 * (J - 1), 3 * V))
+    v_posed = (jnp.transpose(model.v_template.astype(dtype)).reshape(1, 3 * V)
+               + jnp.concatenate(coeffs, axis=1) @ jnp.concatenate(dirs, axis=0))
+    # rest joints regressed from the shaped template (linear in betas)
+    jreg = model.j_regressor.astype(dtype)
+    j_tmpl = jreg @ model.v_template.astype(dtype)  # [J, 3]
+    j_dirs = jnp.einsum("jv,vcs->cjs", jreg, model.shapedirs[..., :s].astype(dtype))  # [3, J, S']
+    j_rest = jnp.transpose(j_tmpl)[..., None] + jnp.einsum("cjs,ns->cjn", j_dirs, betas)
+    # 5. kinematic chain; skinning transforms map rest-space points.
+    g_rot, g_pos = _chain(model.parents, rot, j_rest)
+    t_skin = g_pos - _mat3_vec(g_rot, j_rest)  # [3, J, n]
+    a = jnp.concatenate([g_rot.reshape(9, J, n), t_skin], axis=0).transpose(1, 0, 2)  # [J, 12, n]
+    # Materialise the skinning loop's inputs, so that XLA does not fold their
+    # producers (a strided matmul output, the chain) into it.
+    v_posed, a = jax.lax.optimization_barrier((v_posed.reshape(n, 3, V), a))
+    # 6. linear blend skinning, weights [J, V] (materialised contiguously).
+    w = jax.lax.optimization_barrier(jnp.transpose(model.lbs_weights.astype(dtype)))
+    verts = _skin(a, w, v_posed)  # [n, V, 3]
+
+    g_pos = jnp.transpose(g_pos, (2, 1, 0))  # [n, J, 3]
+    if transl is not None:
+        verts = verts + transl[:, None, :]
+        g_pos = g_pos + transl[:, None, :]
+    g_rot = jnp.transpose(g_rot, (3, 2, 0, 1))  # [n, J, 3, 3]
+    top = jnp.concatenate([g_rot, g_pos[..., None]], axis=-1)
+    bottom = jnp.broadcast_to(jnp.array([0, 0, 0, 1], dtype), (n, J, 1, 4))
+    transforms = jnp.concatenate([top, bottom], axis=-2)
+    return Output(
+        vertices=verts.reshape(batch + (V, 3)),
+        joints=g_pos.reshape(batch + (J, 3)),
+        transforms=transforms.reshape(batch + (J, 4, 4)),
+    )

@@ -1,0 +1,33 @@
+"""Shared fixtures: small SMPL-layout model files made here (no SMPL file is committed)."""
+
+import os
+
+# Tests run on the CPU; keep XLA from grabbing more threads than the machine has.
+os.environ.setdefault("JAX_PLATFORMS", "cpu")
+
+import numpy as np
+import pytest
+
+from smpl.testing import random_model_arrays
+
+
+@pytest.fixture(scope="session")
+def small_arrays():
+    """Official-layout arrays of a 300-vertex random model with SMPL's tree."""
+    return random_model_arrays(seed=3, num_vertices=300, num_betas=10)
+
+
+@pytest.fixture(scope="session")
+def small_model(small_arrays):
+    import smpl
+
+    a = small_arrays
+    return smpl.BodyModel.create(
+        v_template=a["v_template"], shapedirs=a["shapedirs"], j_regressor=a["J_regressor"],
+        lbs_weights=a["weights"], faces=a["f"], parents=a["kintree_table"][0],
+        posedirs=a["posedirs"])
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

@@ -1,0 +1,25 @@
+"""The patient-jax command line."""
+
+import json
+
+import numpy as np
+
+from patient_jax.cli import main
+
+
+def test_demo_writes_meshes_and_summary(tmp_path, small_model):
+    import smpl
+
+    model_path = smpl.save_npz(small_model, tmp_path / "m.npz")
+    out = tmp_path / "demo"
+    assert main(["demo", "--model", str(model_path), "--out", str(out), "--n", "3", "--meshes", "2"]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["num_bodies"] == 3 and len(summary["meshes"]) == 2
+    assert (out / "body_001.ply").is_file()
+    assert set(summary["joints"]) == set(smpl.SMPL_JOINT_NAMES)
+    assert np.all(np.isfinite([v for xyz in summary["joints"].values() for v in xyz]))
+
+
+def test_cli_errors_are_clear(tmp_path, capsys):
+    assert main(["info", "--model", str(tmp_path / "missing.pkl")]) == 2
+    assert "missing.pkl" in capsys.readouterr().err

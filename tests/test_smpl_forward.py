@@ -1,0 +1,231 @@
+"""smpl.forward / smpl.joints against an independent NumPy SMPL, and under jit/vmap/grad."""
+
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import smpl
+from numpy_smpl import rodrigues, smpl_forward
+
+fwd = jax.jit(smpl.forward)
+B = 3  # one batch size for the whole module: XLA compiles each shape once
+
+
+def _inputs(rng, b=B, scale=0.6):
+    return (rng.normal(size=(b, 10)).astype(np.float32),
+            (scale * rng.normal(size=(b, 24, 3))).astype(np.float32),
+            rng.normal(size=(b, 3)).astype(np.float32))
+
+
+def test_matches_numpy_reference(small_model, small_arrays, rng):
+    betas, pose, transl = _inputs(rng, scale=0.8)
+    out = fwd(small_model, betas, pose, transl)
+    for i in range(B):
+        v_ref, j_ref = smpl_forward(small_arrays, betas[i], pose[i], transl[i])
+        np.testing.assert_allclose(np.asarray(out.vertices[i]), v_ref, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(out.joints[i]), j_ref, atol=1e-5)
+
+
+def test_fewer_betas_means_zero_rest(small_model, small_arrays, rng):
+    betas, pose, _ = _inputs(rng)
+    out = fwd(small_model, betas[:, :4], pose)
+    padded = np.concatenate([betas[:, :4], np.zeros((B, 6), np.float32)], 1)
+    ref = fwd(small_model, padded, pose)
+    np.testing.assert_allclose(np.asarray(out.vertices), np.asarray(ref.vertices), atol=1e-6)
+    v_ref, _ = smpl_forward(small_arrays, betas[0, :4], pose[0])
+    np.testing.assert_allclose(np.asarray(out.vertices[0]), v_ref, atol=1e-5)
+
+
+def test_zero_pose_zero_betas_gives_template(small_model, small_arrays):
+    out = smpl.forward(small_model, np.zeros(10), np.zeros((24, 3)))
+    np.testing.assert_allclose(np.asarray(out.vertices), small_arrays["v_template"], atol=1e-6)
+    np.testing.assert_allclose(np.asarray(out.joints), small_arrays["J_regressor"] @ small_arrays["v_template"],
+                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(smpl.rest_joints(small_model, np.zeros(10))),
+                               small_arrays["J_regressor"] @ small_arrays["v_template"], atol=1e-6)
+
+
+def test_root_rotation_is_rigid(small_model, rng):
+    betas, pose, _ = _inputs(rng)
+    base = smpl.forward(small_model, betas[0], pose[0])
+    r = np.array([0.3, -1.1, 0.7])
+    pose2 = pose[0].copy()
+    # compose the extra global rotation with the root's own
+    R = rodrigues(r) @ rodrigues(pose2[0])
+    pose_m = np.asarray(smpl.pose_to_matrices(pose2, 24)).copy()
+    pose_m[0] = R
+    rot = smpl.forward(small_model, betas[0], pose_m)
+    root = np.asarray(base.joints[0])
+    expect = (np.asarray(base.vertices) - root) @ rodrigues(r).T + root
+    np.testing.assert_allclose(np.asarray(rot.vertices), expect, atol=1e-5)
+
+
+def test_pose_formats_and_broadcasting(small_model, rng):
+    betas, pose, transl = _inputs(rng)
+    ref = fwd(small_model, betas, pose, transl)
+    flat = fwd(small_model, betas, pose.reshape(B, 72), transl)
+    mats = fwd(small_model, betas, smpl.pose_to_matrices(pose, 24), transl)
+    for o in (flat, mats):
+        np.testing.assert_allclose(np.asarray(o.vertices), np.asarray(ref.vertices), atol=1e-5)
+    # unbatched
+    one = smpl.forward(small_model, betas[1], pose[1], transl[1])
+    assert one.vertices.shape == (300, 3) and one.transforms.shape == (24, 4, 4)
+    np.testing.assert_allclose(np.asarray(one.vertices), np.asarray(ref.vertices[1]), atol=1e-5)
+    # leading dims [2, 3] and betas broadcast against pose
+    p23 = np.stack([pose, pose[::-1]])
+    o23 = smpl.forward(small_model, betas[0], p23)
+    assert o23.vertices.shape == (2, 3, 300, 3)
+    np.testing.assert_allclose(np.asarray(o23.vertices[1, 2]),
+                               np.asarray(smpl.forward(small_model, betas[0], pose[0]).vertices), atol=1e-5)
+
+
+def test_transforms(small_model, rng):
+    betas, pose, transl = _inputs(rng)
+    out = fwd(small_model, betas, pose, transl)
+    T = np.asarray(out.transforms)
+    np.testing.assert_allclose(T[..., :3, 3], np.asarray(out.joints), atol=1e-6)
+    R = T[..., :3, :3]
+    np.testing.assert_allclose(R @ np.swapaxes(R, -1, -2), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+    np.testing.assert_allclose(T[..., 3, :], np.broadcast_to([0, 0, 0, 1], T[..., 3, :].shape))
+
+
+def test_joints_fast_path_equals_forward(small_model, rng):
+    betas, pose, transl = _inputs(rng, scale=1.0)
+    j_fast = jax.jit(smpl.joints)(small_model, betas, pose, transl)
+    np.testing.assert_allclose(np.asarray(j_fast), np.asarray(fwd(small_model, betas, pose, transl).joints),
+                               atol=1e-6)
+
+
+def test_model_without_posedirs(small_arrays, rng):
+    a = dict(small_arrays)
+    a.pop("posedirs")
+    m = smpl.BodyModel.create(a["v_template"], a["shapedirs"], a["J_regressor"], a["weights"], a["f"],
+                              a["kintree_table"][0])
+    assert m.posedirs is None
+    betas, pose, _ = _inputs(rng)
+    out = smpl.forward(m, betas, pose)
+    v_ref, _ = smpl_forward(a, betas[1], pose[1])
+    np.testing.assert_allclose(np.asarray(out.vertices[1]), v_ref, atol=1e-5)
+
+
+def test_jit_vmap_match_eager(small_model, rng):
+    betas, pose, transl = _inputs(rng)
+    eager = smpl.forward(small_model, betas, pose, transl)
+    vm = jax.vmap(smpl.forward, in_axes=(None, 0, 0, 0))(small_model, betas, pose, transl)
+    jt = fwd(small_model, betas, pose, transl)
+    for o in (vm, jt):
+        np.testing.assert_allclose(np.asarray(o.vertices), np.asarray(eager.vertices), atol=1e-6)
+        np.testing.assert_allclose(np.asarray(o.transforms), np.asarray(eager.transforms), atol=1e-6)
+
+
+def _loss(model, betas, pose, transl):
+    out = smpl.forward(model, betas, pose, transl)
+    return jnp.sum(jnp.sin(3 * out.vertices)) + jnp.sum(out.joints ** 2)
+
+
+_grad = jax.jit(jax.grad(_loss, argnums=(0, 1, 2, 3)))
+
+
+@pytest.fixture(scope="module")
+def grads(small_model):
+    inputs = _inputs(np.random.default_rng(5))
+    return inputs, _grad(small_model, *inputs)
+
+
+def test_grad_matches_reference_autodiff(small_model, grads):
+    """The hand-written skinning VJP against JAX autodiff of a plain dense LBS."""
+    (betas, pose, transl), (_, *g) = grads
+
+    def dense_lbs(betas, pose, transl):
+        m = small_model
+        rot = jax.vmap(smpl.rotations.axis_angle_to_matrix)(pose)
+        v = m.v_template + jnp.einsum("bs,vcs->bvc", betas, m.shapedirs)
+        j = jnp.einsum("jv,bvc->bjc", m.j_regressor, v)
+        feat = (rot[:, 1:] - jnp.eye(3)).reshape(len(betas), -1)
+        v = v + jnp.einsum("bp,pcv->bvc", feat, m.posedirs)
+        G = [None] * 24
+        for k in range(24):
+            p = m.parents[k]
+            t = j[:, k] if p < 0 else j[:, k] - j[:, p]
+            loc = jnp.concatenate([jnp.concatenate([rot[:, k], t[:, :, None]], 2),
+                                   jnp.broadcast_to(jnp.array([[0., 0, 0, 1]]), (len(betas), 1, 4))], 1)
+            G[k] = loc if p < 0 else G[p] @ loc
+        G = jnp.stack(G, 1)
+        tr = G[..., :3, 3] - jnp.einsum("bjcd,bjd->bjc", G[..., :3, :3], j)
+        A = jnp.concatenate([G[..., :3, :3].reshape(len(betas), 24, 9), tr], -1)
+        T = jnp.einsum("vj,bjk->bvk", m.lbs_weights, A)
+        verts = jnp.einsum("bvcd,bvd->bvc", T[..., :9].reshape(len(betas), -1, 3, 3), v) + T[..., 9:]
+        verts = verts + transl[:, None]
+        joints = G[..., :3, 3] + transl[:, None]
+        return jnp.sum(jnp.sin(3 * verts)) + jnp.sum(joints ** 2)
+
+    g_ref = jax.jit(jax.grad(dense_lbs, argnums=(0, 1, 2)))(betas, pose, transl)
+    for a, b in zip(g, g_ref):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-4, atol=2e-4)
+
+
+def test_grad_with_respect_to_the_model(small_model, grads, rng):
+    """Gradients also flow into the model's arrays (e.g. to fit a template)."""
+    (betas, pose, transl), (g, *_) = grads
+    eps = 1e-3
+    # directional derivative along a random perturbation of every model array
+    d = jax.tree_util.tree_map(lambda x: jnp.asarray(rng.normal(size=x.shape), x.dtype), small_model)
+    shift = lambda s: jax.tree_util.tree_map(lambda x, y: x + s * y, small_model, d)  # noqa: E731
+    loss = jax.jit(_loss)
+    fd = (loss(shift(eps), betas, pose, transl) - loss(shift(-eps), betas, pose, transl)) / (2 * eps)
+    dd = sum(jnp.sum(a * b) for a, b in zip(jax.tree_util.tree_leaves(g), jax.tree_util.tree_leaves(d)))
+    np.testing.assert_allclose(float(dd), float(fd), rtol=2e-2)
+    # in particular the skinning weights and the template (through the joint regressor) get gradients
+    assert np.any(np.asarray(g.lbs_weights) != 0) and np.any(np.asarray(g.j_regressor) != 0)
+
+
+def test_grad_finite_at_zero_pose(small_model):
+    g = _grad(small_model, jnp.zeros((B, 10)), jnp.zeros((B, 24, 3)), jnp.zeros((B, 3)))[1:3]
+    for x in g:
+        assert np.all(np.isfinite(np.asarray(x)))
+    assert np.any(np.asarray(g[1]) != 0)
+
+
+def test_float64_when_x64_enabled_and_finite_differences():
+    code = textwrap.dedent("""
+        import jax
+        jax.config.update("jax_enable_x64", True)
+        import jax.numpy as jnp, numpy as np
+        from jax.test_util import check_grads
+        import smpl
+        from smpl.testing import random_model
+        m = random_model(seed=1, num_vertices=120)
+        assert m.v_template.dtype == jnp.float64, m.v_template.dtype
+        rng = np.random.default_rng(0)
+        b = rng.normal(size=(2, 10)); p = 0.5 * rng.normal(size=(2, 24, 3)); t = rng.normal(size=(2, 3))
+        out = smpl.forward(m, b, p, t)
+        assert out.vertices.dtype == jnp.float64
+        f = lambda b, p, t: jnp.sum(jnp.sin(3 * smpl.forward(m, b, p, t).vertices))
+        check_grads(f, (b, p, t), order=1, modes=["rev"], eps=1e-6, atol=1e-6, rtol=1e-6)
+        check_grads(f, (b, np.zeros((2, 24, 3)), t), order=1, modes=["rev"], eps=1e-6, atol=1e-6, rtol=1e-6)
+        print("ok")
+    """)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0 and "ok" in r.stdout, r.stderr[-3000:]
+
+
+@pytest.mark.parametrize("pose_shape,match", [((24, 2), "pose"), ((23, 3), "pose"), ((70,), "pose")])
+def test_bad_pose_shape(small_model, pose_shape, match):
+    with pytest.raises(ValueError, match=match):
+        smpl.forward(small_model, np.zeros(10), np.zeros(pose_shape))
+
+
+def test_bad_betas_transl_and_broadcast(small_model):
+    with pytest.raises(ValueError, match="betas"):
+        smpl.forward(small_model, np.zeros(11), np.zeros((24, 3)))
+    with pytest.raises(ValueError, match="transl"):
+        smpl.forward(small_model, np.zeros(10), np.zeros((24, 3)), np.zeros(2))
+    with pytest.raises(ValueError, match="broadcast"):
+        smpl.forward(small_model, np.zeros((3, 10)), np.zeros((4, 24, 3)))
+    with pytest.raises(ValueError, match="betas"):
+        smpl.joints(small_model, np.zeros(12), np.zeros((24, 3)))
