@@ -22,7 +22,7 @@ from jax.typing import ArrayLike
 from smpl.model import BodyModel
 from smpl.rotations import _rodrigues, axis_angle_to_matrix
 
-__all__ = ["Output", "forward", "joints", "pose_to_matrices", "rest_joints"]
+__all__ = ["Output", "forward", "joints", "keypoint_names", "keypoints", "pose_to_matrices", "rest_joints"]
 
 
 class Output(NamedTuple):
@@ -303,3 +303,21 @@ def forward(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLi
         joints=g_pos.reshape(batch + (J, 3)),
         transforms=transforms.reshape(batch + (J, 4, 4)),
     )
+
+
+def keypoints(model: BodyModel, output: Output) -> jax.Array:
+    """The model's keypoints (the 14 SLP keypoints, LSP order) from a forward
+    pass: `[..., K, 3]`, each a fixed weighted sum of posed joints and
+    vertices (`model.keypoints`; names in `keypoint_names(model)`)."""
+    if not model.keypoints:
+        raise ValueError("this model has no keypoint regressor (BodyModel.keypoints is empty)")
+    rows = []
+    for _, jw, vw in model.keypoints:
+        terms = ([output.joints[..., j, :] * w for j, w in jw]
+                 + [output.vertices[..., v, :] * w for v, w in vw])
+        rows.append(sum(terms[1:], terms[0]))
+    return jnp.stack(rows, axis=-2)
+
+
+def keypoint_names(model: BodyModel) -> tuple[str, ...]:
+    return tuple(name for name, _, _ in model.keypoints)

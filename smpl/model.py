@@ -39,10 +39,15 @@ SMPL_JOINT_NAMES = (
 )
 SMPL_PARENTS = (-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19, 20, 21)
 
+# The open body model shipped in the package (smpl/assets/NOTICE.md).
+OPEN_MODEL_PATH = Path(__file__).resolve().parent / "assets" / "open_body.npz"
+
 # The official files mark the root's parent with an unsigned -1.
 _ROOT_PARENT_U32 = 2**32 - 1
 
 _REQUIRED_KEYS = ("v_template", "shapedirs", "J_regressor", "weights", "kintree_table", "f")
+_KP_KEYS = ("kp_names", "kp_joint_weights", "kp_vertex_ids", "kp_vertex_weights")
+_READ_KEYS = _REQUIRED_KEYS + ("posedirs",) + _KP_KEYS
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -67,7 +72,10 @@ class BodyModel:
                   are exact; `joints` differentiates w.r.t. these caches.)
     Static fields (part of the tree structure, not traced): `parents` (tuple
     of J ints, -1 for the root, each parent before its child), `joint_names`
-    (tuple of J strings) and `faces` [F, 3] (a read-only int32 numpy array).
+    (tuple of J strings), `faces` [F, 3] (a read-only int32 numpy array) and
+    `keypoints`: the K = 14 SLP keypoints as a sparse regressor, a tuple of
+    `(name, ((joint, weight), ...), ((vertex, weight), ...))`, see
+    `smpl.keypoints`.
 
     Build one with `BodyModel.create(...)`, which validates the arrays and
     fills the cached joint arrays, or with `smpl.load(path)`.
@@ -83,6 +91,7 @@ class BodyModel:
     parents: tuple[int, ...]
     joint_names: tuple[str, ...]
     faces: np.ndarray
+    keypoints: tuple = ()
 
     @classmethod
     def create(
@@ -95,6 +104,7 @@ class BodyModel:
         parents,
         posedirs=None,
         joint_names=None,
+        keypoints=None,
         *,
         dtype=None,
         source: str = "BodyModel",
@@ -106,7 +116,9 @@ class BodyModel:
           scipy.sparse); lbs_weights [V, J]; faces [F, 3]; parents: J ints
           (-1 or 2**32-1 for the root); posedirs [V, 3, P] as in the official
           files (None, or all zeros, for none); joint_names:
-          J strings (SMPL's names by default when J == 24).
+          J strings (SMPL's names by default when J == 24); keypoints: a
+          keypoint regressor as in the class docstring (default: the SLP
+          keypoints of `default_keypoints`).
           dtype: float dtype of the arrays (default: JAX's default float,
           float32, or float64 with x64 enabled).
           source: named in error messages (a file path, usually).
@@ -167,6 +179,10 @@ class BodyModel:
         if len(joint_names) != J:
             raise ValueError(f"{source}: {len(joint_names)} joint names for {J} joints")
 
+        if keypoints is None:
+            keypoints = default_keypoints(V, joint_names)
+        keypoints = _check_keypoints(keypoints, V, J, source)
+
         # Cached joint arrays: rest joints are linear in betas.
         j64 = j_regressor.astype(np.float64)
         j_template = j64 @ v_template.astype(np.float64)
@@ -186,6 +202,7 @@ class BodyModel:
             parents=parents,
             joint_names=joint_names,
             faces=faces,
+            keypoints=keypoints,
         )
 
     @property
@@ -204,6 +221,85 @@ class BodyModel:
         pd = "none" if self.posedirs is None else str(self.posedirs.shape[0])
         return (f"BodyModel(V={self.num_vertices}, F={self.faces.shape[0]}, J={self.num_joints}, "
                 f"S={self.num_betas}, posedirs={pd}, dtype={self.v_template.dtype})")
+
+
+# The 14 SLP keypoints, LSP order (REFERENCE.md).
+SLP_KEYPOINT_NAMES = ("R_Ankle", "R_Knee", "R_Hip", "L_Hip", "L_Knee", "L_Ankle", "R_Wrist", "R_Elbow",
+                      "R_Shoulder", "L_Shoulder", "L_Elbow", "L_Wrist", "Thorax", "Head_top")
+# SMPL joint for each keypoint; the thorax is SMPL's Neck joint (base of the neck).
+_SLP_FROM_JOINT = ("R_Ankle", "R_Knee", "R_Hip", "L_Hip", "L_Knee", "L_Ankle", "R_Wrist", "R_Elbow",
+                   "R_Shoulder", "L_Shoulder", "L_Elbow", "L_Wrist", "Neck", "Head")
+# Official SMPL (6890 vertices): top of the skull, vertex 411 (as in the LSP
+# "head top" mappings of SPIN/VIBE-style regressors).
+SMPL_HEAD_TOP_VERTEX = 411
+
+
+def default_keypoints(num_vertices: int, joint_names: tuple[str, ...]) -> tuple:
+    """The SLP keypoints for a model without its own keypoint regressor.
+
+    Official SMPL layout (V = 6890, SMPL joint names): 13 joints and vertex
+    411 for the head top. Other models with SMPL's joint names: the Head
+    joint stands in for the head top (an approximation). Otherwise none.
+    """
+    if tuple(joint_names) != SMPL_JOINT_NAMES:
+        return ()
+    out = []
+    for name, jn in zip(SLP_KEYPOINT_NAMES, _SLP_FROM_JOINT):
+        j = SMPL_JOINT_NAMES.index(jn)
+        if name == "Head_top" and num_vertices == 6890:
+            out.append((name, (), ((SMPL_HEAD_TOP_VERTEX, 1.0),)))
+        else:
+            out.append((name, ((j, 1.0),), ()))
+    return tuple(out)
+
+
+def _check_keypoints(kps, V: int, J: int, source: str) -> tuple:
+    out = []
+    for entry in kps:
+        try:
+            name, jw, vw = entry
+            jw = tuple((int(j), float(w)) for j, w in jw)
+            vw = tuple((int(v), float(w)) for v, w in vw)
+        except (TypeError, ValueError):
+            raise ValueError(f"{source}: keypoint entries must be (name, ((joint, w), ...), ((vertex, w), ...)), "
+                             f"got {entry!r}") from None
+        if any(not 0 <= j < J for j, _ in jw) or any(not 0 <= v < V for v, _ in vw):
+            raise ValueError(f"{source}: keypoint {name!r} refers to a joint or vertex out of range")
+        if not jw and not vw:
+            raise ValueError(f"{source}: keypoint {name!r} has no joints or vertices")
+        out.append((str(name), jw, vw))
+    return tuple(out)
+
+
+def _keypoints_to_arrays(kps: tuple) -> dict:
+    """Keypoint regressor -> the npz/pkl keys (kp_names, kp_joint_weights [K, J] and
+    kp_vertex_ids / kp_vertex_weights [K, M], padded with weight 0)."""
+    if not kps:
+        return {}
+    J = len(SMPL_JOINT_NAMES)
+    M = max(1, max(len(vw) for _, _, vw in kps))
+    jwm = np.zeros((len(kps), J), np.float32)
+    vid = np.zeros((len(kps), M), np.int32)
+    vwt = np.zeros((len(kps), M), np.float32)
+    for k, (_, jw, vw) in enumerate(kps):
+        for j, w in jw:
+            jwm[k, j] = w
+        for m, (v, w) in enumerate(vw):
+            vid[k, m], vwt[k, m] = v, w
+    return dict(kp_names=np.array([n for n, _, _ in kps]), kp_joint_weights=jwm, kp_vertex_ids=vid,
+                kp_vertex_weights=vwt)
+
+
+def _keypoints_from_arrays(d: dict, source: str) -> tuple | None:
+    keys = ("kp_names", "kp_joint_weights", "kp_vertex_ids", "kp_vertex_weights")
+    if not all(k in d for k in keys):
+        return None
+    names, jwm, vid, vwt = (np.asarray(d[k]) for k in keys)
+    if not (len(names) == len(jwm) == len(vid) == len(vwt)) or vid.shape != vwt.shape:
+        raise ValueError(f"{source}: keypoint arrays disagree in shape: {[np.shape(d[k]) for k in keys]}")
+    return tuple((str(n), tuple((int(j), float(w)) for j, w in enumerate(jr) if w != 0),
+                  tuple((int(v), float(w)) for v, w in zip(vi, vw) if w != 0))
+                 for n, jr, vi, vw in zip(names, jwm, vid, vwt))
 
 
 class _StaticArray:
@@ -232,14 +328,15 @@ def _flatten(m: BodyModel):
         key = _StaticArray(m.faces)
         object.__setattr__(m, "_faces_key", key)
     children = tuple((jax.tree_util.GetAttrKey(k), getattr(m, k)) for k in _DATA_FIELDS)
-    return children, (m.parents, m.joint_names, key)
+    return children, (m.parents, m.joint_names, key, m.keypoints)
 
 
 def _unflatten(aux, children):
     m = object.__new__(BodyModel)
     for k, v in zip(_DATA_FIELDS, children):
         object.__setattr__(m, k, v)
-    parents, names, key = aux
+    parents, names, key, kps = aux
+    object.__setattr__(m, "keypoints", kps)
     object.__setattr__(m, "parents", parents)
     object.__setattr__(m, "joint_names", names)
     object.__setattr__(m, "faces", key.array)
@@ -334,7 +431,7 @@ def _read_pkl(path: Path) -> dict:
         raise ValueError(f"{path}: not a readable SMPL .pkl model file ({type(e).__name__}: {e})") from e
     if not isinstance(data, dict):
         raise ValueError(f"{path}: not an SMPL model file: expected a pickled dict, got {type(data).__name__}")
-    return {k: _unwrap(v, k, str(path)) for k, v in data.items() if k in _REQUIRED_KEYS + ("posedirs",)}
+    return {k: _unwrap(v, k, str(path)) for k, v in data.items() if k in _READ_KEYS}
 
 
 def _read_npz(path: Path) -> dict:
@@ -344,7 +441,7 @@ def _read_npz(path: Path) -> dict:
         raise ValueError(f"{path}: not a readable .npz model file ({type(e).__name__}: {e})") from e
     out = {}
     with npz:
-        for k in _REQUIRED_KEYS + ("posedirs",):
+        for k in _READ_KEYS:
             if k in npz.files:
                 try:
                     out[k] = npz[k]
@@ -356,7 +453,9 @@ def _read_npz(path: Path) -> dict:
 def load(path: str | os.PathLike, *, dtype=None) -> BodyModel:
     """Loads an SMPL-layout body model.
 
-    Reads the official SMPL `.pkl` files (Python-2 pickles with chumpy arrays
+    `path="open"` loads the open body model shipped with the package (built
+    from the CC0 MakeHuman assets; see smpl/assets/NOTICE.md). Otherwise reads
+    the official SMPL `.pkl` files (Python-2 pickles with chumpy arrays
     and a scipy.sparse J_regressor; chumpy need not be installed) and the
     `.npz` layout that smplx reads. Extra keys are ignored. posedirs that are
     missing or all zero give a model without pose blend shapes.
@@ -366,10 +465,12 @@ def load(path: str | os.PathLike, *, dtype=None) -> BodyModel:
       ValueError: the file is not a body model, or a key is missing or has the
         wrong shape (the message names the file and the key).
     """
+    if str(path) == "open":
+        path = OPEN_MODEL_PATH
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
-            f"body model file not found: {path} (expected an SMPL .pkl or .npz file)")
+            f"body model file not found: {path} (expected an SMPL .pkl or .npz file, or 'open')")
     with open(path, "rb") as fh:
         magic = fh.read(4)
     data = _read_npz(path) if magic[:2] == b"PK" else _read_pkl(path)
@@ -389,6 +490,7 @@ def load(path: str | os.PathLike, *, dtype=None) -> BodyModel:
         faces=data["f"],
         parents=kintree[0].astype(np.int64),
         posedirs=data.get("posedirs"),
+        keypoints=_keypoints_from_arrays(data, str(path)),
         dtype=dtype,
         source=str(path),
     )
@@ -417,6 +519,7 @@ def _official_dict(model: BodyModel) -> dict:
         kintree_table=kintree,
         f=model.faces.astype(np.uint32),
         J=np.asarray(model.j_template, np.float64),
+        **_keypoints_to_arrays(model.keypoints),
     )
 
 
