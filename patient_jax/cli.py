@@ -1,7 +1,8 @@
 """The `patient-jax` command line.
 
-    patient-jax demo [--model PATH] [--out DIR]   the main job on the embedded defaults
-    patient-jax info --model PATH                 summary of a body model file
+    patient-jax demo [--model open] [--out DIR]   the main job on the embedded defaults
+    patient-jax body [--model open] [--out DIR]   pictures and meshes of the body model
+    patient-jax info [--model open]               summary of a body model file
 """
 
 from __future__ import annotations
@@ -20,6 +21,80 @@ def _load_model(spec: str):
         from smpl.testing import random_model
         return random_model(), "random SMPL-sized model (not a body; for speed and API checks)"
     return smpl.load(spec), spec
+
+
+def lying_pose():
+    """A supine pose on a table (Y up): body along -Z, face up, arms down by the sides,
+    knees slightly bent, head turned a little. [24, 3] axis-angle."""
+    import numpy as np
+
+    from smpl.model import SMPL_JOINT_NAMES as N
+
+    p = np.zeros((24, 3))
+    p[0] = [-np.pi / 2, 0, 0]
+    p[N.index("L_Shoulder")] = [0, 0, -1.2]
+    p[N.index("R_Shoulder")] = [0, 0, 1.2]
+    p[N.index("L_Elbow")] = [0, -0.3, 0]
+    p[N.index("R_Elbow")] = [0, 0.3, 0]
+    p[N.index("L_Hip")] = [-0.25, 0, 0.05]
+    p[N.index("R_Hip")] = [-0.25, 0, -0.05]
+    p[N.index("L_Knee")] = [0.45, 0, 0]
+    p[N.index("R_Knee")] = [0.45, 0, 0]
+    p[N.index("Head")] = [0, 0.35, 0]
+    return p
+
+
+def cmd_body(args) -> int:
+    """Renders (front, side) and meshes of the mean body, +-2 sigma of the first
+    three shape components, the T-pose and a lying pose."""
+    import cv2
+    import numpy as np
+    from tqdm import tqdm
+
+    import smpl
+    from patient_jax.viz import label, render_mesh
+
+    model, src = _load_model(args.model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    S = model.num_betas
+    zero = np.zeros((model.num_joints, 3))
+    cases = [("mean", np.zeros(S), zero, ("front", "side"))]
+    for k in range(min(3, S)):
+        for sgn in (-2, 2):
+            b = np.zeros(S)
+            b[k] = sgn
+            cases.append((f"beta{k}{'+' if sgn > 0 else '-'}2", b, zero, ("front", "side")))
+    cases.append(("tpose", np.zeros(S), zero, ("front", "top")))
+    cases.append(("lying", np.zeros(S), lying_pose(), ("top", "side")))
+    results, files = {}, []
+    outs = [smpl.forward(model, b, p) for _, b, p, _ in cases]
+    allv = np.concatenate([np.asarray(o.vertices) for o in outs])
+    centre = (allv.max(0) + allv.min(0)) / 2
+    half = 0.55 * float(np.max(allv.max(0) - allv.min(0)))
+    tiles = []
+    for (name, b, p, views), o in tqdm(list(zip(cases, outs)), desc="rendering bodies"):
+        v = np.asarray(o.vertices)
+        files.append(str(smpl.save_mesh(out / f"{name}.ply", v, model)))
+        row = []
+        for view in views:
+            img = render_mesh(v, model.faces, view, args.size, bounds=(centre, half))
+            path = out / f"{name}_{view}.png"
+            cv2.imwrite(str(path), img)
+            files.append(str(path))
+            row.append(label(img, f"{name} ({view})"))
+        tiles.append(np.concatenate(row, 1))
+        results[name] = {"height_m": float(np.ptp(v[:, 1])) if name != "lying" else float(np.ptp(v[:, 2])),
+                         "betas": np.asarray(b).tolist()}
+    # contact sheet: two cases per row
+    rows = [np.concatenate(tiles[i:i + 2] + ([np.full_like(tiles[0], 255)] if i + 1 >= len(tiles) else []), 1)
+            for i in range(0, len(tiles), 2)]
+    sheet = out / "bodies.png"
+    cv2.imwrite(str(sheet), np.concatenate(rows, 0))
+    files.append(str(sheet))
+    (out / "bodies.json").write_text(json.dumps({"model": src, "bodies": results, "files": files}, indent=2))
+    print(f"wrote {len(files)} files (renders, meshes, bodies.png contact sheet, bodies.json) to {out}")
+    return 0
 
 
 def cmd_info(args) -> int:
@@ -57,6 +132,8 @@ def cmd_demo(args) -> int:
     meshes = []
     for i in tqdm(range(min(n, args.meshes)), desc="writing meshes"):
         meshes.append(str(smpl.save_mesh(out / f"body_{i:03d}.ply", res.vertices[i], model)))
+    if args.model != "random":
+        cmd_body(argparse.Namespace(model=args.model, out=str(out / "body"), size=384))
     summary = {
         "model": src,
         "num_bodies": n,
@@ -76,15 +153,22 @@ def main(argv: list[str] | None = None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     d = sub.add_parser("demo", help="the main job on the embedded defaults")
-    d.add_argument("--model", default="random", help="body model: an SMPL .pkl/.npz file, or 'random'")
+    d.add_argument("--model", default="open",
+                   help="body model: 'open' (shipped), an SMPL .pkl/.npz file, or 'random'")
     d.add_argument("--out", default="out/demo", help="output folder")
     d.add_argument("--n", type=int, default=256, help="number of bodies to pose")
     d.add_argument("--meshes", type=int, default=4, help="number of meshes to write")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(fn=cmd_demo)
 
+    b = sub.add_parser("body", help="renders and meshes of the body model")
+    b.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    b.add_argument("--out", default="out/body", help="output folder")
+    b.add_argument("--size", type=int, default=512, help="picture size in pixels")
+    b.set_defaults(fn=cmd_body)
+
     i = sub.add_parser("info", help="summary of a body model file")
-    i.add_argument("--model", required=True)
+    i.add_argument("--model", default="open")
     i.set_defaults(fn=cmd_info)
 
     args = p.parse_args(argv)

@@ -1,0 +1,65 @@
+"""Quick mesh pictures with OpenCV (painter's algorithm, Lambertian shading).
+
+Shapes: V vertices, F faces. Orthographic views of a body in SMPL's frame
+(Y up, facing +Z): `front` looks along -Z, `side` along -X, `top` down -Y.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+_VIEWS = {
+    # (image-right axis, image-up axis, towards-viewer axis) as rows
+    "front": np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1]], np.float64),
+    "side": np.array([[0, 0, -1], [0, 1, 0], [1, 0, 0]], np.float64),
+    "top": np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], np.float64),
+}
+
+
+def render_mesh(vertices, faces, view: str = "front", size: int = 512, color=(180, 200, 230),
+                bounds: tuple[np.ndarray, float] | None = None) -> np.ndarray:
+    """`vertices [V, 3]`, `faces [F, 3]` -> BGR uint8 image `[size, size, 3]`.
+
+    bounds: optional (centre [3], half-extent) so several pictures share a scale.
+    """
+    import cv2
+
+    if view not in _VIEWS:
+        raise ValueError(f"view must be one of {sorted(_VIEWS)}, got {view!r}")
+    v = np.asarray(vertices, np.float64)
+    f = np.asarray(faces, np.int64)
+    if v.ndim != 2 or v.shape[1] != 3 or f.ndim != 2 or f.shape[1] != 3:
+        raise ValueError(f"render_mesh: expected vertices [V, 3] and faces [F, 3], got {v.shape}, {f.shape}")
+    p = v @ _VIEWS[view].T
+    if bounds is None:
+        centre = (p.max(0) + p.min(0)) / 2
+        half = 0.55 * np.max(p.max(0)[:2] - p.min(0)[:2])
+    else:
+        centre = np.asarray(bounds[0], np.float64) @ _VIEWS[view].T
+        half = bounds[1]
+    xy = (p[:, :2] - centre[:2]) / half
+    px = np.stack([(xy[:, 0] + 1) * size / 2, (1 - xy[:, 1]) * size / 2], -1)
+    tri = p[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    light = np.array([0.3, 0.4, 1.0])
+    light /= np.linalg.norm(light)
+    shade = 0.25 + 0.75 * np.clip(n @ light, 0, 1)
+    visible = n[:, 2] > 0  # back faces culled
+    order = np.argsort(tri[:, :, 2].mean(1))  # far to near
+    img = np.full((size, size, 3), 255, np.uint8)
+    pts = np.round(px[f] * 16).astype(np.int32)  # 4 bits of sub-pixel precision
+    col = np.asarray(color, np.float64)
+    for i in order:
+        if visible[i]:
+            c = tuple(int(x) for x in col * shade[i])
+            cv2.fillConvexPoly(img, pts[i], c, lineType=cv2.LINE_AA, shift=4)
+    return img
+
+
+def label(img: np.ndarray, text: str) -> np.ndarray:
+    import cv2
+
+    out = img.copy()
+    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (30, 30, 30), 1, cv2.LINE_AA)
+    return out
