@@ -9,14 +9,14 @@ Names and semantics follow smplx.
 """
 
 from smpl import rotations
-from smpl.lbs import Output, forward, joints, keypoint_names, keypoints, pose_to_matrices, rest_joints
+from smpl.lbs import Output, forward, joints, joints_and_keypoints, keypoint_names, keypoints, pose_to_matrices, rest_joints
 from smpl.mesh import save_mesh, to_trimesh
 from smpl.model import (OPEN_MODEL_PATH, SLP_KEYPOINT_NAMES, SMPL_HEAD_TOP_VERTEX, SMPL_JOINT_NAMES,
                         SMPL_PARENTS, BodyModel, default_keypoints, load, save_npz, save_pkl)
 
 __all__ = [
     "BodyModel", "OPEN_MODEL_PATH", "Output", "SLP_KEYPOINT_NAMES", "SMPL_HEAD_TOP_VERTEX", "SMPL_JOINT_NAMES",
-    "SMPL_PARENTS", "default_keypoints", "forward", "joints", "keypoint_names", "keypoints", "load",
+    "SMPL_PARENTS", "default_keypoints", "forward", "joints", "joints_and_keypoints", "keypoint_names", "keypoints", "load",
     "pose_to_matrices", "rest_joints", "rotations", "save_mesh", "save_npz", "save_pkl",
     "to_trimesh",
 ]

@@ -22,7 +22,7 @@ from jax.typing import ArrayLike
 from smpl.model import BodyModel
 from smpl.rotations import _rodrigues, axis_angle_to_matrix
 
-__all__ = ["Output", "forward", "joints", "keypoint_names", "keypoints", "pose_to_matrices", "rest_joints"]
+__all__ = ["Output", "forward", "joints", "joints_and_keypoints", "keypoint_names", "keypoints", "pose_to_matrices", "rest_joints"]
 
 
 class Output(NamedTuple):
@@ -321,3 +321,43 @@ def keypoints(model: BodyModel, output: Output) -> jax.Array:
 
 def keypoint_names(model: BodyModel) -> tuple[str, ...]:
     return tuple(name for name, _, _ in model.keypoints)
+
+
+@jax.jit
+def joints_and_keypoints(model: BodyModel, betas: ArrayLike, pose: ArrayLike,
+                         transl: ArrayLike | None = None) -> tuple[jax.Array, jax.Array]:
+    """Posed joints `[..., J, 3]` and keypoints `[..., K, 3]` without skinning the mesh:
+    the joints as in `joints`, and only the few vertices the keypoint regressor
+    uses (`model.keypoints`) are shaped, pose-blended and skinned. Equal to
+    `forward` + `keypoints`. Arguments as in `forward`."""
+    if not model.keypoints:
+        raise ValueError("this model has no keypoint regressor (BodyModel.keypoints is empty)")
+    betas, rot, transl, batch, dtype = _prepare(model, betas, pose, transl)
+    J, n, s = model.num_joints, betas.shape[0], betas.shape[1]
+    j_rest = _rest_joints_t(model, betas)
+    g_rot, g_pos = _chain(model.parents, rot, j_rest)  # [3, 3, J, n], [3, J, n]
+    t_skin = g_pos - _mat3_vec(g_rot, j_rest)
+    vids = np.array(sorted({v for _, _, vw in model.keypoints for v, _ in vw}), np.int64)
+    if len(vids):
+        vt = model.v_template[vids].astype(dtype)  # [Q, 3]
+        v = vt[None] + jnp.einsum("ns,qcs->nqc", betas, model.shapedirs[vids][..., :s].astype(dtype))
+        if model.posedirs is not None:
+            feat = jnp.transpose(rot[:, :, 1:] - jnp.eye(3, dtype=dtype)[:, :, None, None],
+                                 (3, 2, 0, 1)).reshape(n, 9 * (J - 1))
+            v = v + jnp.einsum("np,pcq->nqc", feat, model.posedirs[:, :, vids].astype(dtype))
+        w = model.lbs_weights[vids].astype(dtype)  # [Q, J]
+        r = jnp.einsum("qj,cdjn->nqcd", w, g_rot)
+        t = jnp.einsum("qj,cjn->nqc", w, t_skin)
+        verts = jnp.einsum("nqcd,nqd->nqc", r, v) + t  # [n, Q, 3]
+    pos = jnp.transpose(g_pos, (2, 1, 0))  # [n, J, 3]
+    if transl is not None:
+        pos = pos + transl[:, None, :]
+        if len(vids):
+            verts = verts + transl[:, None, :]
+    where = {int(v): i for i, v in enumerate(vids)}
+    rows = []
+    for _, jw, vw in model.keypoints:
+        terms = [pos[:, j] * w for j, w in jw] + [verts[:, where[v]] * w for v, w in vw]
+        rows.append(sum(terms[1:], terms[0]))
+    kp = jnp.stack(rows, axis=1)
+    return pos.reshape(batch + (J, 3)), kp.reshape(batch + (len(rows), 3))
