@@ -2,6 +2,7 @@
 
     patient-jax demo [--model open] [--out DIR]   the main job on the embedded defaults
     patient-jax body [--model open] [--out DIR]   pictures and meshes of the body model
+    patient-jax synth-pairs [--n 16] [--out DIR]  a PNG grid of synthetic training pairs
     patient-jax info [--model open]               summary of a body model file
 """
 
@@ -97,6 +98,50 @@ def cmd_body(args) -> int:
     return 0
 
 
+def cmd_synth_pairs(args) -> int:
+    """A PNG grid of synthetic training pairs: input heatmaps with the clean 2D
+    skeleton, and the posed mesh seen from the pair's (crop) camera."""
+    import cv2
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    import data_synth as ds
+    import smpl
+    from patient_jax.viz import heatmap_overlay, label, render_mesh_camera
+
+    if args.n < 1:
+        raise ValueError(f"--n must be >= 1, got {args.n}")
+    model, src = _load_model(args.model)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cfg = ds.PairConfig()
+    b = jax.tree_util.tree_map(np.asarray, ds.sample_pairs(jax.random.PRNGKey(args.seed), model, cfg, args.n))
+    verts = np.asarray(smpl.forward(model, b["betas"], b["pose"], b["transl"]).vertices)
+    size = args.size
+    tiles = []
+    for i in tqdm(range(args.n), desc="drawing pairs"):
+        left = heatmap_overlay(b["heatmaps"][i], b["keypoints2d"][i], b["visible"][i], size)
+        vc = verts[i] @ b["cam_R"][i].T + b["cam_t"][i]
+        right = render_mesh_camera(vc, model.faces, b["cam_K"][i], size, scale=size / cfg.heatmap_size)
+        names = ["supine", "left lateral", "right lateral", "prone"]
+        lying = names[b["lying"][i]] if b["lying"][i] >= 0 else "bank"
+        tiles.append(np.concatenate([label(left, f"#{i} {lying}"), right], 1))
+    cols = 4 if args.n >= 4 else args.n
+    blank = np.full_like(tiles[0], 255)
+    while len(tiles) % cols:
+        tiles.append(blank)
+    grid = np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
+    path = out / "pairs.png"
+    cv2.imwrite(str(path), grid)
+    np.savez_compressed(out / "pairs.npz", **b)
+    (out / "pairs.json").write_text(json.dumps({"model": src, "n": args.n, "seed": args.seed,
+                                                "visible_fraction": float(b["visible"].mean()),
+                                                "files": [str(path), str(out / "pairs.npz")]}, indent=2))
+    print(f"wrote {path} ({args.n} pairs), pairs.npz and pairs.json to {out}")
+    return 0
+
+
 def cmd_info(args) -> int:
     model, src = _load_model(args.model)
     print(f"{src}: {model}")
@@ -166,6 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     b.add_argument("--out", default="out/body", help="output folder")
     b.add_argument("--size", type=int, default=512, help="picture size in pixels")
     b.set_defaults(fn=cmd_body)
+
+    sp = sub.add_parser("synth-pairs", help="a PNG grid of synthetic mesh-regressor training pairs")
+    sp.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    sp.add_argument("--n", type=int, default=16, help="number of pairs")
+    sp.add_argument("--out", default="out/synth_pairs", help="output folder")
+    sp.add_argument("--size", type=int, default=192, help="tile size in pixels")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.set_defaults(fn=cmd_synth_pairs)
 
     i = sub.add_parser("info", help="summary of a body model file")
     i.add_argument("--model", default="open")

@@ -63,3 +63,57 @@ def label(img: np.ndarray, text: str) -> np.ndarray:
     out = img.copy()
     cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (30, 30, 30), 1, cv2.LINE_AA)
     return out
+
+
+def render_mesh_camera(vertices_cam, faces, cam_K, size: int, scale: float = 1.0,
+                       color=(180, 200, 230)) -> np.ndarray:
+    """Perspective render of `vertices_cam [V, 3]` (camera frame, OpenCV axes) through
+    `cam_K [3, 3]`, onto a `size x size` image; `scale` maps K's pixels to the image's."""
+    import cv2
+
+    v = np.asarray(vertices_cam, np.float64)
+    f = np.asarray(faces, np.int64)
+    K = np.asarray(cam_K, np.float64)
+    uvw = v @ K.T
+    px = (uvw[:, :2] / uvw[:, 2:] + 0.5) * scale
+    tri = v[f]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    centre = tri.mean(1)
+    facing = np.einsum("fc,fc->f", n, -centre) > 0  # towards the camera
+    shade = 0.25 + 0.75 * np.abs(np.einsum("fc,fc->f", n, -centre / np.linalg.norm(centre, axis=1, keepdims=True)))
+    order = np.argsort(-centre[:, 2])  # far to near
+    img = np.full((size, size, 3), 255, np.uint8)
+    pts = np.round(px[f] * 16).astype(np.int32)
+    col = np.asarray(color, np.float64)
+    for i in order:
+        if facing[i]:
+            cv2.fillConvexPoly(img, pts[i], tuple(int(x) for x in col * shade[i]), lineType=cv2.LINE_AA, shift=4)
+    return img
+
+
+# LSP skeleton edges (keypoint indices)
+LSP_EDGES = ((0, 1), (1, 2), (2, 12), (3, 12), (3, 4), (4, 5), (6, 7), (7, 8), (8, 12), (9, 12), (9, 10), (10, 11),
+             (12, 13))
+
+
+def heatmap_overlay(heatmaps, keypoints2d, visible, size: int) -> np.ndarray:
+    """`heatmaps [H, W, K]` (max over K, colour-mapped) with the 2D skeleton of
+    `keypoints2d [K, 2]` (heatmap px) drawn over it, resized to `size`."""
+    import cv2
+
+    hm = np.asarray(heatmaps, np.float32).max(-1)
+    H = hm.shape[0]
+    img = cv2.applyColorMap(np.clip(hm * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
+    img = cv2.resize(img, (size, size), interpolation=cv2.INTER_NEAREST)
+    s = size / H
+    kp = (np.asarray(keypoints2d) + 0.5) * s
+    vis = np.asarray(visible) > 0
+    for a, b in LSP_EDGES:
+        if vis[a] and vis[b]:
+            cv2.line(img, tuple(int(x) for x in kp[a]), tuple(int(x) for x in kp[b]), (80, 255, 80), 1, cv2.LINE_AA)
+    for k in range(len(kp)):
+        if vis[k]:
+            c = (255, 200, 0) if k in (0, 1, 2, 6, 7, 8) else (0, 200, 255)  # right side blue, left orange
+            cv2.circle(img, tuple(int(x) for x in kp[k]), 2, c, -1, cv2.LINE_AA)
+    return img
