@@ -142,6 +142,50 @@ def cmd_synth_pairs(args) -> int:
     return 0
 
 
+def cmd_synth_slp(args) -> int:
+    """Synthetic RGB-D patient scenes in the SLP layout, plus a contact sheet."""
+    import cv2
+    import numpy as np
+
+    from data_synth import scene as S
+    from data_synth.slp import write_slp
+
+    if args.subjects < 1 or args.frames < 1:
+        raise ValueError(f"--subjects and --frames must be >= 1, got {args.subjects}, {args.frames}")
+    model, src = _load_model(args.model)
+    out = Path(args.out)
+    summary = write_slp(out, model, args.subjects, args.frames, seed=args.seed, lab=args.lab)
+    sheet = contact_sheet(out / args.lab, summary["subjects"][: args.sheet_subjects], frame=1)
+    cv2.imwrite(str(out / "contact_sheet.png"), sheet)
+    print(f"wrote {args.subjects} subjects x {args.frames} frames x {len(S.COVERS)} covers ({src}) to "
+          f"{out / args.lab}, and {out / 'contact_sheet.png'}")
+    return 0
+
+
+def contact_sheet(labdir: Path, subjects, frame: int = 1, height: int = 384):
+    """One row per subject: RGB and depth for uncover, cover1, cover2 (BGR uint8)."""
+    import cv2
+    import numpy as np
+
+    from data_synth.slp import depth_to_png
+    from patient_jax.viz import label
+
+    rows = []
+    for s in subjects:
+        tiles = []
+        for c in ("uncover", "cover1", "cover2"):
+            rgb = cv2.imread(str(labdir / f"{s:05d}" / "RGB" / c / f"image_{frame:06d}.png"))
+            dep = depth_to_png(np.load(labdir / f"{s:05d}" / "depthRaw" / c / f"{frame:06d}.npy"))
+            if rgb is None:
+                raise FileNotFoundError(f"missing RGB image for subject {s}, {c}, frame {frame} under {labdir}")
+            for n, im in enumerate((rgb, dep)):
+                im = cv2.resize(im, (int(round(im.shape[1] * height / im.shape[0])), height),
+                                interpolation=cv2.INTER_AREA)
+                tiles.append(label(im, f"{s:05d} {c}") if n == 0 else im)
+        rows.append(np.concatenate(tiles, 1))
+    return np.concatenate(rows, 0)
+
+
 def cmd_info(args) -> int:
     model, src = _load_model(args.model)
     print(f"{src}: {model}")
@@ -219,6 +263,16 @@ def main(argv: list[str] | None = None) -> int:
     sp.add_argument("--size", type=int, default=192, help="tile size in pixels")
     sp.add_argument("--seed", type=int, default=0)
     sp.set_defaults(fn=cmd_synth_pairs)
+
+    sl = sub.add_parser("synth-slp", help="synthetic RGB-D patient scenes in the SLP layout")
+    sl.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    sl.add_argument("--subjects", type=int, default=2)
+    sl.add_argument("--frames", type=int, default=3, help="frames (poses) per subject, each in 3 covers")
+    sl.add_argument("--out", default="out/slp", help="output folder (the SLP root)")
+    sl.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"))
+    sl.add_argument("--seed", type=int, default=0)
+    sl.add_argument("--sheet-subjects", type=int, default=4, help="rows of the contact sheet")
+    sl.set_defaults(fn=cmd_synth_slp)
 
     i = sub.add_parser("info", help="summary of a body model file")
     i.add_argument("--model", default="open")

@@ -1,0 +1,161 @@
+"""Write synthetic scenes in the SLP on-disk layout (`patient-jax synth-slp`).
+
+    {out}/{lab}/{subject:05d}/
+        RGB/{cover}/image_{frame:06d}.png      576 x 1024 (W x H) colour
+        depth/{cover}/image_{frame:06d}.png    424 x 512 visualisation (8-bit)
+        depthRaw/{cover}/{frame:06d}.npy       424 x 512 uint16 depth, millimetres
+        joints_gt_RGB.mat                      joints_gt [3, 14, M]: x, y (1-based px), visible flag
+        joints_gt_depth.mat                    the same in the depth image (ours; SLP derives
+                                               depth joints from RGB through the homographies)
+        align_PTr_RGB.npy, align_PTr_depth.npy 3 x 3 homographies image -> pressure-map space
+        synth.npz                              our extras (below)
+    {out}/synth.json                           config, seed, subjects, the extras' keys
+
+Frames are numbered from 1 as in SLP; every frame exists in the three cover
+conditions with the same pose. The cameras are fixed per subject (as SLP's
+rig), so one pair of homographies per subject maps the images on the
+mattress plane (y = 0); pressure-map space is 84 x 192 cells of `PM_CELL` m
+centred on the mattress. The visible flag (third row) is 1 unless the joint
+is self-occluded in the depth camera (a covered joint stays visible: its
+label is kept). `synth.npz` holds per subject `betas [S]` and per frame
+`pose [M, 24, 3]`, `transl [M, 3]` (table frame), `keypoints3d [M, 14, 3]`
+(table frame), `kp_rgb`/`kp_depth [M, 14, 2]` (0-based px), `occluded [M, 14]`,
+`lying [M]`, `coverage [M]` (index into COVERAGE), `mask_on [M]`, the
+intrinsics `depth_K`, `rgb_K`, the extrinsics `depth_R, depth_t, rgb_R, rgb_t`
+(table -> camera) and `table_pose_depth [4, 4]` (table frame in the depth
+camera's).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.io import savemat
+from tqdm import tqdm
+
+import smpl
+from data_synth import scene as S
+
+__all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "write_slp", "depth_to_png"]
+
+PM_SIZE = (84, 192)  # pressure map (W, H) as SLP's PMarray
+PM_CELL = 0.0102  # metres per pressure-map cell
+
+
+def pm_from_table() -> np.ndarray:
+    """`[3, 3]` table-plane `(x, z, 1)` -> pressure-map pixel (0-based)."""
+    return np.array([[1 / PM_CELL, 0, (PM_SIZE[0] - 1) / 2], [0, 1 / PM_CELL, (PM_SIZE[1] - 1) / 2], [0, 0, 1.0]])
+
+
+def _align(K, R, t) -> np.ndarray:
+    """Image -> pressure-map homography (on the mattress plane)."""
+    h = pm_from_table() @ np.linalg.inv(S.plane_homography(K, R, t))
+    return h / h[2, 2]
+
+
+def depth_to_png(depth_mm: np.ndarray) -> np.ndarray:
+    """An 8-bit colour visualisation of a uint16 depth image (near = warm)."""
+    d = depth_mm.astype(np.float32)
+    valid = d > 0
+    if not valid.any():
+        return np.zeros(d.shape + (3,), np.uint8)
+    lo, hi = np.percentile(d[valid], [1, 99])
+    v = np.clip((hi - d) / max(hi - lo, 1.0), 0, 1)
+    img = cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_JET)
+    img[~valid] = 0
+    return img
+
+
+def _joints_mat(kp: np.ndarray, visible: np.ndarray) -> np.ndarray:
+    """kp [M, 14, 2] 0-based, visible [M, 14] -> joints_gt [3, 14, M] 1-based."""
+    return np.concatenate([np.transpose(kp + 1.0, (2, 1, 0)), visible.T[None].astype(np.float64)], 0)
+
+
+def write_slp(out: str | Path, model: smpl.BodyModel, subjects: int, frames: int, seed: int = 0,
+              cfg: S.SceneConfig = S.SceneConfig(), lab: str = "danaLab", first_subject: int = 1,
+              batch: int = 3, progress: bool = True) -> dict:
+    """Render `subjects` x `frames` x 3 covers into `out` (see the module docstring).
+    Subject `s` (1-based id) is made from `fold_in(PRNGKey(seed), s)`, so a subject does
+    not depend on how many others are written. Returns a summary dict (also synth.json)."""
+    if subjects < 1 or frames < 1:
+        raise ValueError(f"need subjects >= 1 and frames >= 1, got {subjects}, {frames}")
+    if batch < 1:
+        raise ValueError(f"batch must be >= 1, got {batch}")
+    out = Path(out)
+    root = out / lab
+    base = jax.random.PRNGKey(seed)
+    Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
+    pool = ThreadPoolExecutor(max_workers=2)
+    pending = []
+    ids = list(range(first_subject, first_subject + subjects))
+    bar = tqdm(total=subjects * frames * 3, desc="synth-slp frames", disable=not progress)
+    for sid in ids:
+        ks = jax.random.fold_in(base, sid)
+        k_subj, k_scene, k_render = jax.random.split(ks, 3)
+        subj = S.sample_subject(k_subj, model, cfg)
+        fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))
+        scenes = jax.vmap(lambda k: S.sample_scene(k, model, cfg, subj))(fkeys)
+        # one camera rig per subject (as SLP): every frame takes frame 1's cameras
+        for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):
+            scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)
+        sdir = root / f"{sid:05d}"
+        rec = {c: [] for c in range(3)}
+        for cover in range(3):
+            cname = S.COVERS[cover]
+            for d in ("RGB", "depth", "depthRaw"):
+                (sdir / d / cname).mkdir(parents=True, exist_ok=True)
+            for b0 in range(0, frames, batch):
+                idx = np.arange(b0, min(frames, b0 + batch))
+                sub = jax.tree_util.tree_map(lambda x: x[idx], scenes)
+                if len(idx) < batch:  # pad to a fixed batch: one compile
+                    pad = batch - len(idx)
+                    sub = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), sub)
+                r = S.render_scenes(jax.random.fold_in(k_render, cover * 100_000 + b0), model, sub,
+                                    jnp.full((batch,), cover), cfg)
+                r = jax.tree_util.tree_map(np.asarray, r)
+                for n, fi in enumerate(idx):
+                    fno = int(fi) + 1
+                    pending.append(pool.submit(cv2.imwrite, str(sdir / "RGB" / cname / f"image_{fno:06d}.png"),
+                                               r["rgb"][n][..., ::-1]))
+                    pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
+                                               depth_to_png(r["depth_mm"][n])))
+                    np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
+                    rec[cover].append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
+                bar.update(len(idx))
+        first = rec[0]
+        kp_rgb = np.stack([x["kp_rgb"] for x in first])
+        kp_depth = np.stack([x["kp_depth"] for x in first])
+        occ = np.stack([x["occluded"] for x in first])
+        vis = (~occ).astype(np.float64)
+        savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": _joints_mat(kp_rgb, vis)})
+        savemat(sdir / "joints_gt_depth.mat", {"joints_gt": _joints_mat(kp_depth, vis)})
+        sc = jax.tree_util.tree_map(np.asarray, scenes)
+        dR, dt, rR, rt = (sc[k][0].astype(np.float64) for k in ("depth_R", "depth_t", "rgb_R", "rgb_t"))
+        np.save(sdir / "align_PTr_RGB.npy", _align(Kr, rR, rt))
+        np.save(sdir / "align_PTr_depth.npy", _align(Kd, dR, dt))
+        table_pose = np.eye(4)
+        table_pose[:3, :3], table_pose[:3, 3] = dR, dt
+        np.savez(sdir / "synth.npz", betas=sc["betas"][0], pose=sc["pose"], transl=sc["transl"],
+                 keypoints3d=np.stack([x["keypoints3d"] for x in first]), kp_rgb=kp_rgb, kp_depth=kp_depth,
+                 occluded=occ, lying=sc["lying"], coverage=sc["coverage"], mask_on=sc["mask_on"], sink=sc["sink"],
+                 depth_K=Kd, rgb_K=Kr, depth_R=dR, depth_t=dt, rgb_R=rR, rgb_t=rt, table_pose_depth=table_pose)
+    for p in pending:
+        if not p.result():
+            raise OSError("cv2.imwrite failed while writing the SLP images")
+    pool.shutdown()
+    bar.close()
+    summary = dict(lab=lab, subjects=ids, frames=frames, covers=list(S.COVERS), seed=seed,
+                   model=str(model), config=dataclasses.asdict(cfg),
+                   extras=["betas", "pose", "transl", "keypoints3d", "kp_rgb", "kp_depth", "occluded", "lying",
+                           "coverage", "mask_on", "sink", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R",
+                           "rgb_t", "table_pose_depth"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "synth.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
