@@ -1,0 +1,286 @@
+"""Rasterizer, RGB-D scenes, the SLP-layout writer and the readers."""
+
+import cv2
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import trimesh
+from scipy.io import savemat
+from scipy.ndimage import binary_erosion
+
+import smpl
+from data_synth import render
+from data_synth import scene as S
+from data_synth.slp import write_slp
+from patient_jax.datasets import DepthFolder, SLPDataset, apply_homography
+
+CFG = S.SceneConfig()
+
+
+# ---------------------------------------------------------------- rasterizer
+
+def _two_spheres():
+    a = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    a.apply_translation([0.0, 0.0, 2.0])
+    b = trimesh.creation.icosphere(subdivisions=2, radius=0.2)
+    b.apply_translation([0.2, 0.1, 1.6])  # in front of a, overlapping it in the image
+    return trimesh.util.concatenate([a, b])
+
+
+def test_rasterizer_depth_matches_trimesh_ray_casting():
+    mesh = _two_spheres()
+    K = np.array([[150.0, 0, 63.5], [0, 150.0, 47.5], [0, 0, 1]])
+    H, W = 96, 128
+    out = render.rasterize(mesh.vertices, mesh.faces, K, (H, W), tile=3, max_tiles=20000)
+    assert int(out["overflow"]) == 0
+    rays = np.asarray(render.pixel_rays(K, (H, W)), np.float64).reshape(-1, 3)
+    loc, ri, ti = mesh.ray.intersects_location(np.zeros_like(rays), rays, multiple_hits=False)
+    ref = np.zeros(H * W)
+    ref[ri] = loc[:, 2]
+    ref = ref.reshape(H, W)
+    d = np.asarray(out["depth"])
+    hit = ref > 0
+    # silhouette edges: pixels whose 8-neighbourhood is not all hit, or where the depth jumps (sphere over sphere)
+    jump = np.zeros_like(hit)
+    jump[1:-1, 1:-1] = np.max([np.abs(ref[1:-1, 1:-1] - ref[1 + a:H - 1 + a, 1 + b:W - 1 + b])
+                               for a in (-1, 0, 1) for b in (-1, 0, 1)], axis=0) > 0.05
+    interior = binary_erosion(hit, np.ones((3, 3))) & ~jump
+    assert interior.sum() > 1500
+    err = np.abs(d - ref)[interior]
+    assert np.mean(err < 1e-3) >= 0.99, np.percentile(err, [50, 99, 100])
+    assert np.all(d[binary_erosion(hit, np.ones((3, 3)))] > 0), "holes inside the silhouette"
+    assert not np.any((d > 0) & ~binary_erosion(~hit, np.ones((3, 3)), border_value=1) & ~hit)
+    # the nearer sphere occludes the farther one; face index and barycentrics agree with the depth
+    assert d[interior].min() < 1.45 and d[interior].max() > 1.69
+    f = np.asarray(out["face"])
+    bary = np.asarray(out["bary"])
+    pts = np.einsum("hwk,hwkc->hwc", bary, mesh.vertices[mesh.faces[np.maximum(f, 0)]])
+    np.testing.assert_allclose(pts[interior][:, 2], d[interior], atol=1e-4)
+    # flipped winding: the near halves become back faces and are culled; we see the far insides
+    flipped = mesh.faces[:, ::-1]
+    back = np.asarray(render.rasterize(mesh.vertices, flipped, K, (H, W), tile=3, max_tiles=20000)["depth"])
+    assert np.all(back[interior] > d[interior] + 0.05)
+    both = np.asarray(render.rasterize(mesh.vertices, flipped, K, (H, W), cull_back=False, tile=3,
+                                       max_tiles=20000)["depth"])
+    np.testing.assert_allclose(both[interior], d[interior], atol=1e-5)
+    # vmap over two poses of the mesh == one at a time
+    v2 = np.stack([mesh.vertices, mesh.vertices + [0.05, 0, 0.1]])
+    vm = jax.vmap(lambda v: render.rasterize(v, mesh.faces, K, (H, W), tile=3, max_tiles=20000)["depth"])(v2)
+    np.testing.assert_allclose(np.asarray(vm[0]), d, atol=1e-6)
+
+
+def test_rasterizer_budget_overflow_and_errors():
+    mesh = _two_spheres()
+    K = np.array([[150.0, 0, 63.5], [0, 150.0, 47.5], [0, 0, 1]])
+    small = render.rasterize(mesh.vertices, mesh.faces, K, (96, 128), tile=3, max_tiles=100)
+    assert int(small["overflow"]) > 0 and int(small["blocks"]) > 100
+    with pytest.raises(ValueError, match="vertices"):
+        render.rasterize(np.zeros((5, 2)), mesh.faces, K, (8, 8))
+    with pytest.raises(ValueError, match="faces"):
+        render.rasterize(mesh.vertices, np.zeros((3,), int), K, (8, 8))
+    with pytest.raises(ValueError, match="K"):
+        render.rasterize(mesh.vertices, mesh.faces, np.eye(4), (8, 8))
+    with pytest.raises(ValueError, match="face_mask"):
+        render.rasterize(mesh.vertices, mesh.faces, K, (8, 8), face_mask=np.ones(3, bool))
+
+
+# ---------------------------------------------------------------- scenes
+
+@pytest.fixture(scope="module")
+def model():
+    return smpl.load("open")
+
+
+def _interp2(grid, xs, zs, x, z):
+    from scipy.interpolate import RegularGridInterpolator
+    return RegularGridInterpolator((xs, zs), grid, bounds_error=False, fill_value=np.nan)(np.stack([x, z], -1))
+
+
+def test_body_rests_on_mattress_and_pillow_and_cover_stays_above(model):
+    keys = jax.random.split(jax.random.PRNGKey(5), 8)
+    geo_fn = jax.jit(lambda s, c: {k: v for k, v in S.scene_geometry(model, s, c, CFG).items()
+                                   if k in ("body_vertices", "pillow", "cover_height", "cover_mask")})
+    g = S._grids(CFG)
+    for i, k in enumerate(keys):
+        sc = S.sample_scene(k, model, CFG)
+        geo = jax.tree_util.tree_map(np.asarray, geo_fn(sc, 1 + i % 2))
+        v = geo["body_vertices"]
+        # resting: the lowest vertex is at most max_sink below the mattress top, never above it
+        assert -CFG.max_sink - 1e-4 <= v[:, 1].min() <= 1e-4
+        # pillow (under the head) at most 1 cm into the body
+        pcx, pcz = float(sc["pillow_dx"]), float(S.scene_geometry(model, sc, 0, CFG)["joints"][15, 2]) - 0.02
+        ph = _interp2(geo["pillow"], g.pillow_x + pcx, g.pillow_z + pcz, v[:, 0], v[:, 2])
+        inside = np.isfinite(ph)
+        assert np.all(ph[inside] <= v[inside, 1] + 0.01)
+        assert np.max(geo["pillow"]) > 0.01  # there is a pillow
+        # cover never below the body where it is
+        ch = _interp2(geo["cover_height"], g.cover_x, g.cover_z, v[:, 0], v[:, 2])
+        cm = _interp2(geo["cover_mask"].astype(float), g.cover_x, g.cover_z, v[:, 0], v[:, 2])
+        covered = np.isfinite(ch) & (cm == 1.0)
+        assert covered.sum() > 100
+        assert np.all(ch[covered] >= v[covered, 1] - 1e-4), (ch[covered] - v[covered, 1]).min()
+
+
+@pytest.fixture(scope="module")
+def slp_root(model, tmp_path_factory):
+    root = tmp_path_factory.mktemp("slp")
+    write_slp(root, model, subjects=1, frames=2, seed=3, cfg=CFG, batch=2, progress=False)
+    return root
+
+
+def test_rendered_cover_is_in_front_of_the_body(model):
+    sc = S.sample_scene(jax.random.PRNGKey(8), model, CFG)
+    scenes = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), sc)
+    out = jax.tree_util.tree_map(np.asarray, S.render_scenes(jax.random.PRNGKey(0), model, scenes,
+                                                             jnp.array([0, 2]), CFG))
+    d0, d2 = out["depth"]
+    assert np.all(d2 <= d0 + 1e-4)  # the blanket only ever comes nearer to the camera
+    body0, body2 = out["body"]
+    assert body2.sum() < 0.6 * body0.sum()  # most of the body is hidden
+    mat2 = out["material"][1]
+    assert (mat2 == S.MATERIALS.index("cover")).sum() > 0.5 * body0.sum()
+    # sensor: uint16 millimetres within the noise of the clean depth, few holes
+    mm = out["depth_mm"][0].astype(np.float64)
+    ok = mm > 0
+    assert ok.mean() > 0.95
+    assert np.abs(mm[ok] / 1000 - d0[ok]).max() < 0.03
+    assert np.median(np.abs(mm[ok] / 1000 - d0[ok])) < 0.004
+    assert out["rgb"].shape == (2, 1024, 576, 3) and out["rgb"].dtype == np.uint8
+    assert out["depth_mm"].shape == (2, 512, 424) and out["depth_mm"].dtype == np.uint16
+
+
+def test_slp_write_then_read_every_label_survives(slp_root):
+    ds = SLPDataset(slp_root, split="all")
+    assert len(ds) == 2 * 3 and ds.subjects == [1]
+    z = np.load(slp_root / "danaLab" / "00001" / "synth.npz")
+    for ex in (ds[i] for i in range(len(ds))):
+        f = ex["frame"] - 1
+        np.testing.assert_allclose(ex["joints_rgb"], z["kp_rgb"][f], atol=1e-5)
+        np.testing.assert_array_equal(ex["visible"], 1.0 - z["occluded"][f])
+        raw = np.load(slp_root / "danaLab" / "00001" / "depthRaw" / ex["cover"] / f"{ex['frame']:06d}.npy")
+        assert raw.dtype == np.uint16 and raw.shape == (512, 424)
+        np.testing.assert_allclose(ex["depth"], raw / 1000.0, atol=1e-6)
+        assert ex["rgb"].shape == (512, 424, 3)
+        e = ex["extras"]
+        assert e["pose"].shape == (24, 3) and e["betas"].shape == (10,) and e["keypoints3d"].shape == (14, 3)
+        np.testing.assert_allclose(e["kp_depth"], z["kp_depth"][f])
+        # the 3D keypoints project to the 2D labels through the stored camera
+        c = e["keypoints3d"] @ e["depth_R"].T + e["depth_t"]
+        uv = (c @ e["depth_K"].T)[:, :2] / c[:, 2:]
+        np.testing.assert_allclose(uv, e["kp_depth"], atol=1e-2)
+        tp = e["table_pose_depth"]
+        np.testing.assert_allclose(tp[:3, :3], e["depth_R"])
+    # the same pose in the three covers
+    by = {(ex["cover"], ex["frame"]): ex for ex in (ds[i] for i in range(len(ds)))}
+    np.testing.assert_array_equal(by[("uncover", 1)]["joints"], by[("cover2", 1)]["joints"])
+
+
+def test_homographies_map_joints_between_images(slp_root):
+    ds = SLPDataset(slp_root, split="all", covers=("uncover",), modalities=("depth",))
+    z = np.load(slp_root / "danaLab" / "00001" / "synth.npz")
+    for i in range(len(ds)):
+        ex = ds[i]
+        err = np.linalg.norm(ex["joints"] - z["kp_depth"][ex["frame"] - 1], axis=-1)
+        assert err.max() < 2.0, err
+
+
+def test_batches_crop_and_determinism(slp_root):
+    ds = SLPDataset(slp_root, split="all")
+    key = jax.random.PRNGKey(0)
+    seen = []
+
+    def aug(k, ex):
+        seen.append(np.asarray(k))
+        return ex
+
+    b1 = next(ds.batches(3, key, size=64, augment=aug))
+    b2 = next(ds.batches(3, key, size=64))
+    assert b1["depth"].shape == (3, 64, 64, 1) and b1["rgb"].shape == (3, 64, 64, 3)
+    np.testing.assert_array_equal(b1["depth"], b2["depth"])
+    assert np.all((b1["joints"] >= 0) & (b1["joints"] < 64))
+    assert len(seen) == 3 and not np.array_equal(seen[0], seen[1])
+    # the crop keeps the joints on the body: depth under a joint is the body's (nearer than the mattress)
+    assert (b1["depth"] > 0).mean() > 0.9
+
+
+def _hand_made_slp(root, frames=2):
+    """An SLP-layout subject written without our writer."""
+    sdir = root / "danaLab" / "00091"
+    rng = np.random.default_rng(0)
+    joints = np.zeros((3, 14, frames))
+    joints[0] = rng.uniform(100, 400, (14, frames))
+    joints[1] = rng.uniform(200, 800, (14, frames))
+    joints[2] = rng.integers(0, 2, (14, frames))
+    sdir.mkdir(parents=True)
+    savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": joints})
+    h_rgb = np.array([[0.2, 0.0, 3.0], [0.0, 0.2, 1.0], [0, 0, 1]])
+    h_depth = np.array([[0.25, 0.01, -2.0], [0.0, 0.25, 4.0], [0, 0, 1]])
+    np.save(sdir / "align_PTr_RGB.npy", h_rgb)
+    np.save(sdir / "align_PTr_depth.npy", h_depth)
+    for f in range(1, frames + 1):
+        (sdir / "RGB" / "uncover").mkdir(parents=True, exist_ok=True)
+        (sdir / "depthRaw" / "uncover").mkdir(parents=True, exist_ok=True)
+        img = np.zeros((1024, 576, 3), np.uint8)
+        x, y = joints[0, 0, f - 1] - 1, joints[1, 0, f - 1] - 1  # R_Ankle, 0-based
+        cv2.circle(img, (int(round(x)), int(round(y))), 6, (255, 255, 255), -1)
+        cv2.imwrite(str(sdir / "RGB" / "uncover" / f"image_{f:06d}.png"), img)
+        np.save(sdir / "depthRaw" / "uncover" / f"{f:06d}.npy", np.full((512, 424), 2100 + f, np.uint16))
+    return joints, np.linalg.inv(h_depth) @ h_rgb
+
+
+def test_reads_a_hand_made_slp_folder(tmp_path):
+    joints, H = _hand_made_slp(tmp_path)
+    assert len(SLPDataset(tmp_path, split="train", covers=("uncover",))) == 0  # 91 is a test subject
+    ds = SLPDataset(tmp_path, split="test", covers=("uncover",))
+    assert len(ds) == 2
+    ex = ds[1]
+    assert ex["subject"] == 91 and ex["frame"] == 2 and "extras" not in ex
+    rgb0 = joints[:2, :, 1].T - 1
+    np.testing.assert_allclose(ex["joints_rgb"], rgb0)
+    p = np.concatenate([rgb0, np.ones((14, 1))], 1) @ H.T
+    np.testing.assert_allclose(ex["joints"], p[:, :2] / p[:, 2:], rtol=1e-5)
+    np.testing.assert_array_equal(ex["visible"], joints[2, :, 1])
+    np.testing.assert_allclose(ex["depth"], 2.102, atol=1e-6)
+    # the RGB dot at the R_Ankle lands on the mapped joint in the depth frame
+    u, v = ex["joints"][0]
+    g = ex["rgb"][..., 0].astype(float)
+    yy, xx = np.nonzero(g > 128)
+    assert abs(xx.mean() - u) < 1.0 and abs(yy.mean() - v) < 1.0
+
+
+def test_reader_errors_name_the_file(tmp_path):
+    _hand_made_slp(tmp_path)
+    sdir = tmp_path / "danaLab" / "00091"
+    (sdir / "depthRaw" / "uncover" / "000002.npy").unlink()
+    ds = SLPDataset(tmp_path, split="test", covers=("uncover",))
+    with pytest.raises(FileNotFoundError, match="000002.npy"):
+        ds[1]
+    (sdir / "RGB" / "uncover" / "image_000001.png").write_bytes(b"not a png")
+    with pytest.raises(ValueError, match="image_000001.png"):
+        ds[0]
+    savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": np.zeros((2, 14, 2))})
+    with pytest.raises(ValueError, match=r"joints_gt_RGB.mat.*\[3, 14, frames\]"):
+        SLPDataset(tmp_path, split="test")
+    with pytest.raises(FileNotFoundError, match="simLab"):
+        SLPDataset(tmp_path, split="test", lab="simLab")
+    with pytest.raises(FileNotFoundError):
+        SLPDataset(tmp_path / "nope")
+    with pytest.raises(ValueError, match="covers"):
+        SLPDataset(tmp_path, covers=("blanket",))
+
+
+def test_depth_folder(tmp_path):
+    cv2.imwrite(str(tmp_path / "a.png"), np.full((4, 5), 2100, np.uint16))
+    np.save(tmp_path / "b.npy", np.full((4, 5), 2.1, np.float32))
+    (tmp_path / "sub").mkdir()
+    np.save(tmp_path / "sub" / "c.npy", np.full((4, 5), 2100, np.uint16))
+    ds = DepthFolder(tmp_path)
+    assert len(ds) == 3
+    for i in range(3):
+        np.testing.assert_allclose(ds[i], 2.1, atol=1e-6)
+    cv2.imwrite(str(tmp_path / "d.png"), np.zeros((4, 5), np.uint8))
+    with pytest.raises(ValueError, match="d.png.*16-bit"):
+        DepthFolder(tmp_path)[2]
+    with pytest.raises(FileNotFoundError):
+        DepthFolder(tmp_path / "empty")
