@@ -5,10 +5,13 @@
 - `data_synth.pairs`: on-the-fly (heatmaps -> SMPL pose and shape) training
   pairs for the mesh regressor: `PairConfig`, `sample_pair`, `sample_pairs`,
   `PairStream`.
+- `data_synth.render`: a z-buffer triangle rasterizer in JAX.
+- `data_synth.scene`: SLP-like RGB-D patient scenes (mattress, pillow, covers,
+  sensor model); `data_synth.slp`: the SLP-layout writer.
 """
 
-from data_synth import poses
+from data_synth import poses, render, scene
 from data_synth.pairs import FLIP_PAIRS, PairConfig, PairStream, draw_heatmaps, project, sample_pair, sample_pairs
 
-__all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "draw_heatmaps", "poses", "project", "sample_pair",
+__all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "draw_heatmaps", "poses", "project", "render", "scene", "sample_pair",
            "sample_pairs"]

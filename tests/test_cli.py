@@ -23,3 +23,8 @@ def test_demo_writes_meshes_and_summary(tmp_path, small_model):
 def test_cli_errors_are_clear(tmp_path, capsys):
     assert main(["info", "--model", str(tmp_path / "missing.pkl")]) == 2
     assert "missing.pkl" in capsys.readouterr().err
+
+
+def test_synth_slp_argument_errors(tmp_path, capsys):
+    assert main(["synth-slp", "--subjects", "0", "--out", str(tmp_path)]) == 2
+    assert "--subjects" in capsys.readouterr().err
