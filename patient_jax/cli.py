@@ -223,6 +223,12 @@ def cmd_demo(args) -> int:
         meshes.append(str(smpl.save_mesh(out / f"body_{i:03d}.ply", res.vertices[i], model)))
     if args.model != "random":
         cmd_body(argparse.Namespace(model=args.model, out=str(out / "body"), size=384))
+    if args.pairs > 0:  # synthetic training pairs for the mesh regressor
+        cmd_synth_pairs(argparse.Namespace(model=args.model, n=args.pairs, out=str(out / "pairs"), size=192,
+                                           seed=args.seed))
+    if args.scenes > 0:  # synthetic RGB-D scenes in the SLP layout
+        cmd_synth_slp(argparse.Namespace(model=args.model, subjects=args.scenes, frames=2, out=str(out / "slp"),
+                                         lab="danaLab", seed=args.seed, sheet_subjects=4))
     summary = {
         "model": src,
         "num_bodies": n,
@@ -247,6 +253,8 @@ def main(argv: list[str] | None = None) -> int:
     d.add_argument("--out", default="out/demo", help="output folder")
     d.add_argument("--n", type=int, default=256, help="number of bodies to pose")
     d.add_argument("--meshes", type=int, default=4, help="number of meshes to write")
+    d.add_argument("--pairs", type=int, default=16, help="synthetic training pairs to draw (0: none)")
+    d.add_argument("--scenes", type=int, default=2, help="subjects of synthetic SLP scenes, 2 frames each (0: none)")
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(fn=cmd_demo)
 

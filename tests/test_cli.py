@@ -12,7 +12,8 @@ def test_demo_writes_meshes_and_summary(tmp_path, small_model):
 
     model_path = smpl.save_npz(small_model, tmp_path / "m.npz")
     out = tmp_path / "demo"
-    assert main(["demo", "--model", str(model_path), "--out", str(out), "--n", "3", "--meshes", "2"]) == 0
+    assert main(["demo", "--model", str(model_path), "--out", str(out), "--n", "3", "--meshes", "2",
+                 "--pairs", "0", "--scenes", "0"]) == 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["num_bodies"] == 3 and len(summary["meshes"]) == 2
     assert (out / "body_001.ply").is_file()
