@@ -252,6 +252,8 @@ def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = Scene
     if pose is None:
         sp = sample_pose(ks[1], lying_probs=cfg.lying_probs)
         pose, lying = sp["pose"], sp["lying"].astype(jnp.int32)
+    if jnp.size(pose) != 72:
+        raise ValueError(f"sample_scene: pose must be [24, 3] or [72] axis-angle, got shape {jnp.shape(pose)}")
     pose = jnp.asarray(pose, jnp.float32).reshape(24, 3)
     out = smpl.forward(model, subject["betas"], pose)
     v = out.vertices
@@ -446,7 +448,7 @@ def _vertex_normals(v, faces):
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
-def _view(geo, normals_v, scene, R, t, K, size, raster):
+def _view(geo, normals_v, R, t, K, size, raster):
     """Depth [H, W], normal (table frame) [H, W, 3], material [H, W], points [H, W, 3],
     body mask, overflow."""
     W, H = size
@@ -495,7 +497,7 @@ def _albedo(v, scene, cover):
     return jnp.where(((mat == _M["floor"]) & grout)[..., None], out * 0.85, out)
 
 
-def _keypoint_occlusion(geo, K, R, t, num_body_faces, parents_allowed):
+def _keypoint_occlusion(geo, R, t, num_body_faces, parents_allowed):
     """Self-occlusion of each keypoint in a camera: some body face that belongs to
     another part lies in front of it along its ray. [K] bool."""
     v = geo["body_vertices"] @ R.T + t
@@ -589,8 +591,8 @@ def render_scene(key: jax.Array, model: smpl.BodyModel, scene: dict, cover: jax.
     geo = scene_geometry(model, scene, cover, cfg)
     nv = _vertex_normals(geo["vertices"], jnp.asarray(geo["faces"]))
     Kd, Kr = jnp.asarray(cfg.depth_K), jnp.asarray(cfg.rgb_K)
-    dv = _view(geo, nv, scene, scene["depth_R"], scene["depth_t"], Kd, cfg.depth_size, cfg.depth_raster)
-    rv = _view(geo, nv, scene, scene["rgb_R"], scene["rgb_t"], Kr, cfg.rgb_size, cfg.rgb_raster)
+    dv = _view(geo, nv, scene["depth_R"], scene["depth_t"], Kd, cfg.depth_size, cfg.depth_raster)
+    rv = _view(geo, nv, scene["rgb_R"], scene["rgb_t"], Kr, cfg.rgb_size, cfg.rgb_raster)
     kp = geo["keypoints"]
 
     def proj(K, R, t):
@@ -598,7 +600,7 @@ def render_scene(key: jax.Array, model: smpl.BodyModel, scene: dict, cover: jax.
         return (c[:, :2] / c[:, 2:]) * jnp.stack([K[0, 0], K[1, 1]]) + jnp.stack([K[0, 2], K[1, 2]])
 
     allowed = _allowed_faces(model)
-    occ = _keypoint_occlusion(geo, Kd, scene["depth_R"], scene["depth_t"], geo["num_body_faces"], allowed)
+    occ = _keypoint_occlusion(geo, scene["depth_R"], scene["depth_t"], geo["num_body_faces"], allowed)
     return dict(
         rgb=_shade(kr, rv, scene, cover, cfg), depth_mm=_sensor(kd, dv["depth"], cfg), depth=dv["depth"],
         normal=dv["normal"], material=dv["material"], body=dv["body"], keypoints3d=kp,
@@ -620,7 +622,11 @@ def render_scenes(key: jax.Array, model: smpl.BodyModel, scenes: dict, covers: j
     b = covers.shape[0]
     if any(jnp.shape(x)[:1] != (b,) for x in jax.tree_util.tree_leaves(scenes)):
         raise ValueError(f"render_scenes: every scene entry needs a leading batch axis of {b} (covers [B])")
-    if bool(jnp.any((covers < 0) | (covers > 2))):
+    bad = [k for k, x in scenes.items() if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating)
+           and not bool(jnp.all(jnp.isfinite(x)))]
+    if bad:
+        raise ValueError(f"render_scenes: scene entries {bad} contain NaN or Inf")
+    if covers.ndim != 1 or bool(jnp.any((covers < 0) | (covers > 2))):
         raise ValueError(f"covers must be 0 (uncover), 1 (cover1) or 2 (cover2), got {np.asarray(covers)}")
     out = _render_batch(jax.random.split(key, b), model, scenes, covers, cfg)
     if int(jnp.max(out["overflow"])) > 0:

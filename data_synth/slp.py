@@ -106,7 +106,7 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects: int, frames: int
         for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):
             scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)
         sdir = root / f"{sid:05d}"
-        rec = {c: [] for c in range(3)}
+        labels = []  # the pose is the same under every cover: keep the labels of the first
         for cover in range(3):
             cname = S.COVERS[cover]
             for d in ("RGB", "depth", "depthRaw"):
@@ -127,9 +127,10 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects: int, frames: int
                     pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
                                                depth_to_png(r["depth_mm"][n])))
                     np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
-                    rec[cover].append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
+                    if cover == 0:
+                        labels.append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
                 bar.update(len(idx))
-        first = rec[0]
+        first = labels
         kp_rgb = np.stack([x["kp_rgb"] for x in first])
         kp_depth = np.stack([x["kp_depth"] for x in first])
         occ = np.stack([x["occluded"] for x in first])

@@ -100,7 +100,7 @@ def _interp2(grid, xs, zs, x, z):
 def test_body_rests_on_mattress_and_pillow_and_cover_stays_above(model):
     keys = jax.random.split(jax.random.PRNGKey(5), 8)
     geo_fn = jax.jit(lambda s, c: {k: v for k, v in S.scene_geometry(model, s, c, CFG).items()
-                                   if k in ("body_vertices", "pillow", "cover_height", "cover_mask")})
+                                   if k in ("body_vertices", "joints", "pillow", "cover_height", "cover_mask")})
     g = S._grids(CFG)
     for i, k in enumerate(keys):
         sc = S.sample_scene(k, model, CFG)
@@ -109,7 +109,7 @@ def test_body_rests_on_mattress_and_pillow_and_cover_stays_above(model):
         # resting: the lowest vertex is at most max_sink below the mattress top, never above it
         assert -CFG.max_sink - 1e-4 <= v[:, 1].min() <= 1e-4
         # pillow (under the head) at most 1 cm into the body
-        pcx, pcz = float(sc["pillow_dx"]), float(S.scene_geometry(model, sc, 0, CFG)["joints"][15, 2]) - 0.02
+        pcx, pcz = float(sc["pillow_dx"]), float(geo["joints"][15, 2]) - 0.02
         ph = _interp2(geo["pillow"], g.pillow_x + pcx, g.pillow_z + pcz, v[:, 0], v[:, 2])
         inside = np.isfinite(ph)
         assert np.all(ph[inside] <= v[inside, 1] + 0.01)
@@ -284,3 +284,18 @@ def test_depth_folder(tmp_path):
         DepthFolder(tmp_path)[2]
     with pytest.raises(FileNotFoundError):
         DepthFolder(tmp_path / "empty")
+
+
+def test_scene_input_errors(model):
+    with pytest.raises(ValueError, match="pose"):
+        S.sample_scene(jax.random.PRNGKey(0), model, CFG, pose=np.zeros((23, 3)))
+    sc = S.sample_scene(jax.random.PRNGKey(0), model, CFG)
+    scenes = jax.tree_util.tree_map(lambda x: jnp.stack([x]), sc)
+    scenes["transl"] = scenes["transl"].at[0, 0].set(jnp.nan)
+    with pytest.raises(ValueError, match="transl"):
+        S.render_scenes(jax.random.PRNGKey(0), model, scenes, jnp.array([0]), CFG)
+    with pytest.raises(ValueError, match="covers"):
+        S.render_scenes(jax.random.PRNGKey(0), model, jax.tree_util.tree_map(lambda x: jnp.stack([x]), sc),
+                        jnp.array([3]), CFG)
+    with pytest.raises(ValueError, match="coverage_probs"):
+        S.SceneConfig(coverage_probs=(0.5, 0.5, 0.5))
