@@ -1,0 +1,44 @@
+"""Compilation settings for patient-jax's jitted functions on the CPU.
+
+`jit(fun, **kw)` is `jax.jit` plus, when the default backend is the CPU,
+per-computation XLA options (they do not touch `XLA_FLAGS` or any other
+computation in the process):
+
+- `xla_cpu_experimental_ynn_fusion_type=""`: convolutions go to XLA's Eigen
+  kernels, which use every core, instead of the YNNPACK fusions that run
+  HRNet-sized convolutions on one core (2x slower at 64 x 64 x 32) and the
+  weight gradient of a 7x7 stride-2 stem 4.5x slower;
+- `xla_cpu_opt_preset=CPU_OPT_PRESET_FAST_COMPILE`: the default preset
+  duplicates the elementwise residual sums of a deep network into every later
+  fusion (HRNet-W32 at batch 1: 120 ms instead of 86 ms), and compiles 5x slower.
+
+`experiments/benchmarks/bench_models.py --xla-options default` measures the
+difference. `compiler_options()` returns the dict for a given backend.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import jax
+
+__all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "jit"]
+
+CPU_COMPILER_OPTIONS: dict[str, Any] = {
+    "xla_cpu_experimental_ynn_fusion_type": "",
+    "xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE",
+}
+
+
+def compiler_options(backend: str | None = None) -> dict[str, Any] | None:
+    """The options `jit` adds for `backend` (default: JAX's default backend); None off the CPU."""
+    backend = backend or jax.default_backend()
+    return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else None
+
+
+def jit(fun: Callable, **kwargs) -> Callable:
+    """`jax.jit(fun, **kwargs)` with `compiler_options()` merged under any given ones."""
+    opts = compiler_options()
+    if opts:
+        kwargs["compiler_options"] = {**opts, **(kwargs.get("compiler_options") or {})}
+    return jax.jit(fun, **kwargs)
