@@ -36,25 +36,58 @@ def materialize(x: jax.Array) -> jax.Array:
     return jax.lax.optimization_barrier(x)
 
 
-def _im2col_conv(x: jax.Array, w: jax.Array, strides: int, pad: int) -> jax.Array:
-    """The convolution as one matrix product over explicit patches `[B*Ho*Wo, k*k*C]`."""
-    k = w.shape[0]
+def _patches(x: jax.Array, k: int, strides: int, pad: int) -> jax.Array:
+    """`[B, H, W, C]` -> `[B, Ho, Wo, k*k*C]` (kernel row, kernel column, channel)."""
     b, h, wd, c = x.shape
     ho, wo = (h + 2 * pad - k) // strides + 1, (wd + 2 * pad - k) // strides + 1
     if pad:
         x = jnp.pad(x, ((0, 0), (pad, pad), (pad, pad), (0, 0)))
     cols = [jax.lax.slice(x, (0, i, j, 0), (b, i + (ho - 1) * strides + 1, j + (wo - 1) * strides + 1, c),
                           (1, strides, strides, 1)) for i in range(k) for j in range(k)]
-    patches = jnp.concatenate(cols, -1) if len(cols) > 1 else cols[0]
-    y = jnp.dot(patches.reshape(-1, k * k * c), w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
-    return y.reshape(b, ho, wo, -1).astype(x.dtype)
+    return jnp.concatenate(cols, -1) if len(cols) > 1 else cols[0]
+
+
+def _im2col_conv(x: jax.Array, w: jax.Array, strides: int, pad: int) -> jax.Array:
+    """The convolution as one matrix product over explicit patches `[B*Ho*Wo, k*k*C]`."""
+    k, c = w.shape[0], x.shape[-1]
+    p = _patches(x, k, strides, pad)
+    y = jnp.dot(p.reshape(-1, k * k * c), w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
+    return y.reshape(p.shape[:3] + (-1,)).astype(x.dtype)
+
+
+@jax.custom_vjp
+def _im2col_same(x: jax.Array, w: jax.Array) -> jax.Array:
+    """Stride-1 'same' convolution by patches, with a backward pass that is two more
+    patch products (the input gradient is the same convolution of the output gradient
+    with the flipped, transposed kernel) instead of scattering patch gradients."""
+    return _im2col_conv(x, w, 1, w.shape[0] // 2)
+
+
+def _im2col_same_fwd(x, w):
+    k, c = w.shape[0], x.shape[-1]
+    p = _patches(x, k, 1, k // 2).reshape(-1, k * k * c)
+    y = jnp.dot(p, w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
+    return y.reshape(x.shape[:3] + (-1,)).astype(x.dtype), (p, w)
+
+
+def _im2col_same_bwd(res, g):
+    p, w = res
+    k = w.shape[0]
+    dw = jnp.dot(p.T, g.reshape(-1, g.shape[-1]), preferred_element_type=jnp.float32).reshape(w.shape)
+    w_flip = jnp.swapaxes(w[::-1, ::-1], 2, 3)
+    dx = _im2col_conv(g, w_flip, 1, k // 2)
+    return dx, dw.astype(w.dtype)
+
+
+_im2col_same.defvjp(_im2col_same_fwd, _im2col_same_bwd)
 
 
 def conv2d(x: jax.Array, w: jax.Array, strides: int = 1, impl: str = "auto") -> jax.Array:
     """Square convolution, `x [B, H, W, C]`, `w [k, k, C, C']` (HWIO), zero padding `k // 2`.
 
     `impl`: "lax" (`lax.conv_general_dilated`), "dot" (explicit patches and one matrix
-    product) or "auto", chosen per static shape. On XLA:CPU the library convolution is
+    product) or "auto", chosen per static shape: "dot" for 1x1 kernels and outputs of
+    up to 2 x 2 pixels, "lax" otherwise. On XLA:CPU the library convolution is
     pathologically slow for very small images (a 3x3 conv on 2x2 x 512 takes ~0.5 s
     at batch 64, the product 5 ms) and slower than a plain matrix product for 1x1
     convolutions, forward and backward; see experiments/benchmarks/bench_models.py.
@@ -63,8 +96,10 @@ def conv2d(x: jax.Array, w: jax.Array, strides: int = 1, impl: str = "auto") -> 
     k = w.shape[0]
     if impl == "auto":
         ho, wo = (x.shape[1] - 1) // strides + 1, (x.shape[2] - 1) // strides + 1
-        impl = "dot" if k == 1 or ho * wo <= 16 else "lax"
+        impl = "dot" if k == 1 or ho * wo <= 4 else "lax"
     if impl == "dot":
+        if strides == 1 and k % 2:
+            return _im2col_same(x, w)
         return _im2col_conv(x, w, strides, k // 2)
     if impl != "lax":
         raise ValueError(f"conv2d: impl must be 'auto', 'lax' or 'dot', got {impl!r}")
@@ -115,13 +150,17 @@ def conv(features: int, kernel: int = 3, strides: int = 1, use_bias: bool = Fals
     return Conv(features, kernel, strides, use_bias=use_bias, dtype=dtype, name=name)
 
 
-def _channel_sums(x2d: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """Sums of `x` and `x^2` over the rows of `[M, C]`, as matrix-vector products (XLA:CPU's
-    reductions over the major dimensions are several times slower)."""
+def _row_sum(x2d: jax.Array) -> jax.Array:
+    """Float32 sum over the rows of `[M, C]` as a matrix-vector product: in a whole
+    network step this is faster on XLA:CPU than a reduction (measured: ResNet-18 train
+    step 395 ms vs 418-423 ms with one- or two-level reductions)."""
     ones = jnp.ones((x2d.shape[0],), x2d.dtype)
-    s1 = jnp.dot(ones, x2d, preferred_element_type=jnp.float32)
-    s2 = jnp.dot(ones, x2d * x2d, preferred_element_type=jnp.float32)
-    return s1, s2
+    return jnp.dot(ones, x2d, preferred_element_type=jnp.float32)
+
+
+def _channel_sums(x2d: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Sums of `x` and `x^2` over the rows of `[M, C]`."""
+    return _row_sum(x2d), _row_sum(x2d * x2d)
 
 
 @jax.custom_vjp
@@ -147,9 +186,8 @@ def _bn_train_bwd(res, cts):
     x2d, mean, inv, scale = res
     g = cts[0]
     n = x2d.shape[0]
-    ones = jnp.ones((n,), g.dtype)
-    dbias = jnp.dot(ones, g, preferred_element_type=jnp.float32)
-    gx = jnp.dot(ones, g * x2d, preferred_element_type=jnp.float32)
+    dbias = _row_sum(g)
+    gx = _row_sum(g * x2d)
     dscale_raw = gx - mean * dbias  # sum(g * (x - mean))
     dscale = dscale_raw * inv
     # dx = scale * inv / n * (n g - dbias - xhat * dscale), xhat = (x - mean) inv
