@@ -84,7 +84,7 @@ class HRNet(nn.Module):
     """HRNet pose network; `num_joints=0` builds the backbone without the heatmap head."""
 
     width: int = 32
-    num_joints: int = 17
+    num_joints: int = 14  # SLP / LSP keypoints (17 for COCO)
     stage_modules: Sequence[int] = (1, 4, 3)  # modules in stages 2, 3, 4
     num_blocks: int = 4  # basic blocks per branch (stages 2-4)
     stage1_blocks: int = 4
