@@ -179,6 +179,10 @@ def test_transfer_simsiam_backbone_into_depth_branch():
     assert rep2.shape_mismatch == [("params/depth/stem1/conv/kernel", (3, 3, 3, 16), (3, 3, 1, 16))]
     with pytest.raises(ValueError, match="strict"):
         M.transfer_params(rgb_src, dst, "backbone", "depth", strict=True)
+    bad = jax.tree.map(lambda a: a, src)
+    bad["params"]["backbone"]["stem1"]["conv"]["kernel"] = jnp.full((3, 3, 1, 16), jnp.nan)
+    with pytest.raises(ValueError, match="NaN"):
+        M.transfer_params(bad, dst, "backbone", "depth")
     with pytest.raises(ValueError, match="variables dict"):
         M.transfer_params([1, 2], dst)
 

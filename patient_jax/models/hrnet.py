@@ -30,7 +30,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from patient_jax.models.layers import BasicBlock, Bottleneck, ConvBN, batch_norm, conv, materialize
+from patient_jax.models.layers import BasicBlock, Bottleneck, ConvBN, conv
 
 __all__ = ["HRNet", "HRNetW18", "HRNetW32", "HRNetW48", "HRNetTiny"]
 
@@ -76,7 +76,7 @@ class HRModule(nn.Module):
                         y = ConvBN(self.widths[i] if last else self.widths[j], 3, 2, relu=not last,
                                    dtype=self.dtype, name=f"fuse{i}_{j}_{k}")(y, train)
                 acc = y if acc is None else acc + y
-            out.append(materialize(nn.relu(acc)))
+            out.append(nn.relu(acc))
         return out, ys
 
 

@@ -20,20 +20,9 @@ import jax.numpy as jnp
 
 Dtype = Any
 
-__all__ = ["BatchNorm", "Conv", "ConvBN", "BasicBlock", "Bottleneck", "batch_norm", "conv", "conv2d", "materialize", "max_pool3x3s2"]
+__all__ = ["BatchNorm", "Conv", "ConvBN", "BasicBlock", "Bottleneck", "batch_norm", "conv", "conv2d", "max_pool3x3s2"]
 
 _DN = ("NHWC", "HWIO", "NHWC")
-
-
-def materialize(x: jax.Array) -> jax.Array:
-    """Identity that stops XLA from fusing the computation of `x` into its consumers.
-
-    A residual block's output feeds both the next convolution and the next residual
-    sum. XLA:CPU's fusion then recomputes the whole chain of earlier sums and
-    batch-norm affines inside every later elementwise fusion instead of reading the
-    stored value (a fused chain over all of HRNet's stages: ~30% of its CPU time).
-    """
-    return jax.lax.optimization_barrier(x)
 
 
 def _patches(x: jax.Array, k: int, strides: int, pad: int) -> jax.Array:
@@ -47,12 +36,19 @@ def _patches(x: jax.Array, k: int, strides: int, pad: int) -> jax.Array:
     return jnp.concatenate(cols, -1) if len(cols) > 1 else cols[0]
 
 
-def _im2col_conv(x: jax.Array, w: jax.Array, strides: int, pad: int) -> jax.Array:
-    """The convolution as one matrix product over explicit patches `[B*Ho*Wo, k*k*C]`."""
+def _patch_product(x: jax.Array, w: jax.Array, strides: int, pad: int) -> tuple[jax.Array, jax.Array]:
+    """(output `[B, Ho, Wo, C']`, patches `[B*Ho*Wo, k*k*C]`): one matrix product over explicit patches."""
     k, c = w.shape[0], x.shape[-1]
     p = _patches(x, k, strides, pad)
-    y = jnp.dot(p.reshape(-1, k * k * c), w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
-    return y.reshape(p.shape[:3] + (-1,)).astype(x.dtype)
+    lead = p.shape[:3]
+    p = p.reshape(-1, k * k * c)
+    y = jnp.dot(p, w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
+    return y.reshape(lead + (-1,)).astype(x.dtype), p
+
+
+def _im2col_conv(x: jax.Array, w: jax.Array, strides: int, pad: int) -> jax.Array:
+    """The convolution as one matrix product over explicit patches."""
+    return _patch_product(x, w, strides, pad)[0]
 
 
 @jax.custom_vjp
@@ -64,10 +60,8 @@ def _im2col_same(x: jax.Array, w: jax.Array) -> jax.Array:
 
 
 def _im2col_same_fwd(x, w):
-    k, c = w.shape[0], x.shape[-1]
-    p = _patches(x, k, 1, k // 2).reshape(-1, k * k * c)
-    y = jnp.dot(p, w.reshape(k * k * c, -1), preferred_element_type=jnp.float32)
-    return y.reshape(x.shape[:3] + (-1,)).astype(x.dtype), (p, w)
+    y, p = _patch_product(x, w, 1, w.shape[0] // 2)
+    return y, (p, w)
 
 
 def _im2col_same_bwd(res, g):
@@ -279,7 +273,7 @@ class BasicBlock(nn.Module):
         y = batch_norm(train, self.dtype, name="bn2")(y)
         if self.strides != 1 or x.shape[-1] != self.features:
             residual = ConvBN(self.features, 1, self.strides, relu=False, dtype=self.dtype, name="downsample")(x, train)
-        return materialize(nn.relu(y + residual))
+        return nn.relu(y + residual)
 
 
 class Bottleneck(nn.Module):
@@ -302,4 +296,4 @@ class Bottleneck(nn.Module):
         y = batch_norm(train, self.dtype, name="bn3")(y)
         if self.strides != 1 or x.shape[-1] != out:
             residual = ConvBN(out, 1, self.strides, relu=False, dtype=self.dtype, name="downsample")(x, train)
-        return materialize(nn.relu(y + residual))
+        return nn.relu(y + residual)

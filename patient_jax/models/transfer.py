@@ -98,6 +98,8 @@ def transfer_params(src: Mapping, dst: Mapping, src_prefix: str = "", dst_prefix
         if target not in fd:
             skipped.append(f"{col}/{name}")
             continue
+        if not isinstance(leaf, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(leaf, np.float64))):
+            raise ValueError(f"transfer_params: source leaf {col}/{name} has NaN or Inf values")
         a, b = tuple(np.shape(leaf)), tuple(np.shape(fd[target]))
         if a != b:
             mismatch.append((f"{target[0]}/{target[1]}", a, b))
