@@ -138,7 +138,9 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
       rot6d [J, 6], joints3d [J, 3] and keypoints3d [K, 3] (camera frame),
       keypoints2d [K, 2] (heatmap px), visible [K] (float 0/1), cam_K [3, 3],
       cam_R [3, 3] and cam_t [3] (table -> camera: x_cam = R x + t), transl [3]
-      (the body's translation in the table frame), lying (category index).
+      (the body's translation in the table frame), lying (category index), box [3]: the crop
+      `(x0, y0, side)` in image px (`models.heatmap_to_image(keypoints2d, box, H)` gives the
+      image projection of keypoints3d).
     """
     if not model.keypoints:
         raise ValueError("sample_pair: the body model has no keypoint regressor")
@@ -189,7 +191,7 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
     visible = (in_image & in_crop).astype(dtype)
     out = dict(betas=betas, pose=pose, rotmat=rotmat, rot6d=matrix_to_rot6d(rotmat), joints3d=joints_c,
                keypoints3d=kp_c, keypoints2d=kp2d, visible=visible, cam_K=k_crop, cam_R=r, cam_t=t,
-               transl=transl, lying=lying)
+               transl=transl, lying=lying, box=jnp.concatenate([x0, side[None]]).astype(dtype))
     if cfg.heatmaps:
         out["heatmaps"] = _input_heatmaps(ks[10], kp2d, visible, cfg)
     return out
@@ -285,9 +287,16 @@ class PairStream:
         k = jax.random.fold_in(self._base, epoch)
         return jax.vmap(lambda i: jax.random.fold_in(k, i))(jnp.asarray(indices, jnp.uint32))
 
-    def batch(self, step: int) -> dict:
+    def position(self, step: int) -> dict:
+        """Where the stream stands before `step`: `{"epoch": e, "example": i}`."""
         epoch, b = divmod(int(step), self.steps_per_epoch)
-        idx = np.arange(b * self.batch_size, (b + 1) * self.batch_size)
+        return {"epoch": epoch, "example": b * self.batch_size}
+
+    def batch(self, step: int, lo: int = 0, hi: int | None = None) -> dict:
+        """The pairs of step `step`; with `lo:hi` only those examples of its batch (one
+        process's part of a global batch: the other examples are never made)."""
+        epoch, b = divmod(int(step), self.steps_per_epoch)
+        idx = np.arange(b * self.batch_size, (b + 1) * self.batch_size)[lo:hi]
         keys = self.keys(epoch, idx)
         if self.sharding is not None:
             keys = jax.device_put(keys, self.sharding)

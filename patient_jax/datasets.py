@@ -194,15 +194,20 @@ class SLPDataset:
 
 
 def crop_example(ex: dict, size: int, padding: float = 1.2) -> dict:
-    """A square crop of an `SLPDataset` example around its joints, resized to `size`."""
+    """A square crop of an `SLPDataset` example around its joints, resized to `size`.
+
+    The box `(x0, y0, side)` is in image px with pixel centres at integers: the box edge
+    `x0` maps to crop px `-0.5`, and a point `x` to
+    `(x - x0) * size / side - 0.5`. `models.heatmap_to_image` inverts it."""
     xy = ex["joints"]
     lo, hi = xy.min(0), xy.max(0)
     side = float(max(padding * np.max(hi - lo), 16.0))
     c = (lo + hi) / 2
     x0, y0 = c[0] - side / 2, c[1] - side / 2
     s = size / side
-    # pixel-centre convention: crop px p = (x - x0) * s - 0.5 + s / 2 ... use an exact affine map
-    A = np.array([[s, 0, -x0 * s + 0.5 * s - 0.5], [0, s, -y0 * s + 0.5 * s - 0.5]])
+    # pixel centres at integers: the box edge x0 (image px) maps to the crop edge -0.5,
+    # so crop px p = (x - x0) * s - 0.5 (the convention of data_synth.pairs and heatmap_to_image)
+    A = np.array([[s, 0, -x0 * s - 0.5], [0, s, -y0 * s - 0.5]])
     out = dict(joints=(xy @ A[:, :2].T + A[:, 2]).astype(np.float32), visible=ex["visible"],
                box=np.array([x0, y0, side], np.float32), subject=np.int32(ex["subject"]), frame=np.int32(ex["frame"]),
                cover=np.int32(COVERS.index(ex["cover"])))

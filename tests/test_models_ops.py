@@ -114,11 +114,11 @@ def test_decoding_batched_border_and_errors():
 
 
 def test_heatmap_to_image_inverts_the_dataset_crop():
-    # patient_jax.datasets.crop_example: crop px = (x - x0) * s + 0.5 * s - 0.5, s = size / side
+    # patient_jax.datasets.crop_example: crop px = (x - x0) * s - 0.5, s = size / side
     x0, y0, side, size, hm = 40.0, 25.0, 200.0, 256, 64
     img = np.array([[100.0, 80.0], [41.3, 220.9]])
     s = size / side
-    crop = (img - [x0, y0]) * s + 0.5 * s - 0.5
+    crop = (img - [x0, y0]) * s - 0.5
     heat = (crop + 0.5) * hm / size - 0.5
     back = M.heatmap_to_image(jnp.asarray(heat), jnp.asarray([x0, y0, side]), hm)
     np.testing.assert_allclose(np.asarray(back), img, atol=1e-4)

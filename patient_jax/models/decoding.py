@@ -98,11 +98,13 @@ def decode_heatmaps(heatmaps: ArrayLike, method: str = "dark", blur_sigma: float
 
 def heatmap_to_image(coords: ArrayLike, box: ArrayLike, heatmap_size: int | tuple[int, int]) -> jax.Array:
     """Heatmap px `[..., K, 2]` -> image px, through the square crop `box [..., 3] = (x0, y0, side)`
-    of `patient_jax.datasets` (crop edge at x0, y0; `side` image px map onto the heatmap)."""
+    of `patient_jax.datasets` and `data_synth.pairs` (pixel centres at integers: the box edge
+    `x0` is the heatmap edge -0.5; `side` image px map onto the heatmap), so
+    `image = (coords + 0.5) * side / heatmap_size + (x0, y0)`."""
     coords, box = jnp.asarray(coords), jnp.asarray(box)
     if coords.shape[-1:] != (2,) or box.shape[-1:] != (3,):
         raise ValueError(f"heatmap_to_image: expected coords [..., K, 2] and box [..., 3], got "
                          f"{tuple(coords.shape)} and {tuple(box.shape)}")
     hw = (heatmap_size, heatmap_size) if isinstance(heatmap_size, int) else tuple(heatmap_size)
     scale = box[..., None, 2:3] / jnp.asarray([hw[1], hw[0]], coords.dtype)
-    return (coords + 0.5) * scale + box[..., None, :2] - 0.5
+    return (coords + 0.5) * scale + box[..., None, :2]
