@@ -78,23 +78,35 @@ def _joints_mat(kp: np.ndarray, visible: np.ndarray) -> np.ndarray:
     return np.concatenate([np.transpose(kp + 1.0, (2, 1, 0)), visible.T[None].astype(np.float64)], 0)
 
 
-def write_slp(out: str | Path, model: smpl.BodyModel, subjects: int, frames: int, seed: int = 0,
+def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, seed: int = 0,
               cfg: S.SceneConfig = S.SceneConfig(), lab: str = "danaLab", first_subject: int = 1,
               batch: int = 3, progress: bool = True) -> dict:
-    """Render `subjects` x `frames` x 3 covers into `out` (see the module docstring).
-    Subject `s` (1-based id) is made from `fold_in(PRNGKey(seed), s)`, so a subject does
-    not depend on how many others are written. Returns a summary dict (also synth.json)."""
-    if subjects < 1 or frames < 1:
-        raise ValueError(f"need subjects >= 1 and frames >= 1, got {subjects}, {frames}")
+    """Render subjects x `frames` x 3 covers into `out` (see the module docstring).
+
+    `subjects` is a count (ids `first_subject`, `first_subject + 1`, ...) or a sequence of
+    explicit 1-based ids (for example `range(91, 103)`, SLP's danaLab test subjects).
+    Subject `s` is made from `fold_in(PRNGKey(seed), s)`, so a subject does not depend on
+    how many others are written, nor on the call that wrote it. Returns a summary dict;
+    `synth.json` lists every subject written under `out/lab` so far."""
+    if isinstance(subjects, (int, np.integer)):
+        if subjects < 1:
+            raise ValueError(f"need subjects >= 1, got {subjects}")
+        ids = list(range(first_subject, first_subject + int(subjects)))
+    else:
+        ids = [int(s) for s in subjects]
+        if not ids or min(ids) < 1 or len(set(ids)) != len(ids):
+            raise ValueError(f"subject ids must be distinct integers >= 1, got {ids}")
+    if frames < 1:
+        raise ValueError(f"need frames >= 1, got {frames}")
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
+    subjects = len(ids)
     out = Path(out)
     root = out / lab
     base = jax.random.PRNGKey(seed)
     Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
     pool = ThreadPoolExecutor(max_workers=2)
     pending = []
-    ids = list(range(first_subject, first_subject + subjects))
     bar = tqdm(total=subjects * frames * 3, desc="synth-slp frames", disable=not progress)
     for sid in ids:
         ks = jax.random.fold_in(base, sid)
@@ -158,5 +170,14 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects: int, frames: int
                            "coverage", "mask_on", "sink", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R",
                            "rgb_t", "table_pose_depth"])
     out.mkdir(parents=True, exist_ok=True)
-    (out / "synth.json").write_text(json.dumps(summary, indent=2, default=str))
+    meta = out / "synth.json"
+    written = {lab: ids}
+    if meta.is_file():  # several calls into one root (train and test subjects, both labs)
+        try:
+            old = json.loads(meta.read_text())
+            written = {k: sorted(set(v)) for k, v in old.get("written", {}).items()}
+        except (ValueError, AttributeError, TypeError):
+            written = {}
+        written[lab] = sorted(set(written.get(lab, [])) | set(ids))
+    meta.write_text(json.dumps({**summary, "written": written}, indent=2, default=str))
     return summary

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -150,16 +151,43 @@ def cmd_synth_slp(args) -> int:
     from data_synth import scene as S
     from data_synth.slp import write_slp
 
-    if args.subjects < 1 or args.frames < 1:
-        raise ValueError(f"--subjects and --frames must be >= 1, got {args.subjects}, {args.frames}")
+    ids = parse_subjects(str(args.subjects))
+    if args.frames < 1:
+        raise ValueError(f"--frames must be >= 1, got {args.frames}")
     model, src = _load_model(args.model)
     out = Path(args.out)
-    summary = write_slp(out, model, args.subjects, args.frames, seed=args.seed, lab=args.lab)
+    summary = write_slp(out, model, ids, args.frames, seed=args.seed, lab=args.lab)
     sheet = contact_sheet(out / args.lab, summary["subjects"][: args.sheet_subjects], frame=1)
     cv2.imwrite(str(out / "contact_sheet.png"), sheet)
-    print(f"wrote {args.subjects} subjects x {args.frames} frames x {len(S.COVERS)} covers ({src}) to "
-          f"{out / args.lab}, and {out / 'contact_sheet.png'}")
+    print(f"wrote {len(ids)} subjects ({ids[0]}..{ids[-1]}) x {args.frames} frames x {len(S.COVERS)} covers "
+          f"({src}) to {out / args.lab}, and {out / 'contact_sheet.png'}")
     return 0
+
+
+def parse_subjects(spec: str) -> list[int]:
+    """`--subjects`: a count `N` (ids 1..N), or ids and ranges like `91-102` or `1-30,91-102`."""
+    spec = spec.strip()
+    try:
+        if re.fullmatch(r"\d+", spec):
+            n = int(spec)
+            if n < 1:
+                raise ValueError
+            return list(range(1, n + 1))
+        ids = []
+        for part in spec.split(","):
+            m = re.fullmatch(r"\s*(\d+)\s*(?:-\s*(\d+)\s*)?", part)
+            if not m:
+                raise ValueError
+            lo, hi = int(m.group(1)), int(m.group(2) or m.group(1))
+            if lo < 1 or hi < lo:
+                raise ValueError
+            ids.extend(range(lo, hi + 1))
+    except ValueError:
+        raise ValueError(f"--subjects must be a count >= 1 or ids/ranges like '91-102' or '1-30,91-102', "
+                         f"got {spec!r}") from None
+    if len(set(ids)) != len(ids):
+        raise ValueError(f"--subjects lists a subject twice: {spec!r}")
+    return ids
 
 
 def contact_sheet(labdir: Path, subjects, frame: int = 1, height: int = 384):
@@ -227,7 +255,7 @@ def cmd_demo(args) -> int:
         cmd_synth_pairs(argparse.Namespace(model=args.model, n=args.pairs, out=str(out / "pairs"), size=192,
                                            seed=args.seed))
     if args.scenes > 0:  # synthetic RGB-D scenes in the SLP layout
-        cmd_synth_slp(argparse.Namespace(model=args.model, subjects=args.scenes, frames=2, out=str(out / "slp"),
+        cmd_synth_slp(argparse.Namespace(model=args.model, subjects=str(args.scenes), frames=2, out=str(out / "slp"),
                                          lab="danaLab", seed=args.seed, sheet_subjects=4))
     summary = {
         "model": src,
@@ -274,7 +302,8 @@ def main(argv: list[str] | None = None) -> int:
 
     sl = sub.add_parser("synth-slp", help="synthetic RGB-D patient scenes in the SLP layout")
     sl.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
-    sl.add_argument("--subjects", type=int, default=2)
+    sl.add_argument("--subjects", default="2",
+                    help="a count N (subjects 1..N) or ids/ranges, e.g. 91-102 (SLP's danaLab test split)")
     sl.add_argument("--frames", type=int, default=3, help="frames (poses) per subject, each in 3 covers")
     sl.add_argument("--out", default="out/slp", help="output folder (the SLP root)")
     sl.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"))

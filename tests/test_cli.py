@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from patient_jax.cli import main
 
@@ -29,3 +30,14 @@ def test_cli_errors_are_clear(tmp_path, capsys):
 def test_synth_slp_argument_errors(tmp_path, capsys):
     assert main(["synth-slp", "--subjects", "0", "--out", str(tmp_path)]) == 2
     assert "--subjects" in capsys.readouterr().err
+
+
+def test_synth_slp_subject_ranges():
+    from patient_jax.cli import parse_subjects
+
+    assert parse_subjects("3") == [1, 2, 3]
+    assert parse_subjects("91-102") == list(range(91, 103))
+    assert parse_subjects("1-2, 91-92,7") == [1, 2, 91, 92, 7]
+    for bad in ("0", "5-3", "a-b", "1-3,2", ""):
+        with pytest.raises(ValueError, match="--subjects"):
+            parse_subjects(bad)
