@@ -134,5 +134,19 @@ class HRNet(nn.Module):
 HRNetW18 = partial(HRNet, width=18)
 HRNetW32 = partial(HRNet, width=32)
 HRNetW48 = partial(HRNet, width=48)
+# HRNet-W18-Small-v2's layout: fewer modules and blocks (a CPU-sized detector)
+HRNetW18Small = partial(HRNet, width=18, stage_modules=(1, 3, 2), num_blocks=2, stage1_blocks=2)
 # for tests: 3 stages of one module, one block per branch, narrow
 HRNetTiny = partial(HRNet, width=8, stage_modules=(1, 1, 1), num_blocks=1, stage1_blocks=1, stem_width=16)
+# for fast-compiling tests: two branches only
+HRNetMicro = partial(HRNet, width=8, stage_modules=(1,), num_blocks=1, stage1_blocks=1, stem_width=16)
+
+HRNET_ARCHS = {"micro": HRNetMicro, "tiny": HRNetTiny, "w18_small": HRNetW18Small, "w18": HRNetW18,
+               "w32": HRNetW32, "w48": HRNetW48}
+
+
+def hrnet(arch: str, **kw) -> HRNet:
+    """An HRNet by name: one of `HRNET_ARCHS` ("micro", "tiny", "w18_small", "w18", "w32", "w48")."""
+    if arch not in HRNET_ARCHS:
+        raise ValueError(f"unknown HRNet arch {arch!r}; choose one of {sorted(HRNET_ARCHS)}")
+    return HRNET_ARCHS[arch](**kw)

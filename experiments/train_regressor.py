@@ -1,0 +1,152 @@
+"""The self-supervised mesh regressor on synthetic (heatmaps -> SMPL) pairs made on the fly.
+
+    python experiments/train_regressor.py --config cpu --workdir out/runs/regressor
+
+Pairs come straight from the jitted generator (`data_synth.PairStream`; 330,000 an epoch).
+Losses (weights in the config): root-centred vertices and joints through the
+differentiable SMPL, 2D keypoint reprojection through the weak-perspective camera,
+rotation matrices, betas. The root rotation is learnt in the crop camera's frame
+(`losses.camera_frame_targets`). Evaluation on a fixed held-out set of pairs (its own
+seed) with clean keypoint heatmaps: MPJPE and PA-MPJPE of the 14 keypoints and PVE-T-SC,
+in mm.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import data_synth as ds  # noqa: E402
+import smpl  # noqa: E402
+from patient_jax import models as M  # noqa: E402
+from patient_jax.config import TrainConfig  # noqa: E402
+from patient_jax.evaluation import batched_apply  # noqa: E402
+from patient_jax.experiment import run  # noqa: E402
+from patient_jax.losses import camera_frame_targets, regressor_losses  # noqa: E402
+from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc  # noqa: E402
+from patient_jax.training import Task  # noqa: E402
+from patient_jax.xla import jit  # noqa: E402
+
+
+@dataclasses.dataclass(frozen=True)
+class RegressorConfig(TrainConfig):
+    body_model: str = "open"  # "open" or an SMPL .pkl/.npz path
+    arch: str = "resnet18"  # "resnet18" or "tiny"
+    heatmap_size: int = 64
+    epoch_size: int = 330_000
+    eval_pairs: int = 512
+    eval_seed: int = 10_007
+    w_vertices: float = 1.0
+    w_joints3d: float = 1.0
+    w_keypoints2d: float = 1.0
+    w_rotmat: float = 0.1
+    w_betas: float = 0.01
+    vertex_stride: int = 1  # every n-th vertex in the vertex loss
+    bank_path: str = ""  # optional AMASS / STRAPS pose bank (.npz)
+    fixed_pairs: int = 0  # > 0: train on this many fixed pairs, repeated (for overfitting checks)
+    eval_batch: int = 64
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.arch not in ("resnet18", "tiny"):
+            raise ValueError(f"RegressorConfig: arch must be 'resnet18' or 'tiny', got {self.arch!r}")
+        if self.heatmap_size % 32:
+            raise ValueError(f"RegressorConfig: heatmap_size must be a multiple of 32, got {self.heatmap_size}")
+
+
+def get_config(variant: str = "cpu") -> RegressorConfig:
+    if variant == "smoke":
+        return RegressorConfig(arch="tiny", heatmap_size=32, steps=12, batch_size=8, checkpoint_every=4,
+                               eval_every=6, eval_pairs=16, eval_batch=16, vertex_stride=8, lr=1e-3)
+    if variant == "cpu":
+        return RegressorConfig(steps=1200, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=250,
+                               checkpoint_every=250, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
+    if variant == "paper":
+        return RegressorConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000, eval_every=5000,
+                               checkpoint_every=5000, log_every=50, eval_pairs=4096)
+    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu or paper")
+
+
+def pair_config(cfg: RegressorConfig, clean: bool = False) -> ds.PairConfig:
+    c = ds.PairConfig(heatmap_size=cfg.heatmap_size, input_size=cfg.heatmap_size * 4,
+                      sigma=2.0 * cfg.heatmap_size / 64, jitter_px=2.0 * cfg.heatmap_size / 64)
+    if clean:  # the evaluation set: heatmaps of the exact keypoints
+        c = dataclasses.replace(c, jitter_px=0.0, dropout_prob=0.0, swap_prob=0.0, outlier_prob=0.0,
+                                amplitude_range=(1.0, 1.0), sigma_range=(1.0, 1.0))
+    return c
+
+
+def build_model(cfg) -> M.MeshRegressor:
+    return M.MeshRegressorTiny() if cfg.arch == "tiny" else M.MeshRegressor()
+
+
+def build_task(cfg: RegressorConfig, workdir) -> Task:
+    body = smpl.load(cfg.body_model)
+    bank = ds.poses.load_pose_bank(cfg.bank_path) if cfg.bank_path else None
+    stream = ds.PairStream(body, pair_config(cfg), seed=cfg.seed, epoch_size=cfg.epoch_size,
+                           batch_size=cfg.batch_size, pose_bank=bank)
+    data = _FixedPairs(stream, cfg.fixed_pairs, cfg.batch_size) if cfg.fixed_pairs else stream
+    test = jax.device_get(ds.sample_pairs(jax.random.PRNGKey(cfg.eval_seed), body, pair_config(cfg, clean=True),
+                                          cfg.eval_pairs))
+    net = build_model(cfg)
+    weights = {"vertices": cfg.w_vertices, "joints3d": cfg.w_joints3d, "keypoints2d": cfg.w_keypoints2d,
+               "rotmat": cfg.w_rotmat, "betas": cfg.w_betas}
+
+    def init(key, batch):
+        k1, k2 = jax.random.split(key)
+        return net.init({"params": k1, "dropout": k2}, batch["heatmaps"][:1])
+
+    def loss(params, bs, batch, key):
+        (out, _), upd = net.apply({"params": params, "batch_stats": bs}, batch["heatmaps"], train=True,
+                                  mutable=["batch_stats"], rngs={"dropout": key})
+        tgt = {**camera_frame_targets(batch), "betas": batch["betas"], "keypoints2d": batch["keypoints2d"],
+               "visible": batch["visible"]}
+        total, terms = regressor_losses(body, out, tgt, weights, cfg.heatmap_size, cfg.vertex_stride)
+        return total, terms, upd["batch_stats"]
+
+    @jit
+    def predict(variables, b):
+        out, _ = net.apply(variables, b["heatmaps"])
+        o = smpl.forward(body, out["betas"], out["rotmat"])
+        return {"keypoints3d": smpl.keypoints(body, o), "betas": out["betas"]}
+
+    tgt_kp = test["keypoints3d"]
+
+    def evaluate(variables):
+        p = batched_apply(lambda b: predict(variables, b), {"heatmaps": test["heatmaps"]}, cfg.eval_batch)
+        return {"mpjpe_mm": 1000 * float(np.mean(mpjpe_3d(p["keypoints3d"], tgt_kp))),
+                "pa_mpjpe_mm": 1000 * float(np.mean(pa_mpjpe(p["keypoints3d"], tgt_kp))),
+                "pve_t_sc_mm": 1000 * float(np.mean(pve_t_sc(body, p["betas"], test["betas"])))}
+
+    return Task(init=init, loss=loss, data=data, evaluate=evaluate, best_metric="mpjpe_mm", describe="regressor")
+
+
+class _FixedPairs:
+    """The first `n` pairs of epoch 0, again every epoch."""
+
+    def __init__(self, stream, n, batch_size):
+        if n < batch_size or n % batch_size:
+            raise ValueError(f"fixed_pairs ({n}) must be a multiple of batch_size ({batch_size})")
+        self.stream, self.spe, self.B = stream, n // batch_size, batch_size
+
+    def position(self, step):
+        e, b = divmod(int(step), self.spe)
+        return {"epoch": e, "example": b * self.B}
+
+    def batch(self, step, lo, hi):
+        return self.stream.batch(int(step) % self.spe, lo, hi)
+
+
+def main(argv=None) -> int:
+    return run(get_config, build_task, argv, description="train_regressor: mesh regressor on synthetic pairs")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,51 @@
+"""The command line every experiment script shares:
+
+    python experiments/<name>.py --config smoke|cpu|paper --workdir DIR [--set key=value ...]
+        [--coordinator HOST:PORT --num-processes N --process-id I] [--no-progress]
+
+`run(get_config, build_task, argv)` parses, applies the overrides, initialises
+`jax.distributed` when asked (flags or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
+JAX_PROCESS_ID), builds the task and trains. Bad arguments, configs or data folders exit
+with status 2 and a message; a non-finite step exits with status 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Callable
+
+__all__ = ["run", "parser"]
+
+
+def parser(description: str) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(description=description)
+    p.add_argument("--config", default="cpu", help="config variant: smoke, cpu or paper")
+    p.add_argument("--workdir", required=True, help="run folder (checkpoints, metrics.jsonl, curves.png); "
+                                                    "running again resumes")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config field")
+    p.add_argument("--coordinator", default=None, help="multi-host: coordinator address host:port")
+    p.add_argument("--num-processes", type=int, default=None, help="multi-host: number of processes")
+    p.add_argument("--process-id", type=int, default=None, help="multi-host: this process's id")
+    p.add_argument("--no-progress", action="store_true", help="no tqdm bar")
+    return p
+
+
+def run(get_config: Callable, build_task: Callable, argv=None, description: str = "") -> int:
+    args = parser(description).parse_args(argv)
+    from patient_jax import training
+    from patient_jax.config import apply_overrides
+
+    name = description.split(":")[0] or "experiment"
+    try:
+        cfg = apply_overrides(get_config(args.config), args.set)
+        training.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+        task = build_task(cfg, args.workdir)
+        training.train(task, cfg, args.workdir, progress=not args.no_progress)
+    except training.NonFiniteError as e:
+        print(f"{name}: stopped: {e}", file=sys.stderr)
+        return 3
+    except (ValueError, FileNotFoundError) as e:
+        print(f"{name}: error: {e}", file=sys.stderr)
+        return 2
+    return 0
