@@ -48,6 +48,7 @@ class KeypointConfig(TrainConfig):
     scale: float = 0.25
     flip_prob: float = 0.5
     color_jitter: float = 0.3
+    augment: bool = True
     eval_batch: int = 32
 
     def __post_init__(self):
@@ -62,7 +63,9 @@ class KeypointConfig(TrainConfig):
 
 def get_config(variant: str = "cpu") -> KeypointConfig:
     if variant == "smoke":
-        return KeypointConfig(arch="micro", input_size=32, sigma=1.0, steps=12, batch_size=4, checkpoint_every=4, eval_every=6,
+        # augmentation off: it has its own tests, and its compile would dominate the smoke run
+        return KeypointConfig(arch="micro", input_size=32, sigma=1.0, steps=12, batch_size=4, checkpoint_every=4,
+                              eval_every=6, augment=False,
                               lr=2e-3, warmup_steps=2, eval_batch=8)
     if variant == "cpu":
         # HRNet-W18-small at 64 x 64 (16 x 16 heatmaps, sigma 1): about 55 examples/s on 2 cores
@@ -86,7 +89,7 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
     test = CropCache(cfg.data_root, split="test", lab=cfg.lab, covers=cfg.test_covers, size=cfg.input_size,
                      cache_dir=cache_dir)
     aug = AugConfig(rotation=cfg.rotation, scale=cfg.scale, flip_prob=cfg.flip_prob, brightness=cfg.color_jitter,
-                    contrast=cfg.color_jitter, saturation=cfg.color_jitter)
+                    contrast=cfg.color_jitter, saturation=cfg.color_jitter, enabled=cfg.augment)
     source = KeypointSource(train, cfg.modality, cfg.batch_size, seed=cfg.seed, sigma=cfg.sigma or None, aug=aug,
                             label_fraction=cfg.label_fraction, use_visible=cfg.use_visible)
     model = build_model(cfg)

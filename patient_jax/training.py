@@ -527,10 +527,11 @@ def _is_better(value, best, mode):
 
 
 def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, progress: bool = True,
-          max_steps: int | None = None) -> dict:
+          max_steps: int | None = None, step_fn=None) -> dict:
     """Train `task` with `cfg` in `workdir` (resuming from its newest checkpoint). Returns the
     summary dict (also `summary.json`). `max_steps` stops early (for tests and benchmarks)
-    as if killed after that step, without the end-of-run work."""
+    as if killed after that step, without the end-of-run work. `step_fn`: a step already
+    built by `make_train_step` for this task, config and mesh (benchmarks reuse its compile)."""
     workdir = Path(workdir)
     lead = jax.process_index() == 0
     workdir.mkdir(parents=True, exist_ok=True)
@@ -576,7 +577,7 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
         _truncate_metrics(workdir / "metrics.jsonl", first)
         print(f"{task.describe}: {start}; starting at step {first} "
               f"({json.dumps(task.data.position(first))})", file=sys.stderr)
-    step_fn = make_train_step(task, tx, schedule, mesh)
+    step_fn = step_fn or make_train_step(task, tx, schedule, mesh)
 
     def meta_for(st: TrainState):
         s = int(jax.device_get(st.step))
