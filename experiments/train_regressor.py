@@ -63,11 +63,14 @@ class RegressorConfig(TrainConfig):
 
 def get_config(variant: str = "cpu") -> RegressorConfig:
     if variant == "smoke":
+        # no vertex term: skinning the whole mesh triples the compile; tests check that term apart
         return RegressorConfig(arch="tiny", heatmap_size=32, steps=12, batch_size=8, checkpoint_every=4,
-                               eval_every=6, eval_pairs=16, eval_batch=16, vertex_stride=8, lr=1e-3)
+                               eval_every=6, eval_pairs=16, eval_batch=16, vertex_stride=8, lr=1e-3,
+                               w_vertices=0.0)
     if variant == "cpu":
-        return RegressorConfig(steps=1200, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=250,
-                               checkpoint_every=250, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
+        # ResNet-18 at 64 x 64 x 14, batch 64: about 1.8 s a step on 2 cores (the SMPL losses included)
+        return RegressorConfig(steps=500, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=125,
+                               checkpoint_every=125, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "paper":
         return RegressorConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000, eval_every=5000,
                                checkpoint_every=5000, log_every=50, eval_pairs=4096)

@@ -79,7 +79,11 @@ def fit_weak_perspective(points: ArrayLike, keypoints2d: ArrayLike, visible: Arr
     return jnp.stack([s, sol[..., 1] / s, sol[..., 2] / s], -1)
 
 
-def _body(model, betas, rotmat, vertex_stride):
+def _body(model, betas, rotmat, vertex_stride, with_vertices=True):
+    if not with_vertices:  # no vertex term: skin only the keypoint vertices (smpl's fast path)
+        j, kp = smpl.joints_and_keypoints(model, betas, rotmat)
+        root = j[..., :1, :]
+        return None, j - root, kp - root
     out = smpl.forward(model, betas, rotmat)
     kp = smpl.keypoints(model, out)
     root = out.joints[..., :1, :]
@@ -95,19 +99,22 @@ def regressor_losses(model: smpl.BodyModel, out: dict, targets: dict, weights: d
     (heatmap px), `visible [B, K]`.
     weights: `vertices`, `joints3d`, `keypoints2d`, `rotmat`, `betas`.
     Vertices and joints are compared root-centred (pelvis at the origin), in metres; the 2D
-    term in normalised crop units."""
+    term in normalised crop units. A vertex weight of 0 skips the mesh (only the keypoint
+    vertices are skinned) and reports the vertex term as 0."""
     # one SMPL pass over [prediction; target] (one graph to compile); no gradient to the target
     B = out["betas"].shape[0]
     betas = jnp.concatenate([out["betas"], jax.lax.stop_gradient(jnp.asarray(targets["betas"], out["betas"].dtype))])
     rot = jnp.concatenate([out["rotmat"], jax.lax.stop_gradient(jnp.asarray(targets["rotmat"], out["rotmat"].dtype))])
-    v, j, k = _body(model, betas, rot, vertex_stride)
-    pv, pj, pk = v[:B], j[:B], k[:B]
-    tv, tj = jax.lax.stop_gradient(v[B:]), jax.lax.stop_gradient(j[B:])
+    with_v = float(weights["vertices"]) != 0.0
+    v, j, k = _body(model, betas, rot, vertex_stride, with_v)
+    pj, pk = j[:B], k[:B]
+    tj = jax.lax.stop_gradient(j[B:])
     p2 = weak_perspective(pk, out["cam"], heatmap_size)
     vis = jnp.asarray(targets["visible"], jnp.float32)
     d2 = jnp.sum(((p2 - targets["keypoints2d"]) * 2.0 / heatmap_size) ** 2, -1)
     terms = {
-        "vertices": jnp.mean(jnp.sum((pv - tv) ** 2, -1)),
+        "vertices": (jnp.mean(jnp.sum((v[:B] - jax.lax.stop_gradient(v[B:])) ** 2, -1)) if with_v
+                     else jnp.zeros((), pj.dtype)),  # weight 0: not computed
         "joints3d": jnp.mean(jnp.sum((pj - tj) ** 2, -1)),
         "keypoints2d": jnp.sum(d2 * vis) / jnp.maximum(vis.sum(), 1.0),
         "rotmat": jnp.mean((out["rotmat"] - targets["rotmat"]) ** 2),

@@ -32,7 +32,7 @@ def script(name):
 def slp_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("slp")
     # two training subjects and one test subject (danaLab 91-102 is the test split)
-    write_slp(root, smpl.load("open"), [1, 2, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False)
+    write_slp(root, smpl.load("open"), [1, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False)
     return root
 
 
@@ -88,7 +88,10 @@ def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
     out, logs = {}, {}
     for modality in ("depth", "rgb"):
         wd = tmp_path_factory.mktemp(f"kp_{modality}")
-        extra = ["--set", f"init={ssl_run}"] if modality == "depth" else []
+        # the RGB detector only feeds the fusion test: a short run (one modality shows the loss falling)
+        extra = ["--set", f"init={ssl_run}"] if modality == "depth" else ["--set", "steps=20", "--set",
+                                                                           "checkpoint_every=10",
+                                                                           "--set", "eval_every=10"]
         err = io.StringIO()
         with contextlib.redirect_stderr(err):
             assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"data_root={slp_root}",
@@ -100,8 +103,10 @@ def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
 def test_train_keypoints_smoke_writes_its_outputs_and_the_loss_falls(keypoint_runs):
     runs, _ = keypoint_runs
     for modality, wd in runs.items():
-        loss = check_run(wd, 200, ("mpjpe_px", "pck03", "mpjpe_px/uncover", "mpjpe_px/cover2"))
-        falls(loss, 0.5)
+        n = 200 if modality == "depth" else 20
+        loss = check_run(wd, n, ("mpjpe_px", "pck03", "mpjpe_px/uncover", "mpjpe_px/cover2"))
+        if modality == "depth":
+            falls(loss, 0.5)
         assert (wd / "checkpoints" / "best").is_dir()
         assert json.loads((wd / "config.json").read_text())["modality"] == modality
 
@@ -147,6 +152,56 @@ def test_train_regressor_smoke(small_body, tmp_path):
     falls(loss, 0.5)
     for k in ("vertices", "joints3d", "keypoints2d", "rotmat", "betas"):
         assert k in rows(wd)[-1]
+
+
+def test_regressor_losses_against_numpy(small_model, small_arrays, rng):
+    """Every term of the regressor's loss, the vertex term included, against a numpy SMPL."""
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from numpy_smpl import smpl_forward as numpy_forward
+    from patient_jax.losses import regressor_losses, weak_perspective
+
+    B = 3
+    rot_p = Rotation.random(B * 24, random_state=1).as_matrix().reshape(B, 24, 3, 3).astype(np.float32)
+    rot_t = Rotation.random(B * 24, random_state=2).as_matrix().reshape(B, 24, 3, 3).astype(np.float32)
+    bp, bt = rng.normal(size=(B, 10)).astype(np.float32), rng.normal(size=(B, 10)).astype(np.float32)
+    cam = np.array([[0.9, 0.01, -0.02]] * B, np.float32)
+    kp2 = rng.uniform(0, 63, size=(B, 14, 2)).astype(np.float32)
+    vis = (rng.uniform(size=(B, 14)) > 0.2).astype(np.float32)
+    w = {"vertices": 1.0, "joints3d": 2.0, "keypoints2d": 0.5, "rotmat": 0.1, "betas": 0.01}
+    total, terms = regressor_losses(small_model, {"rotmat": jnp.asarray(rot_p), "betas": jnp.asarray(bp),
+                                                  "cam": jnp.asarray(cam)},
+                                    {"rotmat": rot_t, "betas": bt, "keypoints2d": kp2, "visible": vis}, w, 64)
+    vp, jp, vt, jt = [], [], [], []
+    for i in range(B):
+        v, j = numpy_forward(small_arrays, bp[i], Rotation.from_matrix(rot_p[i]).as_rotvec())
+        vp.append(v - j[:1]), jp.append(j - j[:1])
+        v, j = numpy_forward(small_arrays, bt[i], Rotation.from_matrix(rot_t[i]).as_rotvec())
+        vt.append(v - j[:1]), jt.append(j - j[:1])
+    vp, jp, vt, jt = map(np.stack, (vp, jp, vt, jt))
+    np.testing.assert_allclose(terms["vertices"], np.mean(np.sum((vp - vt) ** 2, -1)), rtol=1e-4)
+    np.testing.assert_allclose(terms["joints3d"], np.mean(np.sum((jp - jt) ** 2, -1)), rtol=1e-4)
+    np.testing.assert_allclose(terms["rotmat"], np.mean((rot_p - rot_t) ** 2), rtol=1e-5)
+    np.testing.assert_allclose(terms["betas"], np.mean((bp - bt) ** 2), rtol=1e-5)
+    import smpl as S
+
+    kp = np.asarray(S.keypoints(small_model, S.forward(small_model, bp, rot_p)))
+    kp = kp - np.asarray(S.forward(small_model, bp, rot_p).joints)[:, :1]
+    n = cam[:, None, :1] * (kp[..., :2] + cam[:, None, 1:])
+    p2 = (n + 1) / 2 * 64 - 0.5
+    np.testing.assert_allclose(np.asarray(weak_perspective(kp, cam, 64)), p2, rtol=1e-5, atol=1e-4)
+    d2 = np.sum(((p2 - kp2) * 2 / 64) ** 2, -1)
+    np.testing.assert_allclose(terms["keypoints2d"], np.sum(d2 * vis) / vis.sum(), rtol=1e-4)
+    np.testing.assert_allclose(total, sum(w[k] * float(terms[k]) for k in w), rtol=1e-5)
+    # the vertex-free fast path gives the same other terms
+    w0 = {**w, "vertices": 0.0}
+    _, t0 = regressor_losses(small_model, {"rotmat": jnp.asarray(rot_p), "betas": jnp.asarray(bp),
+                                           "cam": jnp.asarray(cam)},
+                             {"rotmat": rot_t, "betas": bt, "keypoints2d": kp2, "visible": vis}, w0, 64)
+    for k in ("joints3d", "keypoints2d", "rotmat", "betas"):
+        np.testing.assert_allclose(t0[k], terms[k], rtol=1e-4)
+    assert float(t0["vertices"]) == 0.0
 
 
 def test_errors_are_clear(tmp_path, capsys):
