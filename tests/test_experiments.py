@@ -95,7 +95,7 @@ def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
         err = io.StringIO()
         with contextlib.redirect_stderr(err):
             assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"data_root={slp_root}",
-                             "--set", f"modality={modality}", *extra, *LONG]) == 0
+                             "--set", f"modality={modality}", *LONG, *extra]) == 0
         out[modality], logs[modality] = wd, err.getvalue()
     return out, logs
 
