@@ -27,7 +27,7 @@ from patient_jax import models as M  # noqa: E402
 from patient_jax.config import TrainConfig  # noqa: E402
 from patient_jax.evaluation import batched_apply, keypoint_errors, summarise_keypoints  # noqa: E402
 from patient_jax.experiment import run  # noqa: E402
-from patient_jax.input_pipeline import CropCache, eval_inputs  # noqa: E402
+from patient_jax.input_pipeline import ArraySource, CropCache, eval_inputs  # noqa: E402
 from patient_jax.training import Task, load_checkpoint  # noqa: E402
 from patient_jax.xla import jit  # noqa: E402
 
@@ -99,7 +99,7 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
     print(f"fusion: labels: RGB better on {train['label'].mean():.2f} of the training crops, "
           f"{test['label'].mean():.2f} of the test crops", file=sys.stderr)
     fusion = M.AttentiveFusion(dim=cfg.dim, heads=cfg.heads, grid=cfg.grid, hidden=cfg.hidden)
-    source = _ArraySource(train, cfg.batch_size, cfg.seed)
+    source = ArraySource(train, cfg.batch_size, cfg.seed)
 
     def init(key, batch):
         return fusion.init(key, batch["feat_rgb"], batch["feat_depth"], batch["hm_rgb"], batch["hm_depth"])
@@ -129,30 +129,6 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
         return res
 
     return Task(init=init, loss=loss, data=source, evaluate=evaluate, best_metric="mpjpe_px", describe="fusion")
-
-
-class _ArraySource:
-    """Examples of in-memory arrays, a seeded permutation per epoch (deterministic by step)."""
-
-    def __init__(self, arrays: dict, batch_size: int, seed: int):
-        self.a, self.B = arrays, batch_size
-        self.n = len(arrays["label"])
-        if batch_size > self.n:
-            raise ValueError(f"batch_size {batch_size} is larger than the {self.n} training examples")
-        self.spe = self.n // batch_size
-        self.key = jax.random.PRNGKey(seed)
-        self._perm = {}
-
-    def position(self, step):
-        e, b = divmod(int(step), self.spe)
-        return {"epoch": e, "example": b * self.B}
-
-    def batch(self, step, lo, hi):
-        e, b = divmod(int(step), self.spe)
-        if e not in self._perm:
-            self._perm = {e: np.asarray(jax.random.permutation(jax.random.fold_in(self.key, e), self.n))}
-        idx = self._perm[e][np.arange(b * self.B, (b + 1) * self.B)[lo:hi]]
-        return {k: v[idx] for k, v in self.a.items()}
 
 
 def main(argv=None) -> int:

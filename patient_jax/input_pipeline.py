@@ -15,8 +15,11 @@ map onto the `S` crop px (see `datasets.crop_example` and `models.heatmap_to_ima
   kept in memory and as an `.npz` in the workdir (no pickle).
 - `augment_keypoints(key, ex, cfg)`: rotation, scale, flip with the left/right swap, and
   colour jitter for RGB, pure JAX (vmapped by the sources).
-- `KeypointSource`: a seeded permutation per epoch of cached crops, augmented, with
-  Gaussian targets. `DepthFrameSource`: two SimSiam views of unlabeled depth frames.
+- `EpochOrder`: which examples (and which per-example keys) step `t` takes: a seeded
+  permutation per epoch, so that any step can be rebuilt from its number (exact resume).
+- `KeypointSource`: cached crops in that order, augmented, with Gaussian targets.
+  `DepthFrameSource`: two SimSiam views of unlabeled depth frames. `ArraySource`: plain
+  in-memory arrays (the fusion classifier's features).
 """
 
 from __future__ import annotations
@@ -38,8 +41,8 @@ from data_synth.pairs import FLIP_PAIRS, draw_heatmaps
 from patient_jax.datasets import COVERS, DepthFolder, SLPDataset, crop_example
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "network_rgb", "network_depth", "input_to_heatmap", "AugConfig",
-           "augment_keypoints", "CropCache", "KeypointSource", "DepthFrameSource", "load_depth_frames",
-           "FLIP_PERM", "missing_data_message"]
+           "augment_keypoints", "CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource",
+           "load_depth_frames", "FLIP_PERM", "missing_data_message"]
 
 IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
 IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
@@ -195,6 +198,79 @@ class CropCache:
         return len(self.arrays["joints"])
 
 
+class EpochOrder:
+    """The order a `DataSource` visits `n` examples in, `batch_size` a step, deterministic by step.
+
+    Epoch `e` visits the examples in `permutation(fold_in(key(seed), e), n)` (`shuffle=False`:
+    in order); step `t` is step `t % spe` of epoch `t // spe` (`spe = n // batch_size`, the
+    remainder of each epoch is dropped) and takes the epoch's positions `b*B:(b+1)*B`.
+    Example keys are `fold_in(fold_in(key(seed), e), position)`, so a shard `[lo, hi)` of the
+    batch gets the same keys whichever process makes it."""
+
+    def __init__(self, n: int, batch_size: int, seed: int = 0, shuffle: bool = True, what: str = "examples"):
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if batch_size > n:
+            raise ValueError(f"batch_size {batch_size} is larger than the {n} {what}")
+        self.n, self.B, self.shuffle = int(n), int(batch_size), shuffle
+        self.spe = self.n // self.B
+        self.key = jax.random.PRNGKey(seed)
+        self._perm: dict[int, np.ndarray] = {}
+
+    def _epoch(self, step: int) -> tuple[int, int]:
+        if step < 0:
+            raise ValueError(f"step must be >= 0, got {step}")
+        return divmod(int(step), self.spe)
+
+    def position(self, step: int) -> dict:
+        """`{"epoch", "example"}`: where step `step` starts (what a checkpoint records)."""
+        e, b = self._epoch(step)
+        return {"epoch": e, "example": b * self.B}
+
+    def permutation(self, epoch: int) -> np.ndarray:
+        """`[n]` example indices in the order epoch `epoch` visits them."""
+        if epoch not in self._perm:  # one epoch cached at a time
+            p = (np.asarray(jax.random.permutation(jax.random.fold_in(self.key, epoch), self.n)) if self.shuffle
+                 else np.arange(self.n))
+            self._perm = {epoch: p}
+        return self._perm[epoch]
+
+    def indices(self, step: int, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """`[hi - lo]` example indices of rows `[lo, hi)` of step `step`'s batch."""
+        return self.permutation(self._epoch(step)[0])[self.positions(step, lo, hi)]
+
+    def positions(self, step: int, lo: int = 0, hi: int | None = None) -> np.ndarray:
+        """`[hi - lo]` positions within the epoch of rows `[lo, hi)` of step `step`'s batch."""
+        _, b = self._epoch(step)
+        hi = self.B if hi is None else hi
+        if not 0 <= lo <= hi <= self.B:
+            raise ValueError(f"rows [{lo}, {hi}) are not inside a batch of {self.B}")
+        return np.arange(b * self.B + lo, b * self.B + hi)
+
+    def keys(self, step: int, lo: int = 0, hi: int | None = None) -> jax.Array:
+        """`[hi - lo, 2]` per-example keys of rows `[lo, hi)` of step `step`'s batch."""
+        e, _ = self._epoch(step)
+        ke = jax.random.fold_in(self.key, e)
+        return jax.vmap(lambda p: jax.random.fold_in(ke, p))(jnp.asarray(self.positions(step, lo, hi), jnp.uint32))
+
+
+class ArraySource:
+    """In-memory arrays (equal first dimension `N`) in `EpochOrder`: `batch(step, lo, hi)`
+    -> the same keys, `[hi - lo, ...]` each."""
+
+    def __init__(self, arrays: dict, batch_size: int, seed: int = 0):
+        lens = {k: len(v) for k, v in arrays.items()}
+        if not lens or len(set(lens.values())) != 1:
+            raise ValueError(f"ArraySource needs arrays with one common first dimension, got {lens}")
+        self.arrays = arrays
+        self.order = EpochOrder(next(iter(lens.values())), batch_size, seed, what="training examples")
+        self.position = self.order.position
+
+    def batch(self, step: int, lo: int, hi: int) -> dict:
+        idx = self.order.indices(step, lo, hi)
+        return {k: v[idx] for k, v in self.arrays.items()}
+
+
 class KeypointSource:
     """Augmented crops with Gaussian heatmap targets, deterministic by step.
 
@@ -222,27 +298,14 @@ class KeypointSource:
         self.images = a["rgb"][keep] if modality == "rgb" else a["depth"][keep]
         self.joints, self.visible = a["joints"][keep], a["visible"][keep]
         self.n = len(keep)
-        if batch_size > self.n:
-            raise ValueError(f"batch_size {batch_size} is larger than the {self.n} training examples")
+        self.order = EpochOrder(self.n, batch_size, seed, what="training examples")
+        self.position = self.order.position
         self.modality, self.B, self.seed = modality, batch_size, seed
         self.S = self.images.shape[1]
         self.h = heatmap_size or self.S // 4
         self.sigma = sigma if sigma is not None else 2.0 * self.h / 64.0
         self.aug, self.use_visible = aug, use_visible
-        self.spe = self.n // batch_size
-        self._key = jax.random.PRNGKey(seed)
-        self._perm_cache = {}
         self._fn = jax.jit(self._make)
-
-    def _perm(self, epoch):
-        if epoch not in self._perm_cache:
-            self._perm_cache = {epoch: np.asarray(jax.random.permutation(jax.random.fold_in(self._key, epoch),
-                                                                         self.n))}
-        return self._perm_cache[epoch]
-
-    def position(self, step: int) -> dict:
-        e, b = divmod(int(step), self.spe)
-        return {"epoch": e, "example": b * self.B}
 
     def _make(self, keys, image, joints, visible):
         rgb = self.modality == "rgb"
@@ -260,12 +323,9 @@ class KeypointSource:
         return {"image": im, "heatmaps": hm, "weights": w, "joints": hxy}
 
     def batch(self, step: int, lo: int, hi: int) -> dict:
-        e, b = divmod(int(step), self.spe)
-        pos = np.arange(b * self.B, (b + 1) * self.B)[lo:hi]
-        idx = self._perm(e)[pos]
-        ke = jax.random.fold_in(self._key, e)
-        keys = jax.vmap(lambda p: jax.random.fold_in(ke, p))(jnp.asarray(pos, jnp.uint32))
-        return jax.device_get(self._fn(keys, self.images[idx], self.joints[idx], self.visible[idx]))
+        idx = self.order.indices(step, lo, hi)
+        return jax.device_get(self._fn(self.order.keys(step, lo, hi), self.images[idx], self.joints[idx],
+                                       self.visible[idx]))
 
 
 def eval_inputs(cache: CropCache, modality: str) -> np.ndarray:
@@ -317,11 +377,8 @@ class DepthFrameSource:
 
         self.frames, self.B = frames, batch_size
         self.n = len(frames)
-        if batch_size > self.n:
-            raise ValueError(f"batch_size {batch_size} is larger than the {self.n} depth frames")
-        self.spe = self.n // batch_size
-        self._key = jax.random.PRNGKey(seed)
-        self._perm_cache = {}
+        self.order = EpochOrder(self.n, batch_size, seed, what="depth frames")
+        self.position = self.order.position
 
         def make(keys, d):
             def one(k, x):
@@ -331,15 +388,5 @@ class DepthFrameSource:
             return {"view1": network_depth(v1), "view2": network_depth(v2)}
         self._fn = jax.jit(make)
 
-    def position(self, step: int) -> dict:
-        e, b = divmod(int(step), self.spe)
-        return {"epoch": e, "example": b * self.B}
-
     def batch(self, step: int, lo: int, hi: int) -> dict:
-        e, b = divmod(int(step), self.spe)
-        if e not in self._perm_cache:
-            self._perm_cache = {e: np.asarray(jax.random.permutation(jax.random.fold_in(self._key, e), self.n))}
-        pos = np.arange(b * self.B, (b + 1) * self.B)[lo:hi]
-        ke = jax.random.fold_in(self._key, e)
-        keys = jax.vmap(lambda p: jax.random.fold_in(ke, p))(jnp.asarray(pos, jnp.uint32))
-        return jax.device_get(self._fn(keys, self.frames[self._perm_cache[e][pos]]))
+        return jax.device_get(self._fn(self.order.keys(step, lo, hi), self.frames[self.order.indices(step, lo, hi)]))

@@ -198,12 +198,12 @@ def test_two_processes_match_one_device(tmp_path):
 def test_batch_must_divide_by_the_devices(tmp_path):
     cfg = tiny_task.TinyConfig(batch_size=3)
     mesh = jax.sharding.Mesh(np.array(jax.devices()[:1] * 1), ("data",))
-    training._local_range(cfg, mesh)  # one device: fine
+    training.local_range(cfg, mesh)  # one device: fine
 
     class Fake:
         devices = np.zeros(2)
     with pytest.raises(ValueError, match="global batch size 3 must divide by the device count 2"):
-        training._local_range(cfg, Fake())
+        training.local_range(cfg, Fake())
 
 
 def test_optimizer_skips_decay_on_biases_and_norms_and_follows_the_schedule():
@@ -252,3 +252,31 @@ def test_set_overrides_and_their_errors():
         apply_overrides(cfg, ["optimizer=lion"])
     with pytest.raises(ValueError, match=r"steps must be >= 1"):
         apply_overrides(cfg, ["steps=0"])
+
+
+def test_epoch_order_visits_each_example_once_an_epoch_and_shards_agree():
+    from patient_jax.input_pipeline import ArraySource, EpochOrder
+
+    order = EpochOrder(10, 3, seed=4)  # 3 steps an epoch, one example dropped each epoch
+    assert order.position(0) == {"epoch": 0, "example": 0} and order.position(4) == {"epoch": 1, "example": 3}
+    for e in range(3):
+        seen = np.concatenate([order.indices(e * 3 + b) for b in range(3)])
+        assert len(set(seen.tolist())) == 9 and set(seen.tolist()) <= set(range(10))
+        np.testing.assert_array_equal(seen, np.asarray(jax.random.permutation(
+            jax.random.fold_in(jax.random.PRNGKey(4), e), 10))[:9])  # the documented order, derived here
+    assert not np.array_equal(order.permutation(0), order.permutation(1))
+    # a shard [lo, hi) is that slice of the whole batch, keys included
+    np.testing.assert_array_equal(np.concatenate([order.indices(7, 0, 1), order.indices(7, 1, 3)]), order.indices(7))
+    ke = jax.random.fold_in(jax.random.PRNGKey(4), 2)
+    np.testing.assert_array_equal(order.keys(7, 1, 3), np.stack([jax.random.fold_in(ke, p) for p in (4, 5)]))
+    np.testing.assert_array_equal(EpochOrder(10, 3, seed=4, shuffle=False).indices(4), [3, 4, 5])
+    with pytest.raises(ValueError, match="batch_size 11 is larger than the 10 frames"):
+        EpochOrder(10, 11, what="frames")
+    with pytest.raises(ValueError, match=r"rows \[2, 5\) are not inside a batch of 3"):
+        order.indices(0, 2, 5)
+    src = ArraySource({"a": np.arange(10), "b": np.arange(10) * 2}, 3, seed=4)
+    got = src.batch(7, 0, 3)
+    np.testing.assert_array_equal(got["a"], order.indices(7))
+    np.testing.assert_array_equal(got["b"], 2 * got["a"])
+    with pytest.raises(ValueError, match="one common first dimension"):
+        ArraySource({"a": np.arange(10), "b": np.arange(9)}, 3)
