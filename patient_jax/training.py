@@ -63,7 +63,8 @@ from patient_jax.xla import jit
 
 __all__ = ["TrainState", "Task", "DataSource", "NonFiniteError", "make_optimizer", "make_schedule",
            "decay_mask", "make_mesh", "create_train_state", "make_train_step", "global_batch", "train",
-           "load_checkpoint", "latest_variables", "initialize_distributed", "Prefetcher"]
+           "load_checkpoint", "latest_variables", "initialize_distributed", "Prefetcher", "local_range",
+           "checkpoint_managers", "save_checkpoint", "restore_newest"]
 
 log = logging.getLogger("patient_jax.training")
 
@@ -202,7 +203,8 @@ def make_mesh(devices=None) -> Mesh:
     return Mesh(devs.reshape(-1), ("data",))
 
 
-def _local_range(cfg: TrainConfig, mesh: Mesh) -> tuple[int, int]:
+def local_range(cfg: TrainConfig, mesh: Mesh) -> tuple[int, int]:
+    """The rows `[lo, hi)` of the global batch this process makes (checks the batch divides)."""
     n = mesh.devices.size
     if cfg.batch_size % n:
         raise ValueError(f"the global batch size {cfg.batch_size} must divide by the device count {n}")
@@ -274,10 +276,12 @@ def create_train_state(task: Task, cfg: TrainConfig, tx: optax.GradientTransform
     Returns `(state, abstract_state)`; `example_batch` only gives shapes."""
     repl = NamedSharding(mesh, P())
     key = jax.random.PRNGKey(cfg.seed)
+    shapes = jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), example_batch)
 
     def init(key):
         k_init, k_train = jax.random.split(key)
-        v = task.init(k_init, example_batch)
+        # zeros of the example's shapes: a concrete batch closed over would become a constant
+        v = task.init(k_init, jax.tree.map(lambda s: jnp.zeros(s.shape, s.dtype), shapes))
         if "params" not in v:
             raise ValueError("Task.init must return a dict with 'params'")
         params = v["params"]
@@ -285,8 +289,12 @@ def create_train_state(task: Task, cfg: TrainConfig, tx: optax.GradientTransform
         return TrainState(step=jnp.zeros((), jnp.int32), params=params, batch_stats=bs,
                           opt_state=tx.init(params), rng=k_train)
 
-    abstract = jax.eval_shape(init, key)
-    state = jax.jit(init, out_shardings=repl)(key)
+    # The initial parameters draw their random numbers with the classic (non-partitionable)
+    # threefry: the state is made replicated, so nothing is lost, and its lowering of the many
+    # small initialiser draws compiles about 3x faster on the CPU (7.4 s -> 2.5 s, HRNet-micro).
+    with jax.threefry_partitionable(False):
+        abstract = jax.eval_shape(init, key)
+        state = jit(init, out_shardings=repl)(key)
     abstract = jax.tree.map(lambda a: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=repl), abstract)
     return state, abstract
 
@@ -329,7 +337,9 @@ def make_train_step(task: Task, tx: optax.GradientTransformation, schedule: opta
 _TMP = re.compile(r".*orbax-checkpoint-tmp.*")
 
 
-def _managers(workdir: Path, keep: int):
+def checkpoint_managers(workdir: Path, keep: int):
+    """Orbax managers `(last, best)` under `workdir/checkpoints/{last,best}` (synchronous saves;
+    `last` keeps `keep`, `best` keeps one)."""
     import orbax.checkpoint as ocp
 
     root = workdir / "checkpoints"
@@ -341,7 +351,8 @@ def _managers(workdir: Path, keep: int):
     return last, best
 
 
-def _save(mngr, state: TrainState, meta: dict):
+def save_checkpoint(mngr, state: TrainState, meta: dict) -> int:
+    """Save `state` with the JSON `meta` at its step (once: a step already saved is kept)."""
     import orbax.checkpoint as ocp
 
     step = int(jax.device_get(state.step))
@@ -374,7 +385,7 @@ def _set_aside(path: Path, why: str):
         shutil.move(str(path), str(dest))
 
 
-def _restore_newest(mngr, abstract, root: Path):
+def restore_newest(mngr, abstract, root: Path):
     """Yields `(step, meta, restore)` for the checkpoints, newest first. Half-written ones (an
     orbax temporary folder, or a step folder without its commit metadata) and unreadable ones
     are set aside with a warning, so the run falls back to the previous one."""
@@ -479,8 +490,17 @@ def _truncate_metrics(path: Path, last_step: int):
     path.write_text("".join(x + "\n" for x in keep))
 
 
+def _unit(key: str) -> str:
+    for suffix, unit in (("_px", "px"), ("_mm", "mm"), ("_m", "m")):
+        if key.endswith(suffix):
+            return unit
+    return "score"
+
+
 def write_curves(metrics_path: Path, out: Path, eval_keys=()):
-    """`curves.png`: every loss term, and the eval metrics, against the step."""
+    """`curves.png`: the loss terms (log scale when they span decades), the learning rate, and
+    the headline eval metrics against the step, one panel per unit (px, mm, scores). Per-group
+    breakdowns (`eval/x/cover1`) stay in metrics.jsonl only."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -491,28 +511,37 @@ def write_curves(metrics_path: Path, out: Path, eval_keys=()):
     skip = {"step", "lr", "examples_per_s", "grad_norm", "param_norm", "update_norm", "wait_s", "time_s", "epoch",
             "example"}
     train_keys = [k for k in rows[-1] if k not in skip and not k.startswith("eval/")]
-    ev = sorted({k for r in rows for k in r if k.startswith("eval/")})
-    fig, axes = plt.subplots(1, 3 if ev else 2, figsize=(15 if ev else 10, 4))
+    ev = sorted({k for r in rows for k in r if k.startswith("eval/") and "/" not in k[5:]})
+    units = sorted({_unit(k) for k in ev}, key=["px", "mm", "m", "score"].index)
+    fig, axes = plt.subplots(1, 2 + len(units), figsize=(5 * (2 + len(units)), 4), squeeze=False)
+    axes = axes[0]
+    lo_hi = []
     for k in train_keys:
         pts = [(r["step"], r[k]) for r in rows if k in r and isinstance(r[k], (int, float))]
         if pts:
             axes[0].plot(*zip(*pts), label=k, lw=1)
+            lo_hi += [v for _, v in pts]
+    pos = [v for v in lo_hi if v > 0]
+    if pos and len(pos) == len(lo_hi) and max(pos) / min(pos) > 100:
+        axes[0].set_yscale("log")
     axes[0].set_xlabel("step")
     axes[0].set_title("training loss terms")
-    axes[0].legend(fontsize=7)
+    axes[0].legend(fontsize=7, loc="upper right", framealpha=0.6)
     pts = [(r["step"], r["lr"]) for r in rows if "lr" in r]
     if pts:
         axes[1].plot(*zip(*pts))
     axes[1].set_title("learning rate")
     axes[1].set_xlabel("step")
-    if ev:
+    for ax, unit in zip(axes[2:], units):
         for k in ev:
+            if _unit(k) != unit:
+                continue
             pts = [(r["step"], r[k]) for r in rows if k in r and isinstance(r[k], (int, float))]
             if pts:
-                axes[2].plot(*zip(*pts), "o-", label=k[5:], ms=3)
-        axes[2].set_title("eval metrics")
-        axes[2].set_xlabel("step")
-        axes[2].legend(fontsize=7)
+                ax.plot(*zip(*pts), "o-", label=k[5:], ms=3)
+        ax.set_title(f"eval ({unit})" if unit != "score" else "eval (scores)")
+        ax.set_xlabel("step")
+        ax.legend(fontsize=7, loc="best", framealpha=0.6)
     fig.tight_layout()
     fig.savefig(out, dpi=90)
     plt.close(fig)
@@ -536,7 +565,7 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
     lead = jax.process_index() == 0
     workdir.mkdir(parents=True, exist_ok=True)
     mesh = mesh or make_mesh()
-    lo, hi = _local_range(cfg, mesh)
+    lo, hi = local_range(cfg, mesh)
     cfg_dict = config_to_dict(cfg)
     cfg_dict["_config_class"] = type(cfg).__name__
     tx = make_optimizer(cfg)
@@ -552,9 +581,9 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
     t0 = time.perf_counter()
     state, abstract = create_train_state(task, cfg, tx, mesh, gex)
     sig = _tree_signature({"params": abstract.params, "batch_stats": abstract.batch_stats})
-    last_mngr, best_mngr = _managers(workdir, cfg.keep)
+    last_mngr, best_mngr = checkpoint_managers(workdir, cfg.keep)
     best_value, start = None, "scratch"
-    for step, meta, restore in _restore_newest(last_mngr, abstract, workdir / "checkpoints" / "last"):
+    for step, meta, restore in restore_newest(last_mngr, abstract, workdir / "checkpoints" / "last"):
         _check_config(meta.get("config", {}), cfg_dict, workdir / "checkpoints" / "last" / str(step))
         _check_shapes(meta.get("signature"), sig, workdir / "checkpoints" / "last" / str(step))
         restored = restore()
@@ -611,7 +640,7 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
             if not bool(m["finite"]):
                 bad = [k for k, v in m.items() if k not in ("finite",) and not np.all(np.isfinite(v))]
                 terms = ", ".join(f"{k}={float(m[k]):.4g}" for k in m if k not in ("finite",))
-                saved = _save(last_mngr, state, meta_for(state))
+                saved = save_checkpoint(last_mngr, state, meta_for(state))
                 raise NonFiniteError(f"step {step}: non-finite {', '.join(bad) or 'values'} ({terms}); the state "
                                      f"was not updated and the last good state (step {saved}) is saved in "
                                      f"{workdir / 'checkpoints' / 'last' / str(saved)}")
@@ -636,7 +665,7 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
                 bm = f"eval/{task.best_metric}" if task.best_metric else None
                 if bm and bm in ev and _is_better(ev[bm], best_value, task.best_mode):
                     best_value = ev[bm]
-                    _save(best_mngr, state, meta_for(state))
+                    save_checkpoint(best_mngr, state, meta_for(state))
             if record is not None and lead:
                 metrics_f.write(json.dumps(record) + "\n")
                 metrics_f.flush()
@@ -644,7 +673,7 @@ def train(task: Task, cfg: TrainConfig, workdir, *, mesh: Mesh | None = None, pr
                 write_curves(workdir / "metrics.jsonl", workdir / "curves.png")
             if (cfg.checkpoint_every and done % cfg.checkpoint_every == 0) or done == cfg.steps:
                 tsv = time.perf_counter()
-                _save(last_mngr, state, meta_for(state))
+                save_checkpoint(last_mngr, state, meta_for(state))
                 timing["save_s"].append(time.perf_counter() - tsv)
     finally:
         pf.close()

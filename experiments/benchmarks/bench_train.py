@@ -49,7 +49,7 @@ def bench(name, mod, overrides, steps, workdir):
     # the bare step on one batch in memory
     mesh = training.make_mesh()
     tx, sched = training.make_optimizer(cfg), training.make_schedule(cfg)
-    lo, hi = training._local_range(cfg, mesh)
+    lo, hi = training.local_range(cfg, mesh)
     batch = training.global_batch(task.data.batch(0, lo, hi), mesh, cfg.batch_size)
     state, abstract = training.create_train_state(task, cfg, tx, mesh, batch)
     step = training.make_train_step(task, tx, sched, mesh)
@@ -66,12 +66,12 @@ def bench(name, mod, overrides, steps, workdir):
     out = training.train(task, cfg, Path(workdir) / "loop", progress=False, step_fn=step)
     loop_eps = out["examples_per_s"]
     # checkpoint save / restore
-    last, _ = training._managers(Path(workdir) / "ckpt", 2)
+    last, _ = training.checkpoint_managers(Path(workdir) / "ckpt", 2)
     t0 = time.perf_counter()
-    training._save(last, state, {"step": int(jax.device_get(state.step))})
+    training.save_checkpoint(last, state, {"step": int(jax.device_get(state.step))})
     save_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    _, _, restore = next(training._restore_newest(last, abstract, Path(workdir) / "ckpt" / "checkpoints" / "last"))
+    _, _, restore = next(training.restore_newest(last, abstract, Path(workdir) / "ckpt" / "checkpoints" / "last"))
     jax.block_until_ready(restore())
     restore_s = time.perf_counter() - t0
     res = {"experiment": name, "batch_size": cfg.batch_size, "loop_examples_per_s": loop_eps,
