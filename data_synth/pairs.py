@@ -33,7 +33,8 @@ import smpl
 from data_synth.poses import on_table, sample_pose
 from smpl.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
-__all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "draw_heatmaps", "project", "sample_pair", "sample_pairs"]
+__all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "clean_heatmaps", "draw_heatmaps", "project", "sample_pair",
+           "sample_pairs"]
 
 # left/right keypoint pairs in LSP order
 FLIP_PAIRS = ((0, 5), (1, 4), (2, 3), (6, 11), (7, 10), (8, 9))
@@ -222,11 +223,40 @@ def _input_heatmaps(key, kp2d, visible, cfg: PairConfig):
 
 
 def sample_pairs(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairConfig(),
-                 batch_size: int = 256, pose_bank: jax.Array | None = None) -> dict:
-    """`batch_size` pairs from one key (split per example): `sample_pair` under `jax.vmap`, jitted."""
+                 batch_size: int = 256, pose_bank: jax.Array | None = None, chunk: int | None = None) -> dict:
+    """`batch_size` pairs from one key (split per example): `sample_pair` under `jax.vmap`, jitted.
+    `chunk`: make them `chunk` at a time (the last chunk padded), the same pairs through the
+    function a `PairStream` of that batch size has compiled already."""
     if batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-    return _sample_keys(jax.random.split(key, batch_size), model, cfg, pose_bank)
+    keys = jax.random.split(key, batch_size)
+    if chunk is None or chunk >= batch_size:
+        return _sample_keys(keys, model, cfg, pose_bank)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    pad = -batch_size % chunk
+    keys = jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (pad,) + keys.shape[1:])])
+    parts = [jax.device_get(_sample_keys(keys[i:i + chunk], model, cfg, pose_bank))
+             for i in range(0, len(keys), chunk)]
+    return jax.tree.map(lambda *xs: np.concatenate(xs)[:batch_size], *parts)
+
+
+@partial(jax.jit, static_argnums=(1,))
+def _clean(pairs: dict, cfg: PairConfig) -> jax.Array:
+    K = pairs["keypoints2d"].shape[-2]
+    return jax.vmap(lambda xy, v: draw_heatmaps(xy, v, cfg.heatmap_size, jnp.full((K,), cfg.sigma, xy.dtype)))(
+        pairs["keypoints2d"], pairs["visible"])
+
+
+def clean_heatmaps(pairs: dict, cfg: PairConfig) -> jax.Array:
+    """`[N, h, h, K]` heatmaps of the pairs' exact keypoints (`keypoints2d`, zero where not
+    `visible`), width `cfg.sigma`, amplitude 1: what `cfg` with every input augmentation off
+    (no jitter, swaps, outliers or dropout; amplitude and width ranges (1, 1)) draws. An
+    evaluation set: sample with the training config, then redraw its heatmaps clean."""
+    for k in ("keypoints2d", "visible"):
+        if k not in pairs:
+            raise ValueError(f"clean_heatmaps: pairs need {k!r}, got keys {sorted(pairs)}")
+    return _clean({"keypoints2d": jnp.asarray(pairs["keypoints2d"]), "visible": jnp.asarray(pairs["visible"])}, cfg)
 
 
 @partial(jax.jit, static_argnums=(2,))

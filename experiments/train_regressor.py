@@ -96,8 +96,11 @@ def build_task(cfg: RegressorConfig, workdir) -> Task:
     stream = ds.PairStream(body, pair_config(cfg), seed=cfg.seed, epoch_size=cfg.epoch_size,
                            batch_size=cfg.batch_size, pose_bank=bank)
     data = _FixedPairs(stream, cfg.fixed_pairs, cfg.batch_size) if cfg.fixed_pairs else stream
-    test = jax.device_get(ds.sample_pairs(jax.random.PRNGKey(cfg.eval_seed), body, pair_config(cfg, clean=True),
-                                          cfg.eval_pairs))
+    # the held-out set: pairs of its own seed through the training stream's compiled sampler,
+    # their heatmaps redrawn from the exact keypoints (the same set the clean config samples)
+    test = ds.sample_pairs(jax.random.PRNGKey(cfg.eval_seed), body, pair_config(cfg), cfg.eval_pairs,
+                           chunk=cfg.batch_size)
+    test["heatmaps"] = np.asarray(ds.clean_heatmaps(test, pair_config(cfg)))
     net = build_model(cfg)
     weights = {"vertices": cfg.w_vertices, "joints3d": cfg.w_joints3d, "keypoints2d": cfg.w_keypoints2d,
                "rotmat": cfg.w_rotmat, "betas": cfg.w_betas}

@@ -14,6 +14,12 @@ computation in the process):
 
 `experiments/benchmarks/bench_models.py --xla-options default` measures the
 difference. `compiler_options()` returns the dict for a given backend.
+
+`init_variables(model, rngs, *args)` is `model.init` under one such jit, with the
+initialisers' random numbers drawn by the classic (non-partitionable) threefry:
+Flax's many small draws lower to a graph that otherwise compiles 3-4x slower
+(HRNet-tiny: 22 s jitted, 31 s eager, 6.9 s this way). The values differ from the
+partitionable stream's, and are as random.
 """
 
 from __future__ import annotations
@@ -22,7 +28,7 @@ from typing import Any, Callable
 
 import jax
 
-__all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "jit"]
+__all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "init_variables", "jit"]
 
 CPU_COMPILER_OPTIONS: dict[str, Any] = {
     "xla_cpu_experimental_ynn_fusion_type": "",
@@ -42,3 +48,11 @@ def jit(fun: Callable, **kwargs) -> Callable:
     if opts:
         kwargs["compiler_options"] = {**opts, **(kwargs.get("compiler_options") or {})}
     return jax.jit(fun, **kwargs)
+
+
+def init_variables(model, rngs, *args, **kwargs) -> dict:
+    """`model.init(rngs, *args, **kwargs)`, jitted once, with the classic threefry (see above).
+    `rngs`: a key or a dict of keys (`{"params": k, "dropout": k2}`); `args` are arrays (traced),
+    `kwargs` are static."""
+    with jax.threefry_partitionable(False):
+        return jit(lambda r, a: model.init(r, *a, **kwargs))(rngs, args)

@@ -70,6 +70,23 @@ def test_clean_heatmap_peaks_at_the_keypoints(batch):
                 assert hms[b, :, :, k].max() > 0.6
             else:
                 assert hms[b, :, :, k].max() == 0
+    # clean_heatmaps (the regressor's held-out set) draws exactly what the clean config draws
+    np.testing.assert_allclose(np.asarray(ds.clean_heatmaps(batch, CFG)), hms, rtol=1e-6, atol=1e-7)
+    with pytest.raises(ValueError, match="pairs need 'visible'"):
+        ds.clean_heatmaps({"keypoints2d": kp}, CFG)
+
+
+def test_chunked_sampling_gives_the_same_pairs(model):
+    """sample_pairs(..., chunk=B) runs the batch-B function (compiled once here) over padded chunks."""
+    key = jax.random.PRNGKey(5)
+    got = ds.sample_pairs(key, model, CFG, 100, chunk=B)
+    keys = jax.random.split(key, 100)
+    first = ds.pairs._sample_keys(keys[:B], model, CFG, None)
+    rest = ds.pairs._sample_keys(jnp.concatenate([keys[B:], keys[:2 * B - 100]]), model, CFG, None)
+    assert got["heatmaps"].shape == (100, 64, 64, 14)
+    for k in ("keypoints2d", "betas", "heatmaps"):
+        np.testing.assert_array_equal(got[k][:B], np.asarray(first[k]))
+        np.testing.assert_array_equal(got[k][B:], np.asarray(rest[k])[:100 - B])
 
 
 def test_heatmaps_separable_gaussian_against_numpy():
