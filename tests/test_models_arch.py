@@ -84,21 +84,23 @@ def test_regressor_and_simsiam_and_fusion_shapes():
 
 
 def test_boundary_errors():
+    # the checks run at trace time: eval_shape reaches them without compiling anything
     m = M.HRNetTiny()
     with pytest.raises(ValueError, match="multiples of 32"):
-        m.init(jax.random.key(0), jnp.zeros((1, 100, 64, 3)))
+        jax.eval_shape(m.init, jax.random.key(0), jnp.zeros((1, 100, 64, 3)))
     with pytest.raises(ValueError, match=r"\[B, H, W, C\]"):
-        m.init(jax.random.key(0), jnp.zeros((64, 64, 3)))
+        jax.eval_shape(m.init, jax.random.key(0), jnp.zeros((64, 64, 3)))
     with pytest.raises(ValueError, match="multiples of 32"):
-        M.ResNet18().init(jax.random.key(0), jnp.zeros((1, 60, 64, 3)))
+        jax.eval_shape(M.ResNet18().init, jax.random.key(0), jnp.zeros((1, 60, 64, 3)))
     with pytest.raises(ValueError, match="init_pose"):
-        M.MeshRegressorTiny(init_pose=((0.0, 0.0, 0.0),)).init(jax.random.key(0), jnp.zeros((1, 64, 64, 14)))
+        jax.eval_shape(M.MeshRegressorTiny(init_pose=((0.0, 0.0, 0.0),)).init, jax.random.key(0),
+                       jnp.zeros((1, 64, 64, 14)))
     fus = M.AttentiveFusionTiny()
     with pytest.raises(ValueError, match="multiple of grid"):
-        fus.init(jax.random.key(0), jnp.zeros((1, 10, 10, 8)), jnp.zeros((1, 10, 10, 8)), jnp.zeros((1, 10, 10, 14)),
-                 jnp.zeros((1, 10, 10, 14)))
+        jax.eval_shape(fus.init, jax.random.key(0), jnp.zeros((1, 10, 10, 8)), jnp.zeros((1, 10, 10, 8)),
+                       jnp.zeros((1, 10, 10, 14)), jnp.zeros((1, 10, 10, 14)))
     with pytest.raises(ValueError, match="heatmaps"):
-        fus.init(jax.random.key(0), jnp.zeros((1, 16, 16, 8)), jnp.zeros((1, 16, 16, 8)), jnp.zeros((1, 16, 16, 14)),
-                 jnp.zeros((1, 16, 16, 13)))
+        jax.eval_shape(fus.init, jax.random.key(0), jnp.zeros((1, 16, 16, 8)), jnp.zeros((1, 16, 16, 8)),
+                       jnp.zeros((1, 16, 16, 14)), jnp.zeros((1, 16, 16, 13)))
     with pytest.raises(ValueError, match="impl"):
         M.conv2d(jnp.zeros((1, 8, 8, 2)), jnp.zeros((3, 3, 2, 2)), impl="winograd")

@@ -1,0 +1,100 @@
+"""The keypoint experiments end to end on a tiny rendered SLP tree, chained as in the paper:
+SimSiam pretraining, the depth detector started from it and an RGB detector, then the
+fusion classifier over both. Each `smoke` config runs through its script's `main` and
+writes metrics.jsonl, curves.png and checkpoints; over 200 steps on a fixed tiny dataset
+each loss falls."""
+
+import contextlib
+import io
+import json
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import smpl
+from data_synth import scene as S
+from data_synth.slp import write_slp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from experiment_checks import LONG, check_run, falls, rows, script  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def slp_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("slp")
+    # two training subjects and one test subject (danaLab 91-102 is the test split)
+    write_slp(root, smpl.load("open"), [1, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False)
+    return root
+
+
+@pytest.fixture(scope="module")
+def ssl_run(slp_root, tmp_path_factory):
+    wd = tmp_path_factory.mktemp("ssl")
+    assert script("pretrain_simsiam").main(["--config", "smoke", "--workdir", str(wd), "--set",
+                                            f"data_root={slp_root}", *LONG, "--set", "lr=0.05"]) == 0
+    return wd
+
+
+@pytest.fixture(scope="module")
+def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
+    """A depth detector started from the SimSiam backbone, and an RGB detector."""
+    mod = script("train_keypoints")
+    out, logs = {}, {}
+    for modality in ("depth", "rgb"):
+        wd = tmp_path_factory.mktemp(f"kp_{modality}")
+        # the RGB detector only feeds the fusion test: a short run (one modality shows the loss falling)
+        extra = ["--set", f"init={ssl_run}"] if modality == "depth" else ["--set", "steps=20", "--set",
+                                                                           "checkpoint_every=10",
+                                                                           "--set", "eval_every=10"]
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err):
+            assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"data_root={slp_root}",
+                             "--set", f"modality={modality}", *LONG, *extra]) == 0
+        out[modality], logs[modality] = wd, err.getvalue()
+    return out, logs
+
+
+def test_train_keypoints_smoke_writes_its_outputs_and_the_loss_falls(keypoint_runs):
+    runs, _ = keypoint_runs
+    for modality, wd in runs.items():
+        n = 200 if modality == "depth" else 20
+        loss = check_run(wd, n, ("mpjpe_px", "pck03", "mpjpe_px/uncover", "mpjpe_px/cover2"))
+        if modality == "depth":
+            falls(loss, 0.5)
+        assert (wd / "checkpoints" / "best").is_dir()
+        assert json.loads((wd / "config.json").read_text())["modality"] == modality
+
+
+def test_simsiam_smoke_and_its_backbone_in_the_depth_detector(ssl_run, keypoint_runs):
+    wd = ssl_run
+    r = rows(wd)
+    assert [x["step"] for x in r] == list(range(1, 201))
+    falls(np.array([x["loss"] for x in r]), 0.3)
+    assert all(0 <= x["z_std"] <= 1 for x in r)
+    assert (wd / "backbone.npz").is_file() and (wd / "curves.png").stat().st_size > 1000
+    assert str(200) in {p.name for p in (wd / "checkpoints" / "last").iterdir()}
+    # train_keypoints --set init=<simsiam run> moved the backbone with transfer_params and printed the report
+    log = keypoint_runs[1]["depth"]
+    assert "init from" in log and "matched" in log and "missing" in log and "params/head" in log
+    assert "initialised from another run" in log
+    m = re.search(r"matched (\d+), shape mismatch (\d+)", log)
+    assert m and int(m.group(1)) > 20 and int(m.group(2)) == 0
+
+
+def test_train_fusion_smoke(keypoint_runs, tmp_path):
+    keypoint_runs = keypoint_runs[0]
+    mod = script("train_fusion")
+    wd = tmp_path / "fusion"
+    assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"rgb_run={keypoint_runs['rgb']}",
+                     "--set", f"depth_run={keypoint_runs['depth']}", *LONG]) == 0
+    loss = check_run(wd, 200, ("mpjpe_px", "rgb_mpjpe_px", "depth_mpjpe_px", "accuracy", "mpjpe_px/cover1"))
+    falls(loss, 0.3)
+    ev = rows(wd)[-1]
+    # the fused error lies within the two branches' errors' range... or better (never worse than both)
+    assert ev["eval/mpjpe_px"] <= max(ev["eval/rgb_mpjpe_px"], ev["eval/depth_mpjpe_px"]) + 1e-3
+    # wrong detector for a branch: a clear error
+    assert mod.main(["--config", "smoke", "--workdir", str(tmp_path / "bad"), "--set",
+                     f"rgb_run={keypoint_runs['depth']}", "--set", f"depth_run={keypoint_runs['depth']}"]) == 2

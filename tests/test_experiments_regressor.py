@@ -1,0 +1,106 @@
+"""The mesh regressor's experiment end to end (smoke config through its script, the loss
+falls over 200 steps), every term of its loss against a numpy SMPL, and the experiment
+scripts' errors."""
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import smpl
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from experiment_checks import LONG, check_run, falls, rows, script  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def small_body(tmp_path_factory):
+    from smpl.testing import random_model
+
+    return str(smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path_factory.mktemp("body") / "b.npz"))
+
+
+def test_train_regressor_smoke(small_body, tmp_path):
+    mod = script("train_regressor")
+    wd = tmp_path / "reg"
+    assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"body_model={small_body}", *LONG,
+                     "--set", "fixed_pairs=32", "--set", "lr=2e-3"]) == 0
+    loss = check_run(wd, 200, ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"))
+    falls(loss, 0.5)
+    for k in ("vertices", "joints3d", "keypoints2d", "rotmat", "betas"):
+        assert k in rows(wd)[-1]
+
+
+def test_regressor_losses_against_numpy(small_model, small_arrays, rng):
+    """Every term of the regressor's loss, the vertex term included, against a numpy SMPL."""
+    import jax.numpy as jnp
+    from scipy.spatial.transform import Rotation
+
+    from numpy_smpl import smpl_forward as numpy_forward
+    from patient_jax.losses import regressor_losses, weak_perspective
+
+    B = 3
+    rot_p = Rotation.random(B * 24, random_state=1).as_matrix().reshape(B, 24, 3, 3).astype(np.float32)
+    rot_t = Rotation.random(B * 24, random_state=2).as_matrix().reshape(B, 24, 3, 3).astype(np.float32)
+    bp, bt = rng.normal(size=(B, 10)).astype(np.float32), rng.normal(size=(B, 10)).astype(np.float32)
+    cam = np.array([[0.9, 0.01, -0.02]] * B, np.float32)
+    kp2 = rng.uniform(0, 63, size=(B, 14, 2)).astype(np.float32)
+    vis = (rng.uniform(size=(B, 14)) > 0.2).astype(np.float32)
+    w = {"vertices": 1.0, "joints3d": 2.0, "keypoints2d": 0.5, "rotmat": 0.1, "betas": 0.01}
+    total, terms = regressor_losses(small_model, {"rotmat": jnp.asarray(rot_p), "betas": jnp.asarray(bp),
+                                                  "cam": jnp.asarray(cam)},
+                                    {"rotmat": rot_t, "betas": bt, "keypoints2d": kp2, "visible": vis}, w, 64)
+    vp, jp, vt, jt = [], [], [], []
+    for i in range(B):
+        v, j = numpy_forward(small_arrays, bp[i], Rotation.from_matrix(rot_p[i]).as_rotvec())
+        vp.append(v - j[:1]), jp.append(j - j[:1])
+        v, j = numpy_forward(small_arrays, bt[i], Rotation.from_matrix(rot_t[i]).as_rotvec())
+        vt.append(v - j[:1]), jt.append(j - j[:1])
+    vp, jp, vt, jt = map(np.stack, (vp, jp, vt, jt))
+    np.testing.assert_allclose(terms["vertices"], np.mean(np.sum((vp - vt) ** 2, -1)), rtol=1e-4)
+    np.testing.assert_allclose(terms["joints3d"], np.mean(np.sum((jp - jt) ** 2, -1)), rtol=1e-4)
+    np.testing.assert_allclose(terms["rotmat"], np.mean((rot_p - rot_t) ** 2), rtol=1e-5)
+    np.testing.assert_allclose(terms["betas"], np.mean((bp - bt) ** 2), rtol=1e-5)
+    import smpl as S
+
+    kp = np.asarray(S.keypoints(small_model, S.forward(small_model, bp, rot_p)))
+    kp = kp - np.asarray(S.forward(small_model, bp, rot_p).joints)[:, :1]
+    n = cam[:, None, :1] * (kp[..., :2] + cam[:, None, 1:])
+    p2 = (n + 1) / 2 * 64 - 0.5
+    np.testing.assert_allclose(np.asarray(weak_perspective(kp, cam, 64)), p2, rtol=1e-5, atol=1e-4)
+    d2 = np.sum(((p2 - kp2) * 2 / 64) ** 2, -1)
+    np.testing.assert_allclose(terms["keypoints2d"], np.sum(d2 * vis) / vis.sum(), rtol=1e-4)
+    np.testing.assert_allclose(total, sum(w[k] * float(terms[k]) for k in w), rtol=1e-5)
+    # the vertex-free fast path gives the same other terms
+    w0 = {**w, "vertices": 0.0}
+    _, t0 = regressor_losses(small_model, {"rotmat": jnp.asarray(rot_p), "betas": jnp.asarray(bp),
+                                           "cam": jnp.asarray(cam)},
+                             {"rotmat": rot_t, "betas": bt, "keypoints2d": kp2, "visible": vis}, w0, 64)
+    for k in ("joints3d", "keypoints2d", "rotmat", "betas"):
+        np.testing.assert_allclose(t0[k], terms[k], rtol=1e-4)
+    assert float(t0["vertices"]) == 0.0
+
+
+def test_errors_are_clear(tmp_path, capsys):
+    kp = script("train_keypoints")
+    assert kp.main(["--config", "smoke", "--workdir", str(tmp_path / "a"), "--set", f"data_root={tmp_path}/none"]) == 2
+    err = capsys.readouterr().err
+    assert "patient-jax synth-slp" in err and "real SLP" in err
+    assert kp.main(["--config", "smoke", "--workdir", str(tmp_path / "a"), "--set", "modalty=rgb"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'modalty'" in err and "modality" in err and "data_root" in err
+    assert kp.main(["--config", "huge", "--workdir", str(tmp_path / "a")]) == 2
+    assert "smoke, cpu or paper" in capsys.readouterr().err
+    assert kp.main(["--config", "smoke", "--workdir", str(tmp_path / "a"), "--set", "modality=ir"]) == 2
+    assert "modality must be 'rgb' or 'depth'" in capsys.readouterr().err
+    ss = script("pretrain_simsiam")
+    assert ss.main(["--config", "smoke", "--workdir", str(tmp_path / "b"), "--set", f"data_root={tmp_path}/x"]) == 2
+    assert "patient-jax synth-slp" in capsys.readouterr().err
+    fu = script("train_fusion")
+    assert fu.main(["--config", "smoke", "--workdir", str(tmp_path / "c"), "--set", f"rgb_run={tmp_path}/no"]) == 2
+    assert "train_keypoints.py" in capsys.readouterr().err
+    for name in ("train_keypoints", "pretrain_simsiam", "train_fusion", "train_regressor"):
+        mod = script(name)
+        for v in ("smoke", "cpu", "paper"):
+            assert mod.get_config(v).steps >= 1
