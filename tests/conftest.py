@@ -31,3 +31,18 @@ def small_model(small_arrays):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+# pytest-xdist (`--dist loadfile --no-loadscope-reorder`, see pyproject.toml) hands whole files
+# to the workers in collection order. The slowest files go first, so that neither worker is
+# left alone with a long one at the end (xdist's own reordering, by test count, would send
+# these few-but-long files last).
+_SLOWEST_FIRST = ("test_experiments_keypoints.py", "test_experiments_regressor.py", "test_synth_pairs.py",
+                  "test_training.py", "test_models_train.py", "test_smpl_forward.py", "test_scene.py",
+                  "test_conventions.py", "test_models_arch.py", "test_open_model.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {name: i for i, name in enumerate(_SLOWEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept inside
+
