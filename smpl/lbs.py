@@ -104,14 +104,29 @@ def _mat3_vec(a: jax.Array, v: jax.Array) -> jax.Array:
 
 def _chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array):
     """rot [3, 3, J, n] local rotations, j_rest [3, J, n] rest joints ->
-    global rotations [3, 3, J, n] and posed joints [3, J, n]."""
-    g_rot = [rot[:, :, 0]]
-    g_pos = [j_rest[:, 0]]
-    for j in range(1, len(parents)):
-        p = parents[j]
-        g_rot.append(_mat3(g_rot[p], rot[:, :, j]))
-        g_pos.append(g_pos[p] + _mat3_vec(g_rot[p], j_rest[:, j] - j_rest[:, p]))
-    return jnp.stack(g_rot, axis=2), jnp.stack(g_pos, axis=1)
+    global rotations [3, 3, J, n] and posed joints [3, J, n].
+
+    A `lax.scan` over the joints in order (each parent comes before its children), the
+    parent's transform read from the carry by index: XLA compiles one joint's step instead
+    of J unrolled ones. Its gradient compiles in about a tenth of the time of the unrolled
+    chain's (1.8 s against 15.5 s on 2 CPU cores), and runs as fast."""
+    J = len(parents)
+    par = np.asarray(parents[1:], np.int32)
+    assert np.all(par < np.arange(1, J)), "parents must precede their children"
+    n = rot.shape[-1]
+    rel = jnp.moveaxis(j_rest[:, 1:] - j_rest[:, par], 1, 0)  # [J-1, 3, n] bone vectors
+    g_rot = jnp.zeros((J, 3, 3, n), rot.dtype).at[0].set(rot[:, :, 0])
+    g_pos = jnp.zeros((J, 3, n), rot.dtype).at[0].set(j_rest[:, 0])
+
+    def step(carry, x):
+        g_rot, g_pos = carry
+        j, p, r, d = x
+        gp = g_rot[p]
+        return (g_rot.at[j].set(_mat3(gp, r)), g_pos.at[j].set(g_pos[p] + _mat3_vec(gp, d))), None
+
+    xs = (jnp.arange(1, J, dtype=jnp.int32), jnp.asarray(par), jnp.moveaxis(rot[:, :, 1:], 2, 0), rel)
+    (g_rot, g_pos), _ = jax.lax.scan(step, (g_rot, g_pos), xs)
+    return jnp.moveaxis(g_rot, 0, 2), jnp.moveaxis(g_pos, 0, 1)
 
 
 def _local_rotations(pose: jax.Array, num_joints: int, n: int, batch: tuple[int, ...], dtype) -> jax.Array:
