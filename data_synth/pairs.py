@@ -31,6 +31,7 @@ import numpy as np
 
 import smpl
 from data_synth.poses import on_table, sample_pose
+from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 __all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "clean_heatmaps", "draw_heatmaps", "project", "sample_pair",
@@ -110,13 +111,12 @@ def draw_heatmaps(xy: jax.Array, visible: jax.Array, size: int, sigma: jax.Array
     return jnp.einsum("kh,kw->hwk", gy * amp[:, None], gx)
 
 
-def _camera(key, cfg: PairConfig):
-    """World (table) -> camera rotation [3, 3] and the camera centre [3]."""
-    k1, k2 = jax.random.split(key)
-    height = jax.random.uniform(k1, minval=cfg.cam_height[0], maxval=cfg.cam_height[1])
+def _camera(d: Draws, cfg: PairConfig):
+    """World (table) -> camera rotation [3, 3] and the camera centre [3] (4 draws from `d`)."""
+    height = d.uniform((), cfg.cam_height[0], cfg.cam_height[1])
     # looking straight down: camera x = world +X, camera y = world +Z, camera z = world -Y
     r_down = jnp.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
-    tilt = jax.random.uniform(k2, (3,), minval=-cfg.max_tilt, maxval=cfg.max_tilt)
+    tilt = d.uniform((3,), -cfg.max_tilt, cfg.max_tilt)
     r = axis_angle_to_matrix(tilt) @ r_down
     centre = jnp.array([0.0, 1.0, 0.0]) * height
     return r, centre
@@ -145,29 +145,30 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
     """
     if not model.keypoints:
         raise ValueError("sample_pair: the body model has no keypoint regressor")
-    ks = jax.random.split(key, 16)
+    ks = jax.random.split(key, 4)
+    d = Draws(ks[3], 2 + cfg.num_betas + 3 + 4 + 3, model.v_template.dtype)  # one threefry call (data_synth.rng)
     dtype = model.v_template.dtype
     # pose
     sp = sample_pose(ks[0], lying_probs=cfg.lying_probs)
     pose, rotmat, lying = sp["pose"], sp["rotmat"], sp["lying"]
     if pose_bank is not None:
         bank = jnp.asarray(pose_bank, dtype)
-        i = jax.random.randint(ks[1], (), 0, bank.shape[0])
-        use_bank = jax.random.uniform(ks[2]) < cfg.bank_ratio
-        bank_pose = on_table(ks[3], bank[i])
+        i = d.randint((), 0, bank.shape[0])
+        use_bank = d.bernoulli(cfg.bank_ratio)
+        bank_pose = on_table(ks[1], bank[i])
         pose = jnp.where(use_bank, bank_pose, pose)
         rotmat = jnp.where(use_bank, axis_angle_to_matrix(bank_pose), rotmat)
         lying = jnp.where(use_bank, -1, lying)
-    betas = cfg.betas_sigma * jax.random.normal(ks[4], (cfg.num_betas,), dtype)
+    betas = cfg.betas_sigma * d.normal((cfg.num_betas,), dtype)
     betas = betas[: model.num_betas]
     # place the body: pelvis above the table, shifted on it (translation is additive)
     j0, kp0 = smpl.joints_and_keypoints(model, betas, rotmat)
-    shift = jax.random.uniform(ks[5], (2,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.table_shift)
-    ph = jax.random.uniform(ks[6], minval=cfg.pelvis_height[0], maxval=cfg.pelvis_height[1])
+    shift = d.uniform((2,), -1.0, 1.0) * jnp.asarray(cfg.table_shift)
+    ph = d.uniform((), cfg.pelvis_height[0], cfg.pelvis_height[1])
     transl = jnp.array([shift[0], ph, shift[1]]) - j0[0]
     joints_w, kp_w = j0 + transl, kp0 + transl
     # camera
-    r, centre = _camera(ks[7], cfg)
+    r, centre = _camera(d, cfg)
     t = -r @ centre
     joints_c = joints_w @ r.T + t
     kp_c = kp_w @ r.T + t
@@ -180,8 +181,8 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
     lo = jnp.min(uv, axis=0)
     hi = jnp.max(uv, axis=0)
     side = cfg.crop_padding * jnp.max(hi - lo)
-    side = side * jax.random.uniform(ks[8], minval=1 - cfg.crop_scale_jitter, maxval=1 + cfg.crop_scale_jitter)
-    centre_px = (lo + hi) / 2 + jax.random.uniform(ks[9], (2,), minval=-1.0, maxval=1.0) * cfg.crop_shift_jitter * side
+    side = side * d.uniform((), 1 - cfg.crop_scale_jitter, 1 + cfg.crop_scale_jitter)
+    centre_px = (lo + hi) / 2 + d.uniform((2,), -1.0, 1.0) * cfg.crop_shift_jitter * side
     hm = cfg.heatmap_size
     s = hm / side  # image px -> heatmap px
     # pixel-centre convention: heatmap px p covers image [x0 + p / s - 0.5 / s, ...]
@@ -194,31 +195,32 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
                keypoints3d=kp_c, keypoints2d=kp2d, visible=visible, cam_K=k_crop, cam_R=r, cam_t=t,
                transl=transl, lying=lying, box=jnp.concatenate([x0, side[None]]).astype(dtype))
     if cfg.heatmaps:
-        out["heatmaps"] = _input_heatmaps(ks[10], kp2d, visible, cfg)
+        out["heatmaps"] = _input_heatmaps(ks[2], kp2d, visible, cfg)
     return out
 
 
 def _input_heatmaps(key, kp2d, visible, cfg: PairConfig):
     """Heatmaps of augmented keypoints (what a real detector's mistakes look like)."""
-    ks = jax.random.split(key, 8)
     K = kp2d.shape[0]
-    xy = kp2d + jax.random.uniform(ks[0], kp2d.shape, minval=-1.0, maxval=1.0) * cfg.jitter_px
+    d = Draws(key, 2 * K + len(FLIP_PAIRS) + 2 * K + 2 * K + 3 * K)  # one threefry call (data_synth.rng)
+    xy = kp2d + d.uniform(kp2d.shape, -1.0, 1.0) * cfg.jitter_px
     # left/right swaps, per pair
-    swap = jax.random.uniform(ks[1], (len(FLIP_PAIRS),)) < cfg.swap_prob
+    swap = d.bernoulli(cfg.swap_prob, (len(FLIP_PAIRS),))
     perm = jnp.arange(K)
     for n, (a, b) in enumerate(FLIP_PAIRS):
         perm = perm.at[a].set(jnp.where(swap[n], b, perm[a])).at[b].set(jnp.where(swap[n], a, perm[b]))
     xy, vis = xy[perm], visible[perm]
     # outliers: onto another keypoint, plus noise
-    out_mask = jax.random.uniform(ks[2], (K,)) < cfg.outlier_prob
-    other = jax.random.randint(ks[3], (K,), 0, K)
-    noise = jax.random.normal(ks[4], (K, 2)) * 2.0 * cfg.sigma
+    out_mask = d.bernoulli(cfg.outlier_prob, (K,))
+    other = d.randint((K,), 0, K)
+    noise = d.normal((K, 2), xy.dtype) * 2.0 * cfg.sigma
     xy = jnp.where(out_mask[:, None], kp2d[other] + noise, xy)
     vis = jnp.where(out_mask, visible[other], vis)
     # dropout
-    vis = vis * (jax.random.uniform(ks[5], (K,)) >= cfg.dropout_prob)
-    amp = jax.random.uniform(ks[6], (K,), minval=cfg.amplitude_range[0], maxval=cfg.amplitude_range[1])
-    sig = cfg.sigma * jax.random.uniform(ks[7], (K,), minval=cfg.sigma_range[0], maxval=cfg.sigma_range[1])
+    vis = vis * ~d.bernoulli(cfg.dropout_prob, (K,))
+    amp = d.uniform((K,), cfg.amplitude_range[0], cfg.amplitude_range[1])
+    sig = cfg.sigma * d.uniform((K,), cfg.sigma_range[0], cfg.sigma_range[1])
+    assert d.used == 9 * K + len(FLIP_PAIRS)
     return draw_heatmaps(xy, vis, cfg.heatmap_size, sig, amp)
 
 

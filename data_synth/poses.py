@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
+from data_synth.rng import Draws
 from smpl.model import SMPL_JOINT_NAMES as NAMES
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -151,11 +152,11 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
     frame), `rotmat [J, 3, 3]` the same as matrices, `euler [J, 3]` the local joint angles it was made from (row 0
     unused), `lying`, `arms_left`, `arms_right`, `legs` category indices.
     """
-    ks = jax.random.split(key, 10)
-    lying = jax.random.choice(ks[0], len(LYING), p=jnp.asarray(lying_probs))
-    arm_l = jax.random.choice(ks[1], len(ARMS), p=jnp.asarray(arm_probs))
-    arm_r = jnp.where(jax.random.uniform(ks[2]) < 0.7, arm_l, jax.random.choice(ks[3], len(ARMS), p=jnp.asarray(arm_probs)))
-    legs = jax.random.choice(ks[4], len(LEGS), p=jnp.asarray(leg_probs))
+    d = Draws(key, 81)  # one threefry call for every draw (see data_synth.rng)
+    lying = d.choice(lying_probs)
+    arm_l = d.choice(arm_probs)
+    arm_r = jnp.where(d.bernoulli(0.7), arm_l, d.choice(arm_probs))
+    legs = d.choice(leg_probs)
     lim = jnp.asarray(joint_limits())
     arm_t, leg_t = jnp.asarray(_ARM_TABLE), jnp.asarray(_LEG_TABLE)
     rng = jnp.where(jnp.asarray(_LEFT)[:, None, None], arm_t[arm_l], arm_t[arm_r])
@@ -167,15 +168,16 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
                     & (jnp.arange(24) != _J["R_Shoulder"])[:, None, None]
                     & (jnp.arange(24) != _J["R_Elbow"])[:, None, None],
                     base, rng)
-    u = jax.random.uniform(ks[5], (24, 3))
+    u = d.take((24, 3))
     ang = rng[..., 0] + u * (rng[..., 1] - rng[..., 0])
     # head turned: yaw shared by neck and head
-    turn = jax.random.uniform(ks[6], minval=-_HEAD_TURN, maxval=_HEAD_TURN)
+    turn = d.uniform((), -_HEAD_TURN, _HEAD_TURN)
     ang = ang.at[_J["Neck"], 1].add(0.4 * turn).at[_J["Head"], 1].add(0.6 * turn)
     ang = jnp.clip(ang, lim[..., 0], lim[..., 1])  # keep within the joint limits
     rot = euler_to_matrix(ang)
-    yaw = jax.random.uniform(ks[7], minval=-max_yaw, maxval=max_yaw)
-    tilt = jax.random.uniform(ks[8], (2,), minval=-max_tilt, maxval=max_tilt)
+    yaw = d.uniform((), -max_yaw, max_yaw)
+    tilt = d.uniform((2,), -max_tilt, max_tilt)
+    assert d.used == 81
     jitter = axis_angle_to_matrix(jnp.array([tilt[0], yaw, tilt[1]]))
     root = jitter @ _lying_orientation(lying)
     rot = rot.at[0].set(root)
@@ -188,10 +190,10 @@ def on_table(key: jax.Array, pose: ArrayLike, max_yaw: float = 0.15, max_tilt: f
     rotations are kept, its global orientation replaced by a sampled supine or
     lateral one (60/20/20) with yaw and tilt jitter."""
     pose = jnp.asarray(pose).reshape(24, 3)
-    k1, k2, k3 = jax.random.split(key, 3)
-    cat = jax.random.choice(k1, 3, p=jnp.array([0.6, 0.2, 0.2]))
-    yaw = jax.random.uniform(k2, minval=-max_yaw, maxval=max_yaw)
-    tilt = jax.random.uniform(k3, (2,), minval=-max_tilt, maxval=max_tilt)
+    d = Draws(key, 4)
+    cat = d.choice(jnp.array([0.6, 0.2, 0.2]))
+    yaw = d.uniform((), -max_yaw, max_yaw)
+    tilt = d.uniform((2,), -max_tilt, max_tilt)
     root = axis_angle_to_matrix(jnp.array([tilt[0], yaw, tilt[1]])) @ _lying_orientation(cat)
     return pose.at[0].set(matrix_to_axis_angle(root))
 

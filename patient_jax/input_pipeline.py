@@ -38,6 +38,7 @@ import numpy as np
 from tqdm import tqdm
 
 from data_synth.pairs import FLIP_PAIRS, draw_heatmaps
+from data_synth.rng import Draws
 from patient_jax.datasets import COVERS, DepthFolder, SLPDataset, crop_example
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "network_rgb", "network_depth", "input_to_heatmap", "AugConfig",
@@ -115,11 +116,10 @@ def augment_keypoints(key: jax.Array, ex: dict, cfg: AugConfig) -> dict:
     if not cfg.enabled:
         return ex
     S = img.shape[0]
-    ks = jax.random.split(key, 8)
-    ang = jnp.where(jax.random.uniform(ks[0]) < cfg.rotation_prob,
-                    jax.random.uniform(ks[1], minval=-cfg.rotation, maxval=cfg.rotation), 0.0) * jnp.pi / 180
-    sc = jax.random.uniform(ks[2], minval=1 - cfg.scale, maxval=1 + cfg.scale)
-    flip = jax.random.uniform(ks[3]) < cfg.flip_prob
+    d = Draws(key, 7)  # one threefry call for every draw (data_synth.rng)
+    ang = jnp.where(d.bernoulli(cfg.rotation_prob), d.uniform((), -cfg.rotation, cfg.rotation), 0.0) * jnp.pi / 180
+    sc = d.uniform((), 1 - cfg.scale, 1 + cfg.scale)
+    flip = d.bernoulli(cfg.flip_prob)
     c = (S - 1) / 2.0
     ca, sa = jnp.cos(ang) * sc, jnp.sin(ang) * sc
     # forward map (crop px -> augmented px): flip, then rotate and scale about the centre
@@ -134,9 +134,9 @@ def augment_keypoints(key: jax.Array, ex: dict, cfg: AugConfig) -> dict:
     xy2 = jnp.where(flip, xy2[perm], xy2)
     vis2 = jnp.where(flip, vis[perm], vis)
     if img.shape[-1] == 3:
-        b = jax.random.uniform(ks[4], minval=1 - cfg.brightness, maxval=1 + cfg.brightness)
-        ct = jax.random.uniform(ks[5], minval=1 - cfg.contrast, maxval=1 + cfg.contrast)
-        st = jax.random.uniform(ks[6], minval=1 - cfg.saturation, maxval=1 + cfg.saturation)
+        b = d.uniform((), 1 - cfg.brightness, 1 + cfg.brightness)
+        ct = d.uniform((), 1 - cfg.contrast, 1 + cfg.contrast)
+        st = d.uniform((), 1 - cfg.saturation, 1 + cfg.saturation)
         grey = jnp.mean(out, -1, keepdims=True)
         out = grey + (out - grey) * st
         out = (out - out.mean()) * ct + out.mean()

@@ -30,6 +30,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from data_synth.rng import Draws
 from patient_jax.models.layers import batch_norm, BatchNorm
 
 __all__ = ["SimSiam", "simsiam_loss", "DepthAugConfig", "augment_depth", "augment_depth_batch"]
@@ -144,19 +145,20 @@ def augment_depth(key: jax.Array, depth: ArrayLike, cfg: DepthAugConfig = DepthA
         raise ValueError(f"augment_depth: expected depth [H, W] or [H, W, 1], got {tuple(d.shape)}")
     H, W = d.shape
     Ho, Wo = cfg.out_size or (H, W)
-    ks = jax.random.split(key, 16)
-    u = lambda k, lo_hi, shape=(): jax.random.uniform(k, shape, minval=lo_hi[0], maxval=lo_hi[1])  # noqa: E731
+    # every draw from one threefry call (each jax.random call is a kernel of its own to compile)
+    dr = Draws(key, 17 + 2 * Ho * Wo)
+    u = lambda lo_hi, shape=(): dr.uniform(shape, lo_hi[0], lo_hi[1])  # noqa: E731
     # random resized crop (box in input px, then bilinear resampling of valid pixels)
-    area = u(ks[0], cfg.crop_scale) * H * W
-    log_r = u(ks[1], (jnp.log(cfg.crop_ratio[0]), jnp.log(cfg.crop_ratio[1])))
+    area = u(cfg.crop_scale) * H * W
+    log_r = u((jnp.log(cfg.crop_ratio[0]), jnp.log(cfg.crop_ratio[1])))
     r = jnp.exp(log_r)
     cw = jnp.clip(jnp.sqrt(area * r), 1.0, W)
     ch = jnp.clip(jnp.sqrt(area / r), 1.0, H)
-    x0 = jax.random.uniform(ks[2]) * (W - cw)
-    y0 = jax.random.uniform(ks[3]) * (H - ch)
+    x0 = dr.take() * (W - cw)
+    y0 = dr.take() * (H - ch)
     ys = y0 + (jnp.arange(Ho) + 0.5) * ch / Ho - 0.5
     xs = x0 + (jnp.arange(Wo) + 0.5) * cw / Wo - 0.5
-    flip = jax.random.uniform(ks[4]) < cfg.flip_prob
+    flip = dr.bernoulli(cfg.flip_prob)
     xs = jnp.where(flip, xs[::-1], xs)
     yy, xx = jnp.meshgrid(ys, xs, indexing="ij")
     valid = (d > 0).astype(jnp.float32)
@@ -166,24 +168,24 @@ def augment_depth(key: jax.Array, depth: ArrayLike, cfg: DepthAugConfig = DepthA
     out = jnp.where(out_valid, num / jnp.where(out_valid, den, 1.0), 0.0)
     v = out_valid.astype(jnp.float32)
     # depth scale and offset, noise (valid pixels only)
-    out = out * u(ks[5], cfg.scale_range) + u(ks[6], cfg.offset_range)
-    noisy = jax.random.uniform(ks[7]) < cfg.noise_prob
-    out = out + jnp.where(noisy, cfg.noise_std, 0.0) * jax.random.normal(ks[8], out.shape)
+    out = out * u(cfg.scale_range) + u(cfg.offset_range)
+    noisy = dr.bernoulli(cfg.noise_prob)
+    out = out + jnp.where(noisy, cfg.noise_std, 0.0) * dr.normal(out.shape)
     # blur
-    sigma = u(ks[9], cfg.blur_sigma)
-    out = jnp.where(jax.random.uniform(ks[10]) < cfg.blur_prob, _masked_blur(out, v, sigma), out)
+    sigma = u(cfg.blur_sigma)
+    out = jnp.where(dr.bernoulli(cfg.blur_prob), _masked_blur(out, v, sigma), out)
     # random erasing: one rectangle set missing
-    ea = u(ks[11], cfg.erase_area) * Ho * Wo
-    er = jnp.exp(u(ks[12], (jnp.log(0.3), jnp.log(3.3))))
+    ea = u(cfg.erase_area) * Ho * Wo
+    er = jnp.exp(u((jnp.log(0.3), jnp.log(3.3))))
     ew, eh = jnp.minimum(jnp.sqrt(ea * er), Wo), jnp.minimum(jnp.sqrt(ea / er), Ho)
-    e0 = jax.random.uniform(ks[13], (2,)) * jnp.array([Wo - ew, Ho - eh])
+    e0 = dr.take((2,)) * jnp.array([Wo - ew, Ho - eh])
     gy, gx = jnp.meshgrid(jnp.arange(Ho), jnp.arange(Wo), indexing="ij")
     in_rect = (gx >= e0[0]) & (gx < e0[0] + ew) & (gy >= e0[1]) & (gy < e0[1] + eh)
-    erase = (jax.random.uniform(ks[14]) < cfg.erase_prob) & in_rect
+    erase = dr.bernoulli(cfg.erase_prob) & in_rect
     # missing-pixel holes
-    kh1, kh2, kh3 = jax.random.split(ks[15], 3)
-    frac = jnp.where(jax.random.uniform(kh1) < cfg.hole_prob, u(kh2, cfg.hole_fraction), 0.0)
-    holes = jax.random.uniform(kh3, (Ho, Wo)) < frac
+    frac = jnp.where(dr.bernoulli(cfg.hole_prob), u(cfg.hole_fraction), 0.0)
+    holes = dr.take((Ho, Wo)) < frac
+    assert dr.used == 17 + 2 * Ho * Wo
     keep = out_valid & ~erase & ~holes & (out > 0)
     return jnp.where(keep, out, 0.0)[..., None]
 
