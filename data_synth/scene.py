@@ -40,10 +40,11 @@ import numpy as np
 import smpl
 from data_synth import render
 from data_synth.poses import sample_pose
+from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix
 
-__all__ = ["COVERS", "COVERAGE", "MATERIALS", "SceneConfig", "sample_subject", "sample_scene", "render_scene",
-           "render_scenes", "scene_geometry", "body_materials", "plane_homography"]
+__all__ = ["COVERS", "COVERAGE", "MATERIALS", "SceneConfig", "sample_subject", "sample_scene", "sample_scenes",
+           "render_scene", "render_scenes", "scene_geometry", "body_materials", "plane_homography"]
 
 COVERS = ("uncover", "cover1", "cover2")
 COVERAGE = ("half", "three_quarter", "full")
@@ -206,36 +207,37 @@ def plane_homography(K, R, t) -> np.ndarray:
 
 # ---------------------------------------------------------------- sampling
 
+@partial(jax.jit, static_argnames=("cfg",))  # jitted: run eagerly, every op would compile apart
 def sample_subject(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = SceneConfig()) -> dict:
     """Betas and looks of one subject: `betas [S]`, colours (linear RGB) of skin,
     hair, gown, pants, and `long_sleeves`."""
-    ks = jax.random.split(key, 8)
-    betas = cfg.betas_sigma * jax.random.normal(ks[0], (model.num_betas,))
+    d = Draws(key, model.num_betas + 9)  # one threefry call for every draw (data_synth.rng)
+    betas = cfg.betas_sigma * d.normal((model.num_betas,))
     light, dark = jnp.array([0.85, 0.62, 0.5]), jnp.array([0.28, 0.16, 0.1])
-    skin = light + jax.random.uniform(ks[1]) * (dark - light)
-    hair = jnp.array([0.05, 0.04, 0.03]) + jax.random.uniform(ks[2]) * jnp.array([0.5, 0.4, 0.25])
-    gown = jax.random.uniform(ks[3], (3,), minval=0.1, maxval=0.85)
-    pants = jax.random.uniform(ks[4], (3,), minval=0.05, maxval=0.6)
-    return dict(betas=betas, skin=skin, hair=hair, gown=gown, pants=pants,
-                long_sleeves=jax.random.uniform(ks[5]) < 0.5)
+    skin = light + d.take() * (dark - light)
+    hair = jnp.array([0.05, 0.04, 0.03]) + d.take() * jnp.array([0.5, 0.4, 0.25])
+    gown = d.uniform((3,), 0.1, 0.85)
+    pants = d.uniform((3,), 0.05, 0.6)
+    return dict(betas=betas, skin=skin, hair=hair, gown=gown, pants=pants, long_sleeves=d.bernoulli(0.5))
 
 
-def _camera(key, cfg: SceneConfig):
-    ks = jax.random.split(key, 4)
-    height = jax.random.uniform(ks[0], minval=cfg.cam_height[0], maxval=cfg.cam_height[1])
-    shift = jax.random.uniform(ks[1], (2,), minval=-cfg.cam_shift, maxval=cfg.cam_shift)
+def _camera(d: Draws, cfg: SceneConfig):
+    """The depth and RGB cameras (9 draws from `d`)."""
+    height = d.uniform((), cfg.cam_height[0], cfg.cam_height[1])
+    shift = d.uniform((2,), -cfg.cam_shift, cfg.cam_shift)
     r_down = jnp.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
-    tilt = jax.random.uniform(ks[2], (3,), minval=-cfg.max_tilt, maxval=cfg.max_tilt)
+    tilt = d.uniform((3,), -cfg.max_tilt, cfg.max_tilt)
     R = axis_angle_to_matrix(tilt) @ r_down
     centre = jnp.array([shift[0], height, shift[1]])
     t = -R @ centre
     # RGB camera beside it
-    R_rel = axis_angle_to_matrix(jax.random.uniform(ks[3], (3,), minval=-cfg.rgb_max_rot, maxval=cfg.rgb_max_rot))
+    R_rel = axis_angle_to_matrix(d.uniform((3,), -cfg.rgb_max_rot, cfg.rgb_max_rot))
     R_rgb = R_rel @ R
     centre_rgb = centre + R[0] * cfg.rgb_baseline  # along the depth camera's x axis
     return R, t, R_rgb, -R_rgb @ centre_rgb
 
 
+@partial(jax.jit, static_argnames=("cfg",))  # jitted: run eagerly, every op would compile apart
 def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = SceneConfig(),
                  subject: dict | None = None, pose: jax.Array | None = None) -> dict:
     """One frame's scene: pose (sampled unless given, `[J, 3]` in the table frame),
@@ -245,7 +247,8 @@ def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = Scene
     `transl [3]`, `lying`, `coverage` (index into COVERAGE), `mask_on`, cameras
     `depth_R, depth_t, rgb_R, rgb_t`, and appearance parameters.
     """
-    ks = jax.random.split(key, 24)
+    ks = jax.random.split(key, 3)
+    d = Draws(ks[2], 59)  # one threefry call for the scene's draws (data_synth.rng)
     if subject is None:
         subject = sample_subject(ks[0], model, cfg)
     lying = jnp.int32(-1)
@@ -257,37 +260,46 @@ def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = Scene
     pose = jnp.asarray(pose, jnp.float32).reshape(24, 3)
     out = smpl.forward(model, subject["betas"], pose)
     v = out.vertices
-    sink = jax.random.uniform(ks[2], maxval=cfg.max_sink)
-    shift = jax.random.uniform(ks[3], (2,), minval=-1.0, maxval=1.0) * jnp.asarray(cfg.body_shift)
+    sink = d.uniform((), 0.0, cfg.max_sink)
+    shift = d.uniform((2,), -1.0, 1.0) * jnp.asarray(cfg.body_shift)
     head = out.joints[_J["Head"]]
     transl = jnp.array([shift[0] - out.joints[0, 0], -jnp.min(v[:, 1]) - sink, cfg.head_z + shift[1] - head[2]])
-    R, t, R_rgb, t_rgb = _camera(ks[4], cfg)
-    cov = jax.random.choice(ks[5], 3, p=jnp.asarray(cfg.coverage_probs))
+    R, t, R_rgb, t_rgb = _camera(d, cfg)
+    cov = d.choice(cfg.coverage_probs)
 
-    def colour(k, lo, hi):
-        return jax.random.uniform(k, (3,), minval=lo, maxval=hi)
+    def colour(lo, hi):
+        return d.uniform((3,), lo, hi)
 
     scene = dict(subject)
     scene.update(
         pose=pose, transl=transl, lying=lying, sink=sink, coverage=cov.astype(jnp.int32),
-        cover_cut_jitter=jax.random.uniform(ks[6], minval=-0.04, maxval=0.04),
-        cover_cut_slant=jax.random.uniform(ks[7], minval=-0.1, maxval=0.1),
-        mask_on=jax.random.uniform(ks[8]) < cfg.mask_prob,
+        cover_cut_jitter=d.uniform((), -0.04, 0.04),
+        cover_cut_slant=d.uniform((), -0.1, 0.1),
+        mask_on=d.bernoulli(cfg.mask_prob),
         depth_R=R, depth_t=t, rgb_R=R_rgb, rgb_t=t_rgb,
-        pillow_height=jax.random.uniform(ks[9], minval=cfg.pillow_height[0], maxval=cfg.pillow_height[1]),
-        pillow_dx=jax.random.uniform(ks[10], minval=-0.04, maxval=0.04),
-        fold_freq=jax.random.uniform(ks[11], (4, 2), minval=-25.0, maxval=25.0),
-        fold_phase=jax.random.uniform(ks[12], (4,), maxval=2 * np.pi),
-        sheet_a=colour(ks[13], 0.55, 0.95), sheet_b=colour(ks[14], 0.3, 0.9),
-        blanket_a=colour(ks[15], 0.05, 0.7), blanket_b=colour(ks[16], 0.05, 0.7),
-        pattern=jax.random.randint(ks[17], (2,), 0, 3),  # per cover: plain, stripes, checks
-        pattern_period=jax.random.uniform(ks[18], (2,), minval=0.04, maxval=0.15),
-        pattern_angle=jax.random.uniform(ks[19], (2,), maxval=np.pi),
-        mattress=colour(ks[20], 0.5, 0.9), floor=colour(ks[21], 0.2, 0.6),
-        wall=colour(ks[22], 0.5, 0.85),
-        light=jnp.concatenate([jax.random.uniform(ks[23], (2,), minval=-0.5, maxval=0.5), jnp.ones(1)]),
+        pillow_height=d.uniform((), cfg.pillow_height[0], cfg.pillow_height[1]),
+        pillow_dx=d.uniform((), -0.04, 0.04),
+        fold_freq=d.uniform((4, 2), -25.0, 25.0),
+        fold_phase=d.uniform((4,), 0.0, 2 * np.pi),
+        sheet_a=colour(0.55, 0.95), sheet_b=colour(0.3, 0.9),
+        blanket_a=colour(0.05, 0.7), blanket_b=colour(0.05, 0.7),
+        pattern=d.randint((2,), 0, 3),  # per cover: plain, stripes, checks
+        pattern_period=d.uniform((2,), 0.04, 0.15),
+        pattern_angle=d.uniform((2,), 0.0, np.pi),
+        mattress=colour(0.5, 0.9), floor=colour(0.2, 0.6),
+        wall=colour(0.5, 0.85),
+        light=jnp.concatenate([d.uniform((2,), -0.5, 0.5), jnp.ones(1)]),
     )
+    assert d.used == 59
     return scene
+
+
+@partial(jax.jit, static_argnames=("cfg",))
+def sample_scenes(keys: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = SceneConfig(),
+                  subject: dict | None = None) -> dict:
+    """`sample_scene` over `keys [B]` (one compile per batch size; a `jax.vmap` of
+    `sample_scene` called afresh would trace and compile again each time)."""
+    return jax.vmap(lambda k: sample_scene(k, model, cfg, subject))(keys)
 
 
 # ---------------------------------------------------------------- geometry

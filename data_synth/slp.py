@@ -113,7 +113,7 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
         k_subj, k_scene, k_render = jax.random.split(ks, 3)
         subj = S.sample_subject(k_subj, model, cfg)
         fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))
-        scenes = jax.vmap(lambda k: S.sample_scene(k, model, cfg, subj))(fkeys)
+        scenes = S.sample_scenes(fkeys, model, cfg, subj)
         # one camera rig per subject (as SLP): every frame takes frame 1's cameras
         for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):
             scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)

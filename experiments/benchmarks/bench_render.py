@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     model = smpl.load("open")
     cfg = S.SceneConfig()
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
-    scenes = jax.vmap(lambda k: S.sample_scene(k, model, cfg))(keys)
+    scenes = S.sample_scenes(keys, model, cfg)
     covers = jnp.arange(args.batch) % 3
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}; batch {args.batch}")
     results = {}
