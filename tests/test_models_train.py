@@ -56,8 +56,23 @@ def init(model, *args, rngs=None):
     return init_variables(model, rngs(k) if rngs else k, *args)
 
 
+_APPLY = {}
+
+
 def apply(model, variables, *args, **kw):
-    return jax.jit(lambda v: model.apply(v, *args, **kw))(variables)
+    """model.apply jitted once per model and keyword set (calls with new values reuse the compile)."""
+    key = (model, tuple(sorted((k, v if not isinstance(v, list) else tuple(v)) for k, v in kw.items())))
+    if key not in _APPLY:
+        _APPLY[key] = jax.jit(lambda v, *a: model.apply(v, *a, **kw))
+    return _APPLY[key](variables, *args)
+
+
+def random_variables(model, *args, seed=0):
+    """A variables tree of the init's names and shapes, filled with seeded normals: built from
+    `jax.eval_shape` (nothing compiles), for tests that only move parameters around."""
+    shapes = jax.eval_shape(lambda: model.init(jax.random.key(0), *args))
+    rs = np.random.default_rng(seed)
+    return jax.tree.map(lambda s: rs.normal(size=s.shape).astype(s.dtype), shapes)
 
 
 def test_simple_baseline_fits_a_batch():
@@ -119,33 +134,36 @@ def test_mesh_regressor_starts_at_the_mean_and_feeds_smpl(small_model):
 
 
 def test_bfloat16_compute_keeps_float32_params():
-    x = jax.random.uniform(jax.random.key(0), (2, 64, 64, 3))
-    f32 = M.HRNetTiny(num_joints=14)
-    bf16 = M.HRNetTiny(num_joints=14, dtype=jnp.bfloat16)
+    # HRNet-micro (stem, stage 1, a two-branch stage with its fuse layers: every layer kind)
+    x = jax.random.uniform(jax.random.key(0), (2, 32, 32, 3))
+    f32 = M.hrnet("micro", num_joints=14)
+    bf16 = M.hrnet("micro", num_joints=14, dtype=jnp.bfloat16)
     v = init(f32, x)
-    v_bf = init(bf16, x)
+    v_bf = jax.eval_shape(lambda: bf16.init(jax.random.key(1), x))
     assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(v_bf))
     # one train-mode pass (so batch norm normalises), same parameters
     (h32, _), _ = apply(f32, v, x, train=True, mutable=["batch_stats"])
     (h16, _), _ = apply(bf16, v, x, train=True, mutable=["batch_stats"])
     assert h16.dtype == jnp.bfloat16 and h32.dtype == jnp.float32
     rel = float(jnp.linalg.norm(h16.astype(jnp.float32) - h32) / jnp.linalg.norm(h32))
-    # bf16 keeps 8 mantissa bits: through HRNet-tiny's ~20 random conv + BN layers that is a
-    # 3-6% relative difference; a wrong dtype path (float16 overflow, BN in bf16) is far above
+    # bf16 keeps 8 mantissa bits: through HRNet's random conv + BN layers that is a few percent
+    # relative difference; a wrong dtype path (float16 overflow, BN in bf16) is far above
     assert rel < 0.1, rel
+    # dtypes follow from the trace alone (eval_shape compiles nothing)
     reg = M.MeshRegressorTiny(dtype=jnp.bfloat16)
-    rv = init(reg, jnp.zeros((2, 64, 64, 14)))
-    out, _ = apply(reg, rv, jnp.zeros((2, 64, 64, 14)))
+    x14 = jnp.zeros((2, 64, 64, 14))
+    rv = jax.eval_shape(lambda: reg.init({"params": jax.random.key(0), "dropout": jax.random.key(1)}, x14))
+    assert all(a.dtype == jnp.float32 for a in jax.tree.leaves(rv))
+    out, _ = jax.eval_shape(lambda v: reg.apply(v, x14), rv)
     assert out["rotmat"].dtype == jnp.float32  # the IEF state and rotations stay float32
 
 
 def test_transfer_simsiam_backbone_into_depth_branch():
     x = jnp.ones((2, 64, 64, 1))
     ss = M.SimSiam(M.HRNetTiny(num_joints=0), dim=16, pred_dim=8)
-    src = init(ss, x, x)
-    src = jax.tree.map(lambda a: a + 1.0, src)  # distinguishable from a fresh init
+    src = random_variables(ss, x, x, seed=1)  # the init's tree; values distinguishable from dst's
     net = M.RGBDKeypointNet(M.HRNetTiny(num_joints=14), M.HRNetTiny(num_joints=14), M.AttentiveFusionTiny())
-    dst = init(net, jnp.ones((2, 64, 64, 3)), x)
+    dst = random_variables(net, jnp.ones((2, 64, 64, 3)), x, seed=2)
     new, rep = M.transfer_params(src, dst, "backbone", "depth")
     fsrc, fdst, fnew = M.flatten_variables(src), M.flatten_variables(dst), M.flatten_variables(new)
     backbone = {k for k in fsrc if k[1].startswith("backbone/")}
@@ -161,8 +179,8 @@ def test_transfer_simsiam_backbone_into_depth_branch():
             np.testing.assert_array_equal(np.asarray(fnew[(c, n)]), np.asarray(fdst[(c, n)]))
     assert "matched" in str(rep) and "params/fusion" in str(rep)
     # an RGB backbone into the depth branch: the stem's input channels differ
-    rgb_src = init(M.SimSiam(M.HRNetTiny(num_joints=0), dim=16, pred_dim=8), jnp.ones((2, 64, 64, 3)),
-                   jnp.ones((2, 64, 64, 3)))
+    rgb_src = random_variables(M.SimSiam(M.HRNetTiny(num_joints=0), dim=16, pred_dim=8), jnp.ones((2, 64, 64, 3)),
+                               jnp.ones((2, 64, 64, 3)))
     _, rep2 = M.transfer_params(rgb_src, dst, "backbone", "depth")
     assert rep2.shape_mismatch == [("params/depth/stem1/conv/kernel", (3, 3, 3, 16), (3, 3, 1, 16))]
     with pytest.raises(ValueError, match="strict"):

@@ -60,10 +60,10 @@ def test_rot6d_round_trip(aa):
 def test_gradients_finite_at_identity():
     for f, x in [(R.axis_angle_to_matrix, jnp.zeros(3)), (R.axis_angle_to_quaternion, jnp.zeros(3)),
                  (R.matrix_to_axis_angle, jnp.eye(3)), (R.quaternion_to_axis_angle, jnp.array([1.0, 0, 0, 0]))]:
-        jac = jax.jacrev(f)(x)
+        jac = jax.jit(jax.jacrev(f))(x)  # jitted: eagerly every op compiles apart
         assert np.all(np.isfinite(np.asarray(jac))), f.__name__
     # d R / d aa at 0 is the cross-product generator
-    jac = np.asarray(jax.jacfwd(R.axis_angle_to_matrix)(jnp.zeros(3)))
+    jac = np.asarray(jax.jit(jax.jacfwd(R.axis_angle_to_matrix))(jnp.zeros(3)))
     for i in range(3):
         e = np.zeros(3)
         e[i] = 1
