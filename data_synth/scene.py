@@ -43,7 +43,7 @@ from data_synth.poses import sample_pose
 from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix
 
-__all__ = ["COVERS", "COVERAGE", "MATERIALS", "SceneConfig", "sample_subject", "sample_scene", "sample_scenes",
+__all__ = ["COVERS", "COVERAGE", "MATERIALS", "LAB_CONFIGS", "SceneConfig", "lab_config", "sample_subject", "sample_scene", "sample_scenes",
            "render_scene", "render_scenes", "scene_geometry", "body_materials", "plane_homography"]
 
 COVERS = ("uncover", "cover1", "cover2")
@@ -93,6 +93,16 @@ class SceneConfig:
     smooth_cells: tuple = (1.0, 2.5)  # Gaussian smoothing (grid cells)
     folds: tuple = (0.008, 0.015)  # fold amplitude, metres
     mask_prob: float = 0.2  # face mask
+    # room and light (the shifted domain, `lab_config("simLab")`, changes these)
+    floor_y: float = FLOOR_Y  # floor height; the mattress top is y = 0
+    room_half: tuple = (1.6, 2.6)  # walls at x = +-, z = +- (metres)
+    floor_colour: tuple = (0.2, 0.6)  # (lo, hi) of each linear-RGB channel
+    wall_colour: tuple = (0.5, 0.85)
+    mattress_colour: tuple = (0.5, 0.9)
+    sheet_colour: tuple = ((0.55, 0.95), (0.3, 0.9))  # the two pattern colours of cover1
+    blanket_colour: tuple = ((0.05, 0.7), (0.05, 0.7))  # and of cover2
+    light_xy: float = 0.5  # light direction (a, b, 1) in the table frame, a, b ~ U(-light_xy, light_xy)
+    ambient: float = 0.35  # shading = ambient + (1 - ambient) * max(n . l, 0)
     # depth sensor
     depth_noise: float = 0.0005  # sigma = depth_noise * z^2 (metres, z in metres)
     edge_jump: float = 0.03  # a depth jump above this to a neighbour is a discontinuity
@@ -121,6 +131,12 @@ class SceneConfig:
                 bad(f"{name} must be a probability, got {getattr(self, name)}")
         if self.cover_cell <= 0 or self.pillow_cell <= 0:
             bad("cover_cell and pillow_cell must be > 0")
+        if not self.floor_y < FRAME["y"][0]:
+            bad(f"floor_y must be below the bed frame ({FRAME['y'][0]} m), got {self.floor_y}")
+        if not (self.room_half[0] > FRAME["x"][1] and self.room_half[1] > FRAME["z"][1]):
+            bad(f"room_half must put the walls outside the bed, got {self.room_half}")
+        if not 0 <= self.ambient <= 1:
+            bad(f"ambient must be in [0, 1], got {self.ambient}")
 
     @property
     def depth_K(self) -> np.ndarray:
@@ -129,6 +145,26 @@ class SceneConfig:
     @property
     def rgb_K(self) -> np.ndarray:
         return _intrinsics(self.rgb_focal, self.rgb_principal)
+
+
+# The labs `patient-jax synth-slp --lab` renders. danaLab is the SLP-like training domain;
+# simLab stands in for the paper's cross-domain (CT room) data, test only: a higher bed in
+# a bigger room, the camera further up, other colours and light, thicker and looser covers.
+LAB_CONFIGS = {
+    "danaLab": SceneConfig(),
+    "simLab": SceneConfig(cam_height=(2.4, 2.6), cam_shift=0.1, max_tilt=0.06, floor_y=-0.95,
+                          room_half=(2.2, 3.4), floor_colour=(0.5, 0.8), wall_colour=(0.2, 0.45),
+                          mattress_colour=(0.15, 0.4), sheet_colour=((0.2, 0.5), (0.1, 0.4)),
+                          blanket_colour=((0.5, 0.9), (0.4, 0.8)), light_xy=1.0, ambient=0.2,
+                          thickness=(0.006, 0.035), drape=(8.0, 4.0), folds=(0.012, 0.025)),
+}
+
+
+def lab_config(lab: str) -> SceneConfig:
+    """The `SceneConfig` of a lab (`LAB_CONFIGS`): "danaLab" or "simLab"."""
+    if lab not in LAB_CONFIGS:
+        raise ValueError(f"unknown lab {lab!r}; choose one of {sorted(LAB_CONFIGS)}")
+    return LAB_CONFIGS[lab]
 
 
 def _intrinsics(f, c):
@@ -281,14 +317,14 @@ def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = Scene
         pillow_dx=d.uniform((), -0.04, 0.04),
         fold_freq=d.uniform((4, 2), -25.0, 25.0),
         fold_phase=d.uniform((4,), 0.0, 2 * np.pi),
-        sheet_a=colour(0.55, 0.95), sheet_b=colour(0.3, 0.9),
-        blanket_a=colour(0.05, 0.7), blanket_b=colour(0.05, 0.7),
+        sheet_a=colour(*cfg.sheet_colour[0]), sheet_b=colour(*cfg.sheet_colour[1]),
+        blanket_a=colour(*cfg.blanket_colour[0]), blanket_b=colour(*cfg.blanket_colour[1]),
         pattern=d.randint((2,), 0, 3),  # per cover: plain, stripes, checks
         pattern_period=d.uniform((2,), 0.04, 0.15),
         pattern_angle=d.uniform((2,), 0.0, np.pi),
-        mattress=colour(0.5, 0.9), floor=colour(0.2, 0.6),
-        wall=colour(0.5, 0.85),
-        light=jnp.concatenate([d.uniform((2,), -0.5, 0.5), jnp.ones(1)]),
+        mattress=colour(*cfg.mattress_colour), floor=colour(*cfg.floor_colour),
+        wall=colour(*cfg.wall_colour),
+        light=jnp.concatenate([d.uniform((2,), -cfg.light_xy, cfg.light_xy), jnp.ones(1)]),
     )
     assert d.used == 59
     return scene
@@ -409,9 +445,10 @@ def scene_geometry(model: smpl.BodyModel, scene: dict, cover: jax.Array, cfg: Sc
 
 # ---------------------------------------------------------------- analytic room
 
-def _room(origin, dirs):
+def _room(origin, dirs, floor_y=FLOOR_Y, room_half=(1.6, 2.6)):
     """Ray casting of the floor, walls, mattress and bed frame. origin [3] and dirs
-    [H, W, 3] in the table frame (dirs scaled so that t = camera depth).
+    [H, W, 3] in the table frame (dirs scaled so that t = camera depth); the floor at
+    `floor_y`, the walls at x = +-room_half[0], z = +-room_half[1].
     Returns (t [H, W], normal [H, W, 3], material [H, W])."""
     big = jnp.float32(1e9)
     dx, dy, dz = dirs[..., 0], dirs[..., 1], dirs[..., 2]
@@ -427,8 +464,9 @@ def _room(origin, dirs):
                 jnp.where(better, m, mat))
 
     state = (best, axis_n, sign_n, mat)
-    planes = ((1, FLOOR_Y, 1.0, _M["floor"]), (0, 1.6, -1.0, _M["wall"]), (0, -1.6, 1.0, _M["wall"]),
-              (2, 2.6, -1.0, _M["wall"]), (2, -2.6, 1.0, _M["wall"]))
+    wx, wz = room_half
+    planes = ((1, floor_y, 1.0, _M["floor"]), (0, wx, -1.0, _M["wall"]), (0, -wx, 1.0, _M["wall"]),
+              (2, wz, -1.0, _M["wall"]), (2, -wz, 1.0, _M["wall"]))
     for axis, val, sign, m in planes:
         t = (val - origin[axis]) * inv[axis]
         hit = (t > 0) & (dirs[..., axis] * sign < 0)
@@ -460,7 +498,7 @@ def _vertex_normals(v, faces):
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
-def _view(geo, normals_v, R, t, K, size, raster):
+def _view(geo, normals_v, R, t, K, size, raster, cfg):
     """Depth [H, W], normal (table frame) [H, W, 3], material [H, W], points [H, W, 3],
     body mask, overflow."""
     W, H = size
@@ -469,7 +507,7 @@ def _view(geo, normals_v, R, t, K, size, raster):
     rays_c = render.pixel_rays(K, (H, W))
     origin = -R.T @ t
     dirs = rays_c @ R  # table frame (R^T applied to each row)
-    t_room, n_room, m_room = _room(origin, dirs)
+    t_room, n_room, m_room = _room(origin, dirs, cfg.floor_y, cfg.room_half)
     tri = r["mask"] & (r["depth"] < t_room)
     depth = jnp.where(tri, r["depth"], t_room)
     n_tri = render.interpolate(normals_v, geo["faces"], r["face"], r["bary"])
@@ -579,7 +617,7 @@ def _shade(key, v, scene, cover, cfg):
     light = scene["light"] / jnp.linalg.norm(scene["light"])
     lam = jnp.clip(jnp.einsum("hwc,c->hw", v["normal"], light), 0.0, 1.0)
     # cover folds and body contours show through shading; a little distance falloff
-    img = alb * (0.35 + 0.65 * lam)[..., None]
+    img = alb * (cfg.ambient + (1.0 - cfg.ambient) * lam)[..., None]
     # sensor noise on the luminance, uniform with the given sigma
     lum = jax.random.uniform(key, img.shape[:2], minval=-1.0, maxval=1.0)[..., None]
     img = img * (1 + np.sqrt(3) * cfg.color_noise * lum)
@@ -603,8 +641,8 @@ def render_scene(key: jax.Array, model: smpl.BodyModel, scene: dict, cover: jax.
     geo = scene_geometry(model, scene, cover, cfg)
     nv = _vertex_normals(geo["vertices"], jnp.asarray(geo["faces"]))
     Kd, Kr = jnp.asarray(cfg.depth_K), jnp.asarray(cfg.rgb_K)
-    dv = _view(geo, nv, scene["depth_R"], scene["depth_t"], Kd, cfg.depth_size, cfg.depth_raster)
-    rv = _view(geo, nv, scene["rgb_R"], scene["rgb_t"], Kr, cfg.rgb_size, cfg.rgb_raster)
+    dv = _view(geo, nv, scene["depth_R"], scene["depth_t"], Kd, cfg.depth_size, cfg.depth_raster, cfg)
+    rv = _view(geo, nv, scene["rgb_R"], scene["rgb_t"], Kr, cfg.rgb_size, cfg.rgb_raster, cfg)
     kp = geo["keypoints"]
 
     def proj(K, R, t):

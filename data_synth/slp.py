@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import zlib
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -43,7 +44,7 @@ from tqdm import tqdm
 import smpl
 from data_synth import scene as S
 
-__all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "write_slp", "depth_to_png"]
+__all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "subject_key", "write_slp", "depth_to_png"]
 
 PM_SIZE = (84, 192)  # pressure map (W, H) as SLP's PMarray
 PM_CELL = 0.0102  # metres per pressure-map cell
@@ -78,16 +79,30 @@ def _joints_mat(kp: np.ndarray, visible: np.ndarray) -> np.ndarray:
     return np.concatenate([np.transpose(kp + 1.0, (2, 1, 0)), visible.T[None].astype(np.float64)], 0)
 
 
+def subject_key(seed: int, lab: str, subject: int) -> jax.Array:
+    """The key a subject is made from: `fold_in(PRNGKey(seed), subject)` in danaLab; in
+    another lab the seed's key is first folded with the lab's name (CRC-32), so that the
+    labs share no subject."""
+    base = jax.random.PRNGKey(seed)
+    if lab != "danaLab":
+        base = jax.random.fold_in(base, zlib.crc32(lab.encode()) & 0x7FFFFFFF)
+    return jax.random.fold_in(base, subject)
+
+
 def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, seed: int = 0,
-              cfg: S.SceneConfig = S.SceneConfig(), lab: str = "danaLab", first_subject: int = 1,
+              cfg: S.SceneConfig | None = None, lab: str = "danaLab", first_subject: int = 1,
               batch: int = 3, progress: bool = True) -> dict:
     """Render subjects x `frames` x 3 covers into `out` (see the module docstring).
 
     `subjects` is a count (ids `first_subject`, `first_subject + 1`, ...) or a sequence of
     explicit 1-based ids (for example `range(91, 103)`, SLP's danaLab test subjects).
-    Subject `s` is made from `fold_in(PRNGKey(seed), s)`, so a subject does not depend on
-    how many others are written, nor on the call that wrote it. Returns a summary dict;
-    `synth.json` lists every subject written under `out/lab` so far."""
+    Subject `s` is made from `fold_in(PRNGKey(seed), s)` (in another lab than danaLab, from
+    a key folded with the lab's name first, so that simLab's subject 1 is not danaLab's), so
+    a subject does not depend on how many others are written, nor on the call that wrote
+    it. `cfg` defaults to the lab's scene config (`scene.lab_config`: simLab is the shifted
+    domain). Returns a summary dict; `synth.json` lists every subject written under
+    `out/lab` so far."""
+    cfg = S.lab_config(lab) if cfg is None else cfg
     if isinstance(subjects, (int, np.integer)):
         if subjects < 1:
             raise ValueError(f"need subjects >= 1, got {subjects}")
@@ -103,13 +118,12 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
     subjects = len(ids)
     out = Path(out)
     root = out / lab
-    base = jax.random.PRNGKey(seed)
     Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
     pool = ThreadPoolExecutor(max_workers=2)
     pending = []
     bar = tqdm(total=subjects * frames * 3, desc="synth-slp frames", disable=not progress)
     for sid in ids:
-        ks = jax.random.fold_in(base, sid)
+        ks = subject_key(seed, lab, sid)
         k_subj, k_scene, k_render = jax.random.split(ks, 3)
         subj = S.sample_subject(k_subj, model, cfg)
         fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))

@@ -299,3 +299,37 @@ def test_scene_input_errors(model):
                         jnp.array([3]), CFG)
     with pytest.raises(ValueError, match="coverage_probs"):
         S.SceneConfig(coverage_probs=(0.5, 0.5, 0.5))
+
+
+# ---------------------------------------------------------------- the shifted domain (simLab)
+
+def test_simlab_is_a_shifted_domain_with_subjects_of_its_own():
+    from data_synth.slp import subject_key
+
+    dana, sim = S.lab_config("danaLab"), S.lab_config("simLab")
+    assert dana == S.SceneConfig()
+    # camera height, bed height, room, colours, light and cover materials all differ
+    for f in ("cam_height", "floor_y", "room_half", "floor_colour", "wall_colour", "mattress_colour",
+              "sheet_colour", "blanket_colour", "light_xy", "ambient", "thickness", "drape", "folds"):
+        assert getattr(sim, f) != getattr(dana, f), f
+    assert min(sim.cam_height) > max(dana.cam_height) and sim.floor_y < dana.floor_y
+    with pytest.raises(ValueError, match="unknown lab 'fooLab'"):
+        S.lab_config("fooLab")
+    with pytest.raises(ValueError, match="floor_y must be below the bed frame"):
+        S.SceneConfig(floor_y=-0.1)
+    # danaLab keeps the documented key; simLab's subject 1 is another subject
+    k = jax.random.fold_in(jax.random.PRNGKey(3), 1)
+    np.testing.assert_array_equal(np.asarray(subject_key(3, "danaLab", 1)), np.asarray(k))
+    assert not np.array_equal(np.asarray(subject_key(3, "simLab", 1)), np.asarray(k))
+    # the floor lies where the config puts it: a ray straight down beside the bed
+    origin = jnp.array([1.0, 2.0, 0.0])
+    down = jnp.array([[[0.0, -1.0, 0.0]]])
+    for cfg in (dana, sim):
+        t, normal, mat = S._room(origin, down, cfg.floor_y, cfg.room_half)
+        np.testing.assert_allclose(float(t[0, 0]), 2.0 - cfg.floor_y, rtol=1e-6)
+        assert S.MATERIALS[int(mat[0, 0])] == "floor"
+        np.testing.assert_allclose(np.asarray(normal[0, 0]), [0.0, 1.0, 0.0])
+    # and a wall where room_half puts it: a ray along +x from the table centre
+    t, _, mat = S._room(jnp.array([0.0, 0.5, 0.0]), jnp.array([[[1.0, 0.0, 0.0]]]), sim.floor_y, sim.room_half)
+    np.testing.assert_allclose(float(t[0, 0]), sim.room_half[0], rtol=1e-6)
+    assert S.MATERIALS[int(mat[0, 0])] == "wall"
