@@ -13,7 +13,6 @@ fused error against each branch's error on the test split, overall and per cover
 from __future__ import annotations
 
 import dataclasses
-import json
 import sys
 from pathlib import Path
 
@@ -25,10 +24,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from patient_jax import models as M  # noqa: E402
 from patient_jax.config import TrainConfig  # noqa: E402
-from patient_jax.evaluation import batched_apply, keypoint_errors, summarise_keypoints  # noqa: E402
+from patient_jax.evaluation import (batched_apply, keypoint_errors, load_keypoint_run,  # noqa: E402
+                                    summarise_keypoints)
 from patient_jax.experiment import run  # noqa: E402
 from patient_jax.input_pipeline import ArraySource, CropCache, eval_inputs  # noqa: E402
-from patient_jax.training import Task, load_checkpoint  # noqa: E402
+from patient_jax.training import Task  # noqa: E402
 from patient_jax.xla import jit  # noqa: E402
 
 
@@ -57,22 +57,9 @@ def get_config(variant: str = "cpu") -> FusionConfig:
     raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu or paper")
 
 
-def _detector(run_dir: str, want: str):
-    p = Path(run_dir)
-    if not (p / "config.json").is_file():
-        raise FileNotFoundError(f"no keypoint run at {p} (config.json missing); train one with "
-                                f"experiments/train_keypoints.py --set modality={want} --workdir {p}")
-    rc = json.loads((p / "config.json").read_text())
-    if rc.get("modality") != want:
-        raise ValueError(f"{p} is a {rc.get('modality')!r} detector, expected {want!r}")
-    variables, _ = load_checkpoint(p, "best")
-    model = M.hrnet(rc["arch"], num_joints=14)
-    return model, variables, rc
-
-
 def build_task(cfg: FusionConfig, workdir) -> Task:
-    m_rgb, v_rgb, c_rgb = _detector(cfg.rgb_run, "rgb")
-    m_dep, v_dep, c_dep = _detector(cfg.depth_run, "depth")
+    m_rgb, v_rgb, c_rgb = load_keypoint_run(cfg.rgb_run, "rgb")
+    m_dep, v_dep, c_dep = load_keypoint_run(cfg.depth_run, "depth")
     if c_rgb["input_size"] != c_dep["input_size"]:
         raise ValueError(f"the detectors' input sizes differ: rgb {c_rgb['input_size']}, depth {c_dep['input_size']}")
     root = cfg.data_root or c_dep["data_root"]

@@ -22,11 +22,12 @@ import jax
 import numpy as np
 from scipy.io import loadmat
 
-__all__ = ["COVERS", "SLPDataset", "DepthFolder", "crop_example", "apply_homography"]
+__all__ = ["COVERS", "SLP_DEPTH_FOCAL", "SLPDataset", "DepthFolder", "crop_example", "apply_homography", "joint_depths"]
 
 COVERS = ("uncover", "cover1", "cover2")
 _SPLITS = {("danaLab", "train"): range(1, 91), ("danaLab", "test"): range(91, 103), ("simLab", "test"): range(1, 8)}
 DEPTH_SIZE = (424, 512)  # (W, H)
+SLP_DEPTH_FOCAL = 367.8  # px: the depth camera's fx (REFERENCE.md)
 
 
 def apply_homography(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -257,3 +258,21 @@ class DepthFolder:
                 metres = self.units == "m"
         a = np.nan_to_num(a.astype(np.float32), nan=0.0)
         return a if metres else a / 1000.0
+
+
+def joint_depths(depth: np.ndarray, joints: np.ndarray, window: int = 7) -> np.ndarray:
+    """The depth (metres) under each joint: `depth [H, W]` (0 = missing), `joints [K, 2]`
+    (px) -> `[K]`, the median of the valid pixels in a `window` x `window` square around the
+    rounded joint (clipped to the frame); 0 where no pixel of it is valid."""
+    depth, joints = np.asarray(depth), np.asarray(joints)
+    if depth.ndim != 2 or joints.ndim != 2 or joints.shape[-1] != 2:
+        raise ValueError(f"joint_depths: expected depth [H, W] and joints [K, 2], got {depth.shape}, {joints.shape}")
+    H, W = depth.shape
+    r = window // 2
+    out = np.zeros(len(joints), np.float32)
+    for k, (x, y) in enumerate(np.round(joints).astype(np.int64)):
+        patch = depth[max(y - r, 0):max(min(y + r + 1, H), 0), max(x - r, 0):max(min(x + r + 1, W), 0)]
+        valid = patch[patch > 0]
+        if valid.size:
+            out[k] = np.median(valid)
+    return out

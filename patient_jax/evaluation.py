@@ -7,6 +7,12 @@ Letters: N examples, S crop size, h heatmap size, K = 14 joints.
 - `keypoint_errors(heatmaps [N, h, h, K], cache)`: DARK-decoded keypoints mapped back to the
   depth frame through each crop box; per-example 2D MPJPE (px) and PCK@0.3.
 - `summarise_keypoints(err, cover)`: overall and per-cover means.
+- `joint_depths(depth [H, W], joints [K, 2])`, `pixels_to_cm(err [N, K], z [N, K], focal)`:
+  pixel errors in centimetres at the depth of each true joint.
+- `fuse(hm_rgb, hm_depth, score [N])`, `oracle_scores(err_rgb [N, K], err_depth [N, K])`:
+  the fusion rule and its upper bound.
+- `keypoint_table(errors {name: [N, K]}, pck {name: [N, K]}, cover [N])`: the rows of the
+  paper's Tables 1/2A (MPJPE overall and per cover) and 4 (PCK per joint).
 """
 
 from __future__ import annotations
@@ -15,11 +21,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from patient_jax.datasets import COVERS
+from patient_jax.datasets import COVERS, joint_depths
 from patient_jax.metrics import mpjpe_2d, pck
 from patient_jax.models.decoding import decode_heatmaps, heatmap_to_image
 
-__all__ = ["batched_apply", "keypoint_errors", "summarise_keypoints", "decode_to_frame"]
+__all__ = ["batched_apply", "keypoint_errors", "summarise_keypoints", "decode_to_frame", "joint_depths",
+           "pixels_to_cm", "fuse", "oracle_scores", "keypoint_table", "JOINT_NAMES", "load_keypoint_run",
+           "load_fusion_run"]
 
 
 def batched_apply(fn, arrays: dict, batch: int = 64) -> dict:
@@ -61,3 +69,82 @@ def summarise_keypoints(err: dict, cover: np.ndarray, prefix: str = "") -> dict:
         if sel.any():
             res[f"{prefix}mpjpe_px/{c}"] = float(np.mean(err["mpjpe_px"][sel]))
     return res
+
+
+JOINT_NAMES = ("R_Ankle", "R_Knee", "R_Hip", "L_Hip", "L_Knee", "L_Ankle", "R_Wrist", "R_Elbow", "R_Shoulder",
+               "L_Shoulder", "L_Elbow", "L_Wrist", "Thorax", "Head")
+
+
+def pixels_to_cm(err_px: np.ndarray, z: np.ndarray, focal) -> np.ndarray:
+    """Pixel errors `[N, K]` as centimetres in the plane of each true joint: `err * z / f`
+    (z `[N, K]` in metres, f in px: a number or `[N, 1]`); NaN where the depth is unknown
+    (z = 0)."""
+    z = np.asarray(z, np.float64)
+    return np.where(z > 0, np.asarray(err_px, np.float64) * z / np.asarray(focal, np.float64) * 100.0, np.nan)
+
+
+def fuse(hm_rgb: np.ndarray, hm_depth: np.ndarray, score: np.ndarray) -> np.ndarray:
+    """The fused heatmaps `s H_rgb + (1 - s) H_depth`: `[N, h, h, K]` twice, `score [N]`."""
+    s = np.asarray(score, np.float32).reshape(-1, 1, 1, 1)
+    return s * np.asarray(hm_rgb) + (1.0 - s) * np.asarray(hm_depth)
+
+
+def oracle_scores(err_rgb: np.ndarray, err_depth: np.ndarray) -> np.ndarray:
+    """The oracle's score `[N]`: 1 where the RGB branch's mean error `[N, K]` is lower, else 0."""
+    return (np.mean(err_rgb, -1) < np.mean(err_depth, -1)).astype(np.float32)
+
+
+def keypoint_table(errors: dict, pck_: dict, cover: np.ndarray) -> dict:
+    """`errors` and `pck_`: `{method: [N, K]}` per-joint errors and PCK hits; `cover [N]`
+    (indices into COVERS). Returns `{method: {"mpjpe": {"all", cover...}, "pck": {"all",
+    cover...}, "pck_joint": {joint: value}}}`; per-cover entries only for covers present.
+    The means skip NaN (joints of unknown depth, in centimetres)."""
+    out = {}
+    cover = np.asarray(cover)
+    for m, e in errors.items():
+        row = {"mpjpe": {"all": float(np.nanmean(e))}, "pck": {"all": float(np.mean(pck_[m]))}}
+        for i, c in enumerate(COVERS):
+            sel = cover == i
+            if sel.any():
+                row["mpjpe"][c] = float(np.nanmean(e[sel]))
+                row["pck"][c] = float(np.mean(pck_[m][sel]))
+        row["pck_joint"] = {n: float(v) for n, v in zip(JOINT_NAMES, np.mean(pck_[m], 0))}
+        out[m] = row
+    return out
+
+
+def load_keypoint_run(run_dir, modality: str):
+    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its best
+    checkpoint; a clear error when the folder holds no run or another modality's."""
+    import json
+    from pathlib import Path
+
+    from patient_jax import models as M
+    from patient_jax.training import load_checkpoint
+
+    p = Path(run_dir)
+    if not (p / "config.json").is_file():
+        raise FileNotFoundError(f"no keypoint run at {p} (config.json missing); train one with "
+                                f"experiments/train_keypoints.py --set modality={modality} --workdir {p}")
+    rc = json.loads((p / "config.json").read_text())
+    if rc.get("modality") != modality:
+        raise ValueError(f"{p} is a {rc.get('modality')!r} detector, expected {modality!r}")
+    variables, _ = load_checkpoint(p, "best")
+    return M.hrnet(rc["arch"], num_joints=14), variables, rc
+
+
+def load_fusion_run(run_dir):
+    """A `train_fusion.py` run's classifier: `(model, variables, config dict)`."""
+    import json
+    from pathlib import Path
+
+    from patient_jax import models as M
+    from patient_jax.training import load_checkpoint
+
+    p = Path(run_dir)
+    if not (p / "config.json").is_file():
+        raise FileNotFoundError(f"no fusion run at {p} (config.json missing); train one with "
+                                f"experiments/train_fusion.py --workdir {p}")
+    rc = json.loads((p / "config.json").read_text())
+    variables, _ = load_checkpoint(p, "best")
+    return M.AttentiveFusion(dim=rc["dim"], heads=rc["heads"], grid=rc["grid"], hidden=rc["hidden"]), variables, rc

@@ -39,7 +39,7 @@ from tqdm import tqdm
 
 from data_synth.pairs import FLIP_PAIRS, draw_heatmaps
 from data_synth.rng import Draws
-from patient_jax.datasets import COVERS, DepthFolder, SLPDataset, crop_example
+from patient_jax.datasets import COVERS, SLP_DEPTH_FOCAL, DepthFolder, SLPDataset, crop_example, joint_depths
 
 __all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "network_rgb", "network_depth", "input_to_heatmap", "AugConfig",
            "augment_keypoints", "CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource",
@@ -151,7 +151,9 @@ class CropCache:
 
     `arrays`: `rgb [N, S, S, 3]` uint8, `depth [N, S, S, 1]` float32 metres, `joints [N, K, 2]`
     crop px, `joints_frame [N, K, 2]` depth-frame px, `visible [N, K]`, `box [N, 3]`,
-    `cover [N]`, `subject [N]`, `frame [N]`. With `cache_dir`, they are stored as
+    `cover [N]`, `subject [N]`, `frame [N]`, `joint_z [N, K]` (metres: the full frame's depth
+    under each true joint, `datasets.joint_depths`; 0 = unknown), `focal [N]` (the depth
+    camera's fx: `synth.npz`'s, else SLP's). With `cache_dir`, they are stored as
     `crops_<hash>.npz` there and read back next time (allow_pickle=False)."""
 
     def __init__(self, root, *, split: str = "train", lab: str = "danaLab", covers=COVERS, subjects=None,
@@ -161,7 +163,7 @@ class CropCache:
             raise FileNotFoundError(missing_data_message(root))
         spec = dict(root=str(root.resolve()), split=split, lab=lab, covers=list(covers),
                     subjects=None if subjects is None else [int(s) for s in subjects], size=size, padding=padding,
-                    version=2)
+                    version=3)
         self.spec = spec
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
         path = Path(cache_dir) / f"crops_{digest}.npz" if cache_dir else None
@@ -181,9 +183,12 @@ class CropCache:
             ex = ds[i]
             c = crop_example(ex, size, padding)
             rgb = np.clip(np.round(c["rgb"] * 255.0), 0, 255).astype(np.uint8)
+            ext = ex.get("extras") or {}
+            focal = float(ext["depth_K"][0, 0]) if "depth_K" in ext else SLP_DEPTH_FOCAL
             return dict(rgb=rgb, depth=c["depth"].astype(np.float32), joints=c["joints"],
                         joints_frame=ex["joints"].astype(np.float32), visible=c["visible"].astype(np.float32),
-                        box=c["box"], cover=c["cover"], subject=c["subject"], frame=c["frame"])
+                        box=c["box"], cover=c["cover"], subject=c["subject"], frame=c["frame"],
+                        joint_z=joint_depths(ex["depth"], ex["joints"]), focal=np.float32(focal))
         with ThreadPoolExecutor(2) as pool:
             rows = list(tqdm(pool.map(one, range(len(ds))), total=len(ds), desc=f"caching {split} crops",
                              disable=not progress))

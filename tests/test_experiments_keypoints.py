@@ -98,3 +98,33 @@ def test_train_fusion_smoke(keypoint_runs, tmp_path):
     # wrong detector for a branch: a clear error
     assert mod.main(["--config", "smoke", "--workdir", str(tmp_path / "bad"), "--set",
                      f"rgb_run={keypoint_runs['depth']}", "--set", f"depth_run={keypoint_runs['depth']}"]) == 2
+
+    # evaluate.py over the three runs: every table written, shaped like the paper's, finite
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for name, target in (("rgb", keypoint_runs["rgb"]), ("depth", keypoint_runs["depth"]), ("fusion", wd)):
+        (runs / name).symlink_to(target)
+    slp_root = json.loads((Path(keypoint_runs["depth"]) / "config.json").read_text())["data_root"]
+    ev = script("evaluate")
+    out = tmp_path / "eval"
+    assert ev.main(["--runs", str(runs), "--data", slp_root, "--out", str(out)]) == 0
+    t1 = json.loads((out / "table1_2a.json").read_text())
+    assert t1["data"].startswith("synthetic")
+    res = t1["results"]["danaLab"]
+    assert set(res["px"]) == set(ev.METHODS) and res["examples"] == 2 * 3
+    for unit in ("px", "cm"):
+        for m in ev.METHODS:
+            assert set(res[unit][m]["mpjpe"]) == {"all", "uncover", "cover1", "cover2"}
+            assert all(np.isfinite(v) for v in res[unit][m]["mpjpe"].values())
+    # the oracle is the upper bound of the rule: never worse than either branch, per example
+    px = res["px"]
+    assert px["RGBD oracle"]["mpjpe"]["all"] <= min(px["RGB"]["mpjpe"]["all"], px["D"]["mpjpe"]["all"]) + 1e-6
+    # cm against px: the same errors scaled by z / f (about 2 m / 368 px here)
+    ratio = res["cm"]["RGB"]["mpjpe"]["all"] / px["RGB"]["mpjpe"]["all"]
+    assert 0.3 < ratio < 0.9, ratio
+    t4 = json.loads((out / "table4.json").read_text())["pck03_percent"]["danaLab"]
+    assert set(t4) == {"RGB", "D", "RGBD"} and len(t4["RGBD"]) == 13
+    assert all(0 <= v <= 100 for row in t4.values() for v in row.values())
+    md = (out / "table1_2a.md").read_text()
+    assert "RGBD oracle" in md and "synthetic" in md and "| RGB |" in (out / "table4.md").read_text()
+    assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2

@@ -1,0 +1,144 @@
+"""Evaluate the trained runs and write the paper's keypoint tables (Markdown and JSON).
+
+    python experiments/evaluate.py --runs out/runs --data out/slp --out out/eval
+
+`--runs` holds the runs of the training scripts: `rgb/` and `depth/` (train_keypoints.py)
+and `fusion/` (train_fusion.py). `--data` is an SLP-layout root: real SLP, or `patient-jax
+synth-slp` output (then every figure is on synthetic data, and the tables say so). Each
+lab present is evaluated on its test split: danaLab's subjects 91-102, and simLab (the
+shifted domain, test only).
+
+Written to --out:
+- `table1_2a.md/json`: 2D MPJPE in depth-frame px and in cm (each joint's pixel error at
+  the depth under the true joint, `err * z / f`), overall and per cover, for RGB, D and
+  RGBD (the learned fusion score), beside two fusion baselines: the mean (s = 0.5) and the
+  oracle (s = 1 where the RGB branch's error is lower), the upper bound of the rule;
+- `table4.md/json`: PCK@0.3 (torso: R_Shoulder to L_Hip) per joint for the 12 limb joints
+  and their mean, for RGB, D and RGBD.
+All 14 labelled joints count (SLP labels occluded joints too).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from patient_jax.datasets import COVERS  # noqa: E402
+from patient_jax.evaluation import (JOINT_NAMES, batched_apply, decode_to_frame, fuse, keypoint_table,  # noqa: E402
+                                    load_fusion_run, load_keypoint_run, oracle_scores, pixels_to_cm)
+from patient_jax.input_pipeline import CropCache, eval_inputs  # noqa: E402
+from patient_jax.metrics import pck  # noqa: E402
+from patient_jax.xla import jit  # noqa: E402
+
+METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle")
+PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
+
+
+def _decode(hm, box, batch=256):
+    out = [decode_to_frame(hm[i:i + batch], box[i:i + batch])[0] for i in range(0, len(hm), batch)]
+    return np.concatenate([np.asarray(o) for o in out])
+
+
+def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=("danaLab", "simLab")) -> dict:
+    m_rgb, v_rgb, c_rgb = load_keypoint_run(runs / "rgb", "rgb")
+    m_dep, v_dep, c_dep = load_keypoint_run(runs / "depth", "depth")
+    fus, v_fus, _ = load_fusion_run(runs / "fusion")
+    size = c_dep["input_size"]
+    apply_r = jit(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(m_rgb.apply(v_rgb, b["image"])))
+    apply_d = jit(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(m_dep.apply(v_dep, b["image"])))
+    apply_f = jit(lambda b: fus.apply(v_fus, b["fr"], b["fd"], b["hr"], b["hd"])[1]["score"])
+    results = {}
+    for lab in labs:
+        if not (data / lab).is_dir():
+            continue
+        cache = CropCache(data, split="test", lab=lab, size=size, cache_dir=out / "data_cache")
+        a = cache.arrays
+        r = batched_apply(apply_r, {"image": eval_inputs(cache, "rgb")}, batch)
+        d = batched_apply(apply_d, {"image": eval_inputs(cache, "depth")}, batch)
+        s_learned = batched_apply(apply_f, {"fr": r["f"], "fd": d["f"], "hr": r["hm"], "hd": d["hm"]}, batch)
+        gt = a["joints_frame"]
+        xy = {"RGB": _decode(r["hm"], a["box"]), "D": _decode(d["hm"], a["box"])}
+        err = {m: np.linalg.norm(xy[m] - gt, axis=-1) for m in xy}
+        scores = {"RGBD": s_learned, "RGBD mean (s = 0.5)": np.full(len(gt), 0.5, np.float32),
+                  "RGBD oracle": oracle_scores(err["RGB"], err["D"])}
+        for m, s in scores.items():
+            xy[m] = _decode(fuse(r["hm"], d["hm"], s), a["box"])
+            err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
+        hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
+        cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
+        results[lab] = {"examples": int(len(gt)), "px": keypoint_table({m: err[m] for m in METHODS}, hits, a["cover"]),
+                        "cm": keypoint_table(cm, hits, a["cover"]),
+                        "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
+                        "mean_learned_score": float(np.mean(s_learned))}
+    if not results:
+        raise FileNotFoundError(f"no danaLab/ or simLab/ test data under {data}")
+    return results
+
+
+def _synthetic(data: Path) -> bool:
+    return (data / "synth.json").is_file()
+
+
+def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
+    tag = "synthetic SLP, rendered by patient-jax synth-slp" if _synthetic(data) else f"SLP at {data}"
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table1_2a.json").write_text(json.dumps({"data": tag, "runs": str(runs), "results": results}, indent=2))
+    lines = [f"# Table 1 / 2A: 2D MPJPE on {tag}", "",
+             "Per example, all 14 joints; px in the depth frame, cm at the depth under each true joint. "
+             "The paper's figures (real SLP, 256 x 256 input) are RGB 17.1, D 14.2, RGBD 13.2 px.", ""]
+    for lab, res in results.items():
+        covers = [c for c in COVERS if c in res["px"]["RGB"]["mpjpe"]]
+        lines += [f"## {lab} test ({res['examples']} crops; RGB better on {res['rgb_better_fraction']:.2f}, "
+                  f"mean learned score {res['mean_learned_score']:.2f})", "",
+                  "| method | all px | " + " | ".join(f"{c} px" for c in covers) + " | all cm | "
+                  + " | ".join(f"{c} cm" for c in covers) + " |",
+                  "|---" * (3 + 2 * len(covers)) + "|"]
+        for m in METHODS:
+            px, cm = res["px"][m]["mpjpe"], res["cm"][m]["mpjpe"]
+            lines.append(f"| {m} | {px['all']:.2f} | " + " | ".join(f"{px[c]:.2f}" for c in covers)
+                         + f" | {cm['all']:.2f} | " + " | ".join(f"{cm[c]:.2f}" for c in covers) + " |")
+        lines.append("")
+    (out / "table1_2a.md").write_text("\n".join(lines))
+    limbs = JOINT_NAMES[:12]
+    t4 = {lab: {m: {**{j: 100 * res["px"][m]["pck_joint"][j] for j in limbs},
+                    "mean": 100 * float(np.mean([res["px"][m]["pck_joint"][j] for j in limbs]))}
+                for m in ("RGB", "D", "RGBD")} for lab, res in results.items()}
+    (out / "table4.json").write_text(json.dumps({"data": tag, "pck03_percent": t4}, indent=2))
+    lines = [f"# Table 4: PCK@0.3 (torso) per joint, % ({tag})", "",
+             "The paper's RGBD mean on SLP is 97.9.", ""]
+    for lab, rows in t4.items():
+        lines += [f"## {lab} test", "", "| method | " + " | ".join(limbs) + " | mean |", "|---" * (len(limbs) + 2) + "|"]
+        for m, row in rows.items():
+            lines.append(f"| {m} | " + " | ".join(f"{row[j]:.1f}" for j in limbs) + f" | {row['mean']:.1f} |")
+        lines.append("")
+    (out / "table4.md").write_text("\n".join(lines))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--runs", default="out/runs", help="folder of the training runs (rgb/, depth/, fusion/)")
+    p.add_argument("--data", default="out/slp", help="SLP-layout root (danaLab/ and/or simLab/)")
+    p.add_argument("--out", default="out/eval")
+    p.add_argument("--batch", type=int, default=32)
+    a = p.parse_args(argv)
+    runs, data, out = Path(a.runs), Path(a.data), Path(a.out)
+    try:
+        res = evaluate_keypoints(runs, data, out, a.batch)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"evaluate: {e}", file=sys.stderr)
+        return 2
+    write_tables(res, out, data, runs)
+    for lab, r in res.items():
+        print(f"{lab}: 2D MPJPE px " + ", ".join(f"{m} {r['px'][m]['mpjpe']['all']:.2f}" for m in METHODS))
+    print(f"-> {out}/table1_2a.md, table4.md (and .json)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

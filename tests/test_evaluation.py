@@ -1,0 +1,61 @@
+"""The evaluation helpers behind experiments/evaluate.py, against hand-made cases and numpy."""
+
+import numpy as np
+import pytest
+
+from patient_jax.datasets import joint_depths
+from patient_jax.evaluation import JOINT_NAMES, fuse, keypoint_table, oracle_scores, pixels_to_cm
+
+
+def test_joint_depths_median_of_the_valid_window():
+    d = np.zeros((20, 30), np.float32)
+    d[5:12, 10:17] = 2.0
+    d[8, 13] = 9.0  # one outlier inside the window: the median ignores it
+    d[9, 14] = 0.0  # a missing pixel: skipped
+    j = np.array([[13.2, 8.4], [0.0, 0.0], [40.0, 5.0], [29.6, 19.6]])
+    z = joint_depths(d, j)
+    assert z[0] == 2.0
+    assert z[1] == 0.0 and z[2] == 0.0  # nothing valid there; a window wholly outside the frame
+    d[17:, 27:] = 1.5
+    assert joint_depths(d, j)[3] == 1.5  # the window clipped at the frame's corner
+    with pytest.raises(ValueError, match=r"depth \[H, W\] and joints \[K, 2\]"):
+        joint_depths(d, j[:, :1])
+
+
+def test_pixels_to_cm_is_err_z_over_f():
+    err = np.array([[10.0, 4.0], [1.0, 2.0]])
+    z = np.array([[2.0, 0.0], [1.0, 3.0]])
+    cm = pixels_to_cm(err, z, np.array([[400.0], [200.0]]))
+    np.testing.assert_allclose(cm[0, 0], 10 * 2 / 400 * 100)
+    assert np.isnan(cm[0, 1])
+    np.testing.assert_allclose(cm[1], [1 * 1 / 200 * 100, 2 * 3 / 200 * 100])
+    np.testing.assert_allclose(pixels_to_cm(err, z, 400.0)[1, 1], 2 * 3 / 400 * 100)
+
+
+def test_fuse_and_the_oracle():
+    rng = np.random.default_rng(0)
+    hr, hd = rng.uniform(size=(3, 4, 4, 14)), rng.uniform(size=(3, 4, 4, 14))
+    s = np.array([1.0, 0.0, 0.25])
+    f = fuse(hr, hd, s)
+    np.testing.assert_allclose(f[0], hr[0], rtol=1e-6)
+    np.testing.assert_allclose(f[1], hd[1], rtol=1e-6)
+    np.testing.assert_allclose(f[2], 0.25 * hr[2] + 0.75 * hd[2], rtol=1e-6)
+    er = np.array([[1.0, 1.0], [5.0, 5.0]])
+    ed = np.array([[2.0, 2.0], [1.0, 1.0]])
+    np.testing.assert_array_equal(oracle_scores(er, ed), [1.0, 0.0])
+
+
+def test_keypoint_table_against_numpy_means():
+    rng = np.random.default_rng(1)
+    e = rng.uniform(0, 10, size=(9, 14))
+    e[0, 3] = np.nan  # a joint of unknown depth (cm)
+    hits = (rng.uniform(size=(9, 14)) > 0.3).astype(np.float32)
+    cover = np.array([0, 0, 0, 2, 2, 2, 2, 0, 0])
+    t = keypoint_table({"X": e}, {"X": hits}, cover)["X"]
+    np.testing.assert_allclose(t["mpjpe"]["all"], np.nanmean(e))
+    np.testing.assert_allclose(t["mpjpe"]["uncover"], np.nanmean(e[cover == 0]))
+    np.testing.assert_allclose(t["mpjpe"]["cover2"], np.mean(e[cover == 2]))
+    assert "cover1" not in t["mpjpe"]  # no cover1 example
+    np.testing.assert_allclose(t["pck"]["cover2"], hits[cover == 2].mean())
+    assert list(t["pck_joint"]) == list(JOINT_NAMES)
+    np.testing.assert_allclose(t["pck_joint"]["Head"], hits[:, 13].mean())
