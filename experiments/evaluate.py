@@ -2,8 +2,8 @@
 
     python experiments/evaluate.py --runs out/runs --data out/slp --out out/eval
 
-`--runs` holds the runs of the training scripts: `rgb/` and `depth/` (train_keypoints.py)
-and `fusion/` (train_fusion.py). `--data` is an SLP-layout root: real SLP, or `patient-jax
+`--runs` holds the runs of the training scripts: `rgb/` and `depth/` (train_keypoints.py),
+`fusion/` (train_fusion.py) and, optionally, `regressor/` (train_regressor.py). `--data` is an SLP-layout root: real SLP, or `patient-jax
 synth-slp` output (then every figure is on synthetic data, and the tables say so). Each
 lab present is evaluated on its test split: danaLab's subjects 91-102, and simLab (the
 shifted domain, test only).
@@ -14,7 +14,10 @@ Written to --out:
   RGBD (the learned fusion score), beside two fusion baselines: the mean (s = 0.5) and the
   oracle (s = 1 where the RGB branch's error is lower), the upper bound of the rule;
 - `table4.md/json`: PCK@0.3 (torso: R_Shoulder to L_Hip) per joint for the 12 limb joints
-  and their mean, for RGB, D and RGBD.
+  and their mean, for RGB, D and RGBD;
+- `table2b.md/json` (with a `regressor/` run, train_regressor.py, on data with `synth.npz`
+  labels): 3D MPJPE, PA-MPJPE and PVE-T-SC of the regressor's mesh fed heatmaps drawn from
+  the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover.
 All 14 labelled joints count (SLP labels occluded joints too).
 """
 
@@ -30,8 +33,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from patient_jax.datasets import COVERS  # noqa: E402
-from patient_jax.evaluation import (JOINT_NAMES, batched_apply, decode_to_frame, fuse, keypoint_table,  # noqa: E402
-                                    load_fusion_run, load_keypoint_run, oracle_scores, pixels_to_cm)
+from patient_jax.evaluation import (JOINT_NAMES, batched_apply, crop_heatmaps, decode_to_frame, fuse,  # noqa: E402
+                                    keypoint_table, load_fusion_run, load_keypoint_run, oracle_scores,
+                                    pixels_to_cm)
 from patient_jax.input_pipeline import CropCache, eval_inputs  # noqa: E402
 from patient_jax.metrics import pck  # noqa: E402
 from patient_jax.xla import jit  # noqa: E402
@@ -53,7 +57,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
     apply_r = jit(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(m_rgb.apply(v_rgb, b["image"])))
     apply_d = jit(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(m_dep.apply(v_dep, b["image"])))
     apply_f = jit(lambda b: fus.apply(v_fus, b["fr"], b["fd"], b["hr"], b["hd"])[1]["score"])
-    results = {}
+    results, keep = {}, {}
     for lab in labs:
         if not (data / lab).is_dir():
             continue
@@ -72,12 +76,85 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
+        keep[lab] = {"xy": xy, "arrays": a}
         results[lab] = {"examples": int(len(gt)), "px": keypoint_table({m: err[m] for m in METHODS}, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
                         "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
                         "mean_learned_score": float(np.mean(s_learned))}
     if not results:
         raise FileNotFoundError(f"no danaLab/ or simLab/ test data under {data}")
+    return results, keep
+
+
+def _script(name):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(f"exp_{name}", Path(__file__).resolve().parent / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+MESH_INPUTS = ("true keypoints", "RGB", "D", "RGBD")
+
+
+def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict:
+    """Table 2B: the regressor fed heatmaps drawn from each method's keypoints (and from the
+    true ones, its upper bound) on each lab's test crops; 3D MPJPE (hips' midpoint aligned)
+    and PA-MPJPE over the 14 keypoints and PVE-T-SC, mm, against `synth.npz`'s bodies (in
+    the depth camera's frame). Labs without synth.npz (real SLP) are skipped: no 3D labels."""
+    import smpl
+    from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
+    from patient_jax.training import load_checkpoint
+
+    rdir = runs / "regressor"
+    if not (rdir / "config.json").is_file():
+        raise FileNotFoundError(f"no regressor run at {rdir} (config.json missing); train one with "
+                                f"experiments/train_regressor.py --workdir {rdir}")
+    tr = _script("train_regressor")
+    rc = tr.RegressorConfig(**{k: v for k, v in json.loads((rdir / "config.json").read_text()).items()
+                               if k in tr.RegressorConfig.__dataclass_fields__})
+    body, net, pcfg = smpl.load(rc.body_model), tr.build_model(rc), tr.pair_config(rc, clean=True)
+    variables, _ = load_checkpoint(rdir, "best")
+
+    @jit
+    def predict(b):
+        out, _ = net.apply(variables, b["heatmaps"])
+        return {"keypoints3d": smpl.keypoints(body, smpl.forward(body, out["betas"], out["rotmat"])),
+                "betas": out["betas"]}
+
+    results = {}
+    for lab, k in keep.items():
+        a = k["arrays"]
+        gts = []
+        for subj, frame in zip(a["subject"], a["frame"]):
+            path = data / lab / f"{int(subj):05d}" / "synth.npz"
+            if not path.is_file():
+                break
+            with np.load(path, allow_pickle=False) as z:
+                kp = z["keypoints3d"][int(frame) - 1] @ z["depth_R"].T + z["depth_t"]  # table -> depth camera
+                gts.append((kp, z["betas"][:body.num_betas]))
+        if len(gts) != len(a["subject"]):
+            continue
+        kp_gt = np.stack([g[0] for g in gts]).astype(np.float32)
+        betas_gt = np.stack([g[1] for g in gts]).astype(np.float32)
+        inputs = {"true keypoints": a["joints_frame"], **{m: k["xy"][m] for m in ("RGB", "D", "RGBD")}}
+        res = {}
+        for m, xy in inputs.items():
+            hm, _ = crop_heatmaps(xy, pcfg)
+            p = batched_apply(predict, {"heatmaps": hm}, batch)
+            per = {"mpjpe_mm": 1000 * np.asarray(mpjpe_3d(p["keypoints3d"], kp_gt)),
+                   "pa_mpjpe_mm": 1000 * np.asarray(pa_mpjpe(p["keypoints3d"], kp_gt)),
+                   "pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, p["betas"], betas_gt))}
+            row = {}
+            for name, v in per.items():
+                row[name] = {"all": float(np.mean(v))}
+                for i, c in enumerate(COVERS):
+                    if np.any(a["cover"] == i):
+                        row[name][c] = float(np.mean(v[a["cover"] == i]))
+            res[m] = row
+        results[lab] = res
     return results
 
 
@@ -120,6 +197,25 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
     (out / "table4.md").write_text("\n".join(lines))
 
 
+def write_table2b(mesh: dict, out: Path, data: Path) -> None:
+    tag = "synthetic SLP, rendered by patient-jax synth-slp" if _synthetic(data) else f"SLP at {data}"
+    (out / "table2b.json").write_text(json.dumps({"data": tag, "results": mesh}, indent=2))
+    lines = [f"# Table 2B: the mesh from the regressor fed each input, mm ({tag})", "",
+             "3D MPJPE (hips' midpoint aligned) and PA-MPJPE over the 14 keypoints, PVE-T-SC of the "
+             "shape. The regressor sees heatmaps drawn from the keypoints in the pairs' crop. "
+             "The paper's SLP figures: PA-MPJPE RGB 83.4 / D 78.3 / RGBD 77.3, "
+             "PVE-T-SC 17.3 / 14.5 / 13.3.", ""]
+    for lab, res in mesh.items():
+        covers = [c for c in COVERS if c in res["RGB"]["mpjpe_mm"]]
+        cols = [(n, c) for n in ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm") for c in ["all", *covers]]
+        lines += [f"## {lab} test", "", "| input | " + " | ".join(f"{n[:-3]} {c}" for n, c in cols) + " |",
+                  "|---" * (len(cols) + 1) + "|"]
+        for m, row in res.items():
+            lines.append(f"| {m} | " + " | ".join(f"{row[n][c]:.1f}" for n, c in cols) + " |")
+        lines.append("")
+    (out / "table2b.md").write_text("\n".join(lines))
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", default="out/runs", help="folder of the training runs (rgb/, depth/, fusion/)")
@@ -129,14 +225,23 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     runs, data, out = Path(a.runs), Path(a.data), Path(a.out)
     try:
-        res = evaluate_keypoints(runs, data, out, a.batch)
+        res, keep = evaluate_keypoints(runs, data, out, a.batch)
+        mesh = {}
+        if (runs / "regressor" / "config.json").is_file():
+            mesh = evaluate_meshes(runs, data, keep, a.batch)
+        else:
+            print(f"evaluate: no regressor run at {runs / 'regressor'}: Table 2B skipped", file=sys.stderr)
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
     write_tables(res, out, data, runs)
+    if mesh:
+        write_table2b(mesh, out, data)
+        for lab, r in mesh.items():
+            print(f"{lab}: PA-MPJPE mm " + ", ".join(f"{m} {r[m]['pa_mpjpe_mm']['all']:.1f}" for m in r))
     for lab, r in res.items():
         print(f"{lab}: 2D MPJPE px " + ", ".join(f"{m} {r['px'][m]['mpjpe']['all']:.2f}" for m in METHODS))
-    print(f"-> {out}/table1_2a.md, table4.md (and .json)")
+    print(f"-> {out}/table1_2a.md, table4.md" + (", table2b.md" if mesh else "") + " (and .json)")
     return 0
 
 

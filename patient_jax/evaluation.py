@@ -27,7 +27,7 @@ from patient_jax.models.decoding import decode_heatmaps, heatmap_to_image
 
 __all__ = ["batched_apply", "keypoint_errors", "summarise_keypoints", "decode_to_frame", "joint_depths",
            "pixels_to_cm", "fuse", "oracle_scores", "keypoint_table", "JOINT_NAMES", "load_keypoint_run",
-           "load_fusion_run"]
+           "load_fusion_run", "crop_heatmaps"]
 
 
 def batched_apply(fn, arrays: dict, batch: int = 64) -> dict:
@@ -148,3 +148,26 @@ def load_fusion_run(run_dir):
     rc = json.loads((p / "config.json").read_text())
     variables, _ = load_checkpoint(p, "best")
     return M.AttentiveFusion(dim=rc["dim"], heads=rc["heads"], grid=rc["grid"], hidden=rc["hidden"]), variables, rc
+
+
+def crop_heatmaps(keypoints: np.ndarray, cfg, visible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The mesh regressor's input from image keypoints `[N, K, 2]` (px): the pairs' square crop
+    around them (`cfg.crop_padding` x the longest side of their box, centred, no jitter) and
+    clean heatmaps of width `cfg.sigma` there (`data_synth.clean_heatmaps`), as the
+    regressor's held-out pairs are drawn. `cfg` is a `data_synth.PairConfig`. Returns
+    `heatmaps [N, h, h, K]` and `box [N, 3]` (x0, y0, side)."""
+    from data_synth.pairs import clean_heatmaps
+
+    kp = np.asarray(keypoints, np.float32)
+    if kp.ndim != 3 or kp.shape[-1] != 2:
+        raise ValueError(f"crop_heatmaps: expected keypoints [N, K, 2], got {kp.shape}")
+    lo, hi = kp.min(1), kp.max(1)
+    side = cfg.crop_padding * np.max(hi - lo, -1)
+    x0 = (lo + hi) / 2 - side[:, None] / 2
+    h = cfg.heatmap_size
+    kp2d = (kp - x0[:, None]) * (h / side)[:, None, None] - 0.5  # the pairs' pixel-centre convention
+    vis = np.all((kp2d >= -0.5) & (kp2d < h - 0.5), -1).astype(np.float32)
+    if visible is not None:
+        vis = vis * np.asarray(visible, np.float32)
+    hm = np.asarray(clean_heatmaps({"keypoints2d": kp2d, "visible": vis}, cfg))
+    return hm, np.concatenate([x0, side[:, None]], -1)

@@ -31,6 +31,34 @@ def test_train_regressor_smoke(small_body, tmp_path):
     for k in ("vertices", "joints3d", "keypoints2d", "rotmat", "betas"):
         assert k in rows(wd)[-1]
 
+    # evaluate.py's Table 2B over this run, on hand-made test labels (synth.npz's layout)
+    ev = script("evaluate")
+    runs, data = tmp_path / "runs", tmp_path / "data"
+    runs.mkdir()
+    (runs / "regressor").symlink_to(wd)
+    rs = np.random.default_rng(0)
+    for subj in (91, 92):
+        d = data / "danaLab" / f"{subj:05d}"
+        d.mkdir(parents=True)
+        np.savez(d / "synth.npz", keypoints3d=rs.normal(0, 0.3, (2, 14, 3)), depth_R=np.eye(3),
+                 depth_t=np.array([0.0, 0.0, 2.0]), betas=rs.normal(size=10))
+    n = 6
+    a = {"subject": np.array([91, 91, 92, 92, 91, 92]), "frame": np.array([1, 2, 1, 2, 1, 2]),
+         "cover": np.array([0, 1, 2, 0, 1, 2]), "joints_frame": rs.uniform(100, 300, (n, 14, 2))}
+    keep = {"danaLab": {"arrays": a, "xy": {m: a["joints_frame"] + rs.normal(0, 5, (n, 14, 2))
+                                            for m in ("RGB", "D", "RGBD")}}}
+    mesh = ev.evaluate_meshes(runs, data, keep, batch=4)
+    assert set(mesh["danaLab"]) == set(ev.MESH_INPUTS)
+    for row in mesh["danaLab"].values():
+        assert set(row) == {"mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"}
+        for v in row.values():
+            assert set(v) == {"all", "uncover", "cover1", "cover2"} and all(np.isfinite(x) for x in v.values())
+            assert v["all"] > 0
+    ev.write_table2b(mesh, tmp_path, data)
+    assert "| true keypoints |" in (tmp_path / "table2b.md").read_text()
+    with pytest.raises(FileNotFoundError, match="no regressor run"):
+        ev.evaluate_meshes(tmp_path / "none", data, keep)
+
 
 def test_regressor_losses_against_numpy(small_model, small_arrays, rng):
     """Every term of the regressor's loss, the vertex term included, against a numpy SMPL."""
