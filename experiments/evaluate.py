@@ -17,7 +17,10 @@ Written to --out:
   and their mean, for RGB, D and RGBD;
 - `table2b.md/json` (with a `regressor/` run, train_regressor.py, on data with `synth.npz`
   labels): 3D MPJPE, PA-MPJPE and PVE-T-SC of the regressor's mesh fed heatmaps drawn from
-  the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover.
+  the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover;
+- pictures per lab: `overlays_<lab>.png` (per cover: true keypoints green, predicted red,
+  on the depth and RGB crops, for RGBD and each branch), `score_hist_<lab>.png` (the
+  learned fusion score per cover), `worst8_<lab>.png` (the crops of largest RGBD error).
 All 14 labelled joints count (SLP labels occluded joints too).
 """
 
@@ -76,7 +79,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
-        keep[lab] = {"xy": xy, "arrays": a}
+        keep[lab] = {"xy": xy, "arrays": a, "score": np.asarray(s_learned), "err": err}
         results[lab] = {"examples": int(len(gt)), "px": keypoint_table({m: err[m] for m in METHODS}, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
                         "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
@@ -216,6 +219,72 @@ def write_table2b(mesh: dict, out: Path, data: Path) -> None:
     (out / "table2b.md").write_text("\n".join(lines))
 
 
+def _to_crop(xy, box, size):
+    """Depth-frame px -> crop px (the crops' convention: p = (x - x0) * S / side - 0.5)."""
+    return (xy - box[:, None, :2]) * (size / box[:, None, 2:3]) - 0.5
+
+
+def write_pictures(keep: dict, out: Path, scale: int = 3) -> list[Path]:
+    """Per lab: `overlays_<lab>.png` (per cover, the first crop: true keypoints green, RGBD
+    red, on depth and RGB, then each branch's own), `score_hist_<lab>.png` (the learned
+    fusion score per cover) and `worst8_<lab>.png` (the 8 crops of largest RGBD error)."""
+    import cv2
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from patient_jax.viz import depth_image, draw_keypoints, label
+
+    written = []
+    for lab, k in keep.items():
+        a = k["arrays"]
+        S = a["rgb"].shape[1]
+        crop = {m: _to_crop(k["xy"][m], a["box"], S) * scale + (scale - 1) / 2 for m in ("RGB", "D", "RGBD")}
+        gt = _to_crop(a["joints_frame"], a["box"], S) * scale + (scale - 1) / 2
+
+        def tiles(i, methods=("RGBD",), prefix=""):
+            dep = cv2.resize(depth_image(a["depth"][i, ..., 0]), (S * scale, S * scale), interpolation=cv2.INTER_NEAREST)
+            rgb = cv2.resize(np.ascontiguousarray(a["rgb"][i][..., ::-1]), (S * scale, S * scale))
+            out_t = []
+            for m in methods:
+                for base, name in ((dep, "depth"), (rgb, "RGB")):
+                    t = draw_keypoints(draw_keypoints(base, gt[i], (0, 200, 0)), crop[m][i], (0, 0, 255))
+                    text = f"{prefix}{m} {float(np.mean(k['err'][m][i])):.0f}px" if name == "depth" else "(rgb)"
+                    out_t.append(label(t, text))
+            return out_t
+
+        rows = []
+        for ci, c in enumerate(COVERS):
+            idx = np.flatnonzero(a["cover"] == ci)
+            if len(idx):
+                rows.append(np.concatenate(tiles(int(idx[0]), ("RGBD", "RGB", "D"), f"{c} "), 1))
+        if rows:
+            p = out / f"overlays_{lab}.png"
+            cv2.imwrite(str(p), np.concatenate(rows, 0))
+            written.append(p)
+        worst = np.argsort(-np.mean(k["err"]["RGBD"], -1))[:8]
+        grid = [np.concatenate(tiles(int(i)), 0) for i in worst]  # depth over RGB
+        p = out / f"worst8_{lab}.png"
+        cv2.imwrite(str(p), np.concatenate(grid, 1))
+        written.append(p)
+        fig, ax = plt.subplots(figsize=(6, 3.5))
+        for ci, c in enumerate(COVERS):
+            sel = a["cover"] == ci
+            if sel.any():
+                ax.hist(k["score"][sel], bins=np.linspace(0, 1, 21), alpha=0.5, label=f"{c} ({sel.sum()})")
+        ax.set_xlabel("fusion score s = P(RGB more reliable)")
+        ax.set_ylabel("crops")
+        ax.set_title(f"{lab} test: the learned score per cover")
+        ax.legend()
+        fig.tight_layout()
+        p = out / f"score_hist_{lab}.png"
+        fig.savefig(p, dpi=100)
+        plt.close(fig)
+        written.append(p)
+    return written
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", default="out/runs", help="folder of the training runs (rgb/, depth/, fusion/)")
@@ -235,13 +304,15 @@ def main(argv=None) -> int:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
     write_tables(res, out, data, runs)
+    pics = write_pictures(keep, out)
     if mesh:
         write_table2b(mesh, out, data)
         for lab, r in mesh.items():
             print(f"{lab}: PA-MPJPE mm " + ", ".join(f"{m} {r[m]['pa_mpjpe_mm']['all']:.1f}" for m in r))
     for lab, r in res.items():
         print(f"{lab}: 2D MPJPE px " + ", ".join(f"{m} {r['px'][m]['mpjpe']['all']:.2f}" for m in METHODS))
-    print(f"-> {out}/table1_2a.md, table4.md" + (", table2b.md" if mesh else "") + " (and .json)")
+    print(f"-> {out}/table1_2a.md, table4.md" + (", table2b.md" if mesh else "") + " (and .json), "
+          + ", ".join(p.name for p in pics))
     return 0
 
 

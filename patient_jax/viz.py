@@ -117,3 +117,38 @@ def heatmap_overlay(heatmaps, keypoints2d, visible, size: int) -> np.ndarray:
             c = (255, 200, 0) if k in (0, 1, 2, 6, 7, 8) else (0, 200, 255)  # right side blue, left orange
             cv2.circle(img, tuple(int(x) for x in kp[k]), 2, c, -1, cv2.LINE_AA)
     return img
+
+
+# LSP limbs (joint index pairs) for keypoint pictures
+LSP_LIMBS = ((0, 1), (1, 2), (3, 4), (4, 5), (6, 7), (7, 8), (9, 10), (10, 11), (2, 3), (8, 9), (12, 13),
+             (8, 12), (9, 12), (2, 8), (3, 9))
+
+
+def depth_image(depth: np.ndarray) -> np.ndarray:
+    """`depth [H, W]` metres (0 = missing) -> `[H, W, 3]` uint8 BGR, near bright; missing black."""
+    d = np.asarray(depth, np.float32).reshape(depth.shape[0], depth.shape[1])
+    valid = d > 0
+    if not valid.any():
+        return np.zeros(d.shape + (3,), np.uint8)
+    lo, hi = np.percentile(d[valid], 1), np.percentile(d[valid], 99)
+    v = np.clip((hi - d) / max(hi - lo, 1e-6), 0, 1)
+    out = np.repeat((40 + 215 * v)[..., None], 3, -1).astype(np.uint8)
+    out[~valid] = 0
+    return out
+
+
+def draw_keypoints(img: np.ndarray, points: np.ndarray, color=(0, 0, 255), radius: int = 2,
+                   limbs: bool = True) -> np.ndarray:
+    """Keypoints `[K, 2]` (px, pixel centres at integers) and the LSP limbs drawn over a copy
+    of `img [H, W, 3]` uint8 (BGR)."""
+    import cv2
+
+    out = np.ascontiguousarray(img.copy())
+    p = np.round(np.asarray(points, np.float64) * 4).astype(np.int64)  # 2 bits of sub-pixel precision
+    if limbs:
+        for a, b in LSP_LIMBS:
+            if a < len(p) and b < len(p):
+                cv2.line(out, tuple(map(int, p[a])), tuple(map(int, p[b])), color, 1, cv2.LINE_AA, shift=2)
+    for q in p:
+        cv2.circle(out, tuple(map(int, q)), radius * 4, color, -1, cv2.LINE_AA, shift=2)
+    return out

@@ -127,4 +127,10 @@ def test_train_fusion_smoke(keypoint_runs, tmp_path):
     assert all(0 <= v <= 100 for row in t4.values() for v in row.values())
     md = (out / "table1_2a.md").read_text()
     assert "RGBD oracle" in md and "synthetic" in md and "| RGB |" in (out / "table4.md").read_text()
+    import cv2
+
+    for name in ("overlays_danaLab.png", "worst8_danaLab.png", "score_hist_danaLab.png"):
+        img = cv2.imread(str(out / name))
+        assert img is not None and img.std() > 5, name  # a picture, not a blank
+    assert cv2.imread(str(out / "overlays_danaLab.png")).shape[0] == 3 * 3 * 32  # a row per cover, crops x 3
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2
