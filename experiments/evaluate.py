@@ -36,20 +36,15 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from patient_jax.datasets import COVERS  # noqa: E402
-from patient_jax.evaluation import (JOINT_NAMES, batched_apply, crop_heatmaps, decode_to_frame, fuse,  # noqa: E402
+from patient_jax.evaluation import (JOINT_NAMES, batched_apply, crop_heatmaps, decode_keypoints, fuse,  # noqa: E402
                                     keypoint_table, load_fusion_run, load_keypoint_run, oracle_scores,
-                                    pixels_to_cm)
+                                    pixels_to_cm, read_run)
 from patient_jax.input_pipeline import CropCache, eval_inputs  # noqa: E402
 from patient_jax.metrics import pck  # noqa: E402
 from patient_jax.xla import jit  # noqa: E402
 
 METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
-
-
-def _decode(hm, box, batch=256):
-    out = [decode_to_frame(hm[i:i + batch], box[i:i + batch])[0] for i in range(0, len(hm), batch)]
-    return np.concatenate([np.asarray(o) for o in out])
 
 
 def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=("danaLab", "simLab")) -> dict:
@@ -70,12 +65,12 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
         d = batched_apply(apply_d, {"image": eval_inputs(cache, "depth")}, batch)
         s_learned = batched_apply(apply_f, {"fr": r["f"], "fd": d["f"], "hr": r["hm"], "hd": d["hm"]}, batch)
         gt = a["joints_frame"]
-        xy = {"RGB": _decode(r["hm"], a["box"]), "D": _decode(d["hm"], a["box"])}
+        xy = {"RGB": decode_keypoints(r["hm"], a["box"]), "D": decode_keypoints(d["hm"], a["box"])}
         err = {m: np.linalg.norm(xy[m] - gt, axis=-1) for m in xy}
         scores = {"RGBD": s_learned, "RGBD mean (s = 0.5)": np.full(len(gt), 0.5, np.float32),
                   "RGBD oracle": oracle_scores(err["RGB"], err["D"])}
         for m, s in scores.items():
-            xy[m] = _decode(fuse(r["hm"], d["hm"], s), a["box"])
+            xy[m] = decode_keypoints(fuse(r["hm"], d["hm"], s), a["box"])
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
@@ -109,17 +104,10 @@ def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict
     the depth camera's frame). Labs without synth.npz (real SLP) are skipped: no 3D labels."""
     import smpl
     from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
-    from patient_jax.training import load_checkpoint
-
-    rdir = runs / "regressor"
-    if not (rdir / "config.json").is_file():
-        raise FileNotFoundError(f"no regressor run at {rdir} (config.json missing); train one with "
-                                f"experiments/train_regressor.py --workdir {rdir}")
+    raw, variables = read_run(runs / "regressor", "regressor", "train_regressor.py")
     tr = _script("train_regressor")
-    rc = tr.RegressorConfig(**{k: v for k, v in json.loads((rdir / "config.json").read_text()).items()
-                               if k in tr.RegressorConfig.__dataclass_fields__})
+    rc = tr.RegressorConfig(**{k: v for k, v in raw.items() if k in tr.RegressorConfig.__dataclass_fields__})
     body, net, pcfg = smpl.load(rc.body_model), tr.build_model(rc), tr.pair_config(rc, clean=True)
-    variables, _ = load_checkpoint(rdir, "best")
 
     @jit
     def predict(b):
@@ -161,17 +149,19 @@ def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict
     return results
 
 
-def _synthetic(data: Path) -> bool:
-    return (data / "synth.json").is_file()
+def _data_tag(data: Path) -> str:
+    """What the figures are on: synthetic (a synth.json beside the labs) or the SLP folder."""
+    return "synthetic SLP, rendered by patient-jax synth-slp" if (data / "synth.json").is_file() else f"SLP at {data}"
 
 
 def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
-    tag = "synthetic SLP, rendered by patient-jax synth-slp" if _synthetic(data) else f"SLP at {data}"
+    tag = _data_tag(data)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table1_2a.json").write_text(json.dumps({"data": tag, "runs": str(runs), "results": results}, indent=2))
     lines = [f"# Table 1 / 2A: 2D MPJPE on {tag}", "",
              "Per example, all 14 joints; px in the depth frame, cm at the depth under each true joint. "
-             "The paper's figures (real SLP, 256 x 256 input) are RGB 17.1, D 14.2, RGBD 13.2 px.", ""]
+             "The paper's figures (real SLP, 256 x 256 input) are "
+             + ", ".join(f"{m} {v}" for m, v in PAPER_T1.items()) + " px.", ""]
     for lab, res in results.items():
         covers = [c for c in COVERS if c in res["px"]["RGB"]["mpjpe"]]
         lines += [f"## {lab} test ({res['examples']} crops; RGB better on {res['rgb_better_fraction']:.2f}, "
@@ -201,7 +191,7 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
 
 
 def write_table2b(mesh: dict, out: Path, data: Path) -> None:
-    tag = "synthetic SLP, rendered by patient-jax synth-slp" if _synthetic(data) else f"SLP at {data}"
+    tag = _data_tag(data)
     (out / "table2b.json").write_text(json.dumps({"data": tag, "results": mesh}, indent=2))
     lines = [f"# Table 2B: the mesh from the regressor fed each input, mm ({tag})", "",
              "3D MPJPE (hips' midpoint aligned) and PA-MPJPE over the 14 keypoints, PVE-T-SC of the "

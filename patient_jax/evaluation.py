@@ -17,6 +17,9 @@ Letters: N examples, S crop size, h heatmap size, K = 14 joints.
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -27,7 +30,7 @@ from patient_jax.models.decoding import decode_heatmaps, heatmap_to_image
 
 __all__ = ["batched_apply", "keypoint_errors", "summarise_keypoints", "decode_to_frame", "joint_depths",
            "pixels_to_cm", "fuse", "oracle_scores", "keypoint_table", "JOINT_NAMES", "load_keypoint_run",
-           "load_fusion_run", "crop_heatmaps"]
+           "load_fusion_run", "crop_heatmaps", "decode_keypoints", "read_run"]
 
 
 def batched_apply(fn, arrays: dict, batch: int = 64) -> dict:
@@ -51,12 +54,17 @@ def decode_to_frame(heatmaps, box):
     return heatmap_to_image(xy, box, heatmaps.shape[1]), conf
 
 
+def decode_keypoints(heatmaps: np.ndarray, box: np.ndarray, batch: int = 256) -> np.ndarray:
+    """`decode_to_frame` over `heatmaps [N, h, h, K]` in chunks of `batch`: keypoints `[N, K, 2]`."""
+    out = [decode_to_frame(jnp.asarray(heatmaps[i:i + batch]), jnp.asarray(box[i:i + batch]))[0]
+           for i in range(0, len(heatmaps), batch)]
+    return np.concatenate([np.asarray(o) for o in out])
+
+
 def keypoint_errors(heatmaps: np.ndarray, arrays: dict) -> dict:
     """Per-example `mpjpe_px [N]` and `pck03 [N]` (mean over the 14 joints) in the depth frame
     against `arrays["joints_frame"]`, all joints (SLP labels occluded ones too)."""
-    out = [decode_to_frame(jnp.asarray(heatmaps[i:i + 256]), jnp.asarray(arrays["box"][i:i + 256]))
-           for i in range(0, len(heatmaps), 256)]
-    xy = np.concatenate([np.asarray(o[0]) for o in out])
+    xy = decode_keypoints(heatmaps, arrays["box"])
     gt = arrays["joints_frame"]
     return {"keypoints": xy, "mpjpe_px": np.asarray(mpjpe_2d(xy, gt)),
             "pck03": np.asarray(jnp.mean(pck(xy, gt, threshold=0.3), -1))}
@@ -113,40 +121,37 @@ def keypoint_table(errors: dict, pck_: dict, cover: np.ndarray) -> dict:
     return out
 
 
-def load_keypoint_run(run_dir, modality: str):
-    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its best
-    checkpoint; a clear error when the folder holds no run or another modality's."""
-    import json
-    from pathlib import Path
-
-    from patient_jax import models as M
+def read_run(run_dir, what: str, script: str, hint: str = "") -> tuple[dict, dict]:
+    """A training run's `(config dict, variables of its best checkpoint)`; a clear
+    FileNotFoundError ("no <what> run at ..."), naming `experiments/<script> [hint]` to make
+    one, when `run_dir` holds no run."""
     from patient_jax.training import load_checkpoint
 
     p = Path(run_dir)
     if not (p / "config.json").is_file():
-        raise FileNotFoundError(f"no keypoint run at {p} (config.json missing); train one with "
-                                f"experiments/train_keypoints.py --set modality={modality} --workdir {p}")
+        raise FileNotFoundError(f"no {what} run at {p} (config.json missing); train one with "
+                                f"experiments/{script} {hint}--workdir {p}")
     rc = json.loads((p / "config.json").read_text())
-    if rc.get("modality") != modality:
-        raise ValueError(f"{p} is a {rc.get('modality')!r} detector, expected {modality!r}")
     variables, _ = load_checkpoint(p, "best")
+    return rc, variables
+
+
+def load_keypoint_run(run_dir, modality: str):
+    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its best
+    checkpoint; a clear error when the folder holds no run or another modality's."""
+    from patient_jax import models as M
+
+    rc, variables = read_run(run_dir, "keypoint", "train_keypoints.py", f"--set modality={modality} ")
+    if rc.get("modality") != modality:
+        raise ValueError(f"{run_dir} is a {rc.get('modality')!r} detector, expected {modality!r}")
     return M.hrnet(rc["arch"], num_joints=14), variables, rc
 
 
 def load_fusion_run(run_dir):
     """A `train_fusion.py` run's classifier: `(model, variables, config dict)`."""
-    import json
-    from pathlib import Path
-
     from patient_jax import models as M
-    from patient_jax.training import load_checkpoint
 
-    p = Path(run_dir)
-    if not (p / "config.json").is_file():
-        raise FileNotFoundError(f"no fusion run at {p} (config.json missing); train one with "
-                                f"experiments/train_fusion.py --workdir {p}")
-    rc = json.loads((p / "config.json").read_text())
-    variables, _ = load_checkpoint(p, "best")
+    rc, variables = read_run(run_dir, "fusion", "train_fusion.py")
     return M.AttentiveFusion(dim=rc["dim"], heads=rc["heads"], grid=rc["grid"], hidden=rc["hidden"]), variables, rc
 
 
