@@ -87,14 +87,24 @@ def pixels_to_cm(err_px: np.ndarray, z: np.ndarray, focal) -> np.ndarray:
     """Pixel errors `[N, K]` as centimetres in the plane of each true joint: `err * z / f`
     (z `[N, K]` in metres, f in px: a number or `[N, 1]`); NaN where the depth is unknown
     (z = 0)."""
-    z = np.asarray(z, np.float64)
+    z, err_px = np.asarray(z, np.float64), np.asarray(err_px, np.float64)
+    if z.shape != err_px.shape:
+        raise ValueError(f"pixels_to_cm: errors {err_px.shape} and depths {z.shape} must have one shape [N, K]")
+    if not np.all(np.asarray(focal) > 0):
+        raise ValueError(f"pixels_to_cm: the focal length must be > 0 px, got {focal}")
     return np.where(z > 0, np.asarray(err_px, np.float64) * z / np.asarray(focal, np.float64) * 100.0, np.nan)
 
 
 def fuse(hm_rgb: np.ndarray, hm_depth: np.ndarray, score: np.ndarray) -> np.ndarray:
     """The fused heatmaps `s H_rgb + (1 - s) H_depth`: `[N, h, h, K]` twice, `score [N]`."""
-    s = np.asarray(score, np.float32).reshape(-1, 1, 1, 1)
-    return s * np.asarray(hm_rgb) + (1.0 - s) * np.asarray(hm_depth)
+    hm_rgb, hm_depth, s = np.asarray(hm_rgb), np.asarray(hm_depth), np.asarray(score, np.float32)
+    if hm_rgb.shape != hm_depth.shape or hm_rgb.ndim != 4 or s.shape != hm_rgb.shape[:1]:
+        raise ValueError(f"fuse: expected heatmaps [N, h, h, K] twice and score [N], got {hm_rgb.shape}, "
+                         f"{hm_depth.shape}, {s.shape}")
+    if not np.all((s >= 0) & (s <= 1)):
+        raise ValueError("fuse: scores must be in [0, 1] (NaN included in what is refused)")
+    s = s.reshape(-1, 1, 1, 1)
+    return s * hm_rgb + (1.0 - s) * hm_depth
 
 
 def oracle_scores(err_rgb: np.ndarray, err_depth: np.ndarray) -> np.ndarray:

@@ -59,3 +59,17 @@ def test_keypoint_table_against_numpy_means():
     np.testing.assert_allclose(t["pck"]["cover2"], hits[cover == 2].mean())
     assert list(t["pck_joint"]) == list(JOINT_NAMES)
     np.testing.assert_allclose(t["pck_joint"]["Head"], hits[:, 13].mean())
+
+
+def test_helpers_reject_bad_input():
+    with pytest.raises(ValueError, match=r"one shape \[N, K\]"):
+        pixels_to_cm(np.ones((2, 14)), np.ones((2, 13)), 368.0)
+    with pytest.raises(ValueError, match="focal length must be > 0"):
+        pixels_to_cm(np.ones((2, 14)), np.ones((2, 14)), 0.0)
+    h = np.zeros((3, 4, 4, 14))
+    with pytest.raises(ValueError, match=r"score \[N\]"):
+        fuse(h, h, np.ones(2))
+    with pytest.raises(ValueError, match=r"heatmaps \[N, h, h, K\] twice"):
+        fuse(h, h[..., :13], np.ones(3))
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        fuse(h, h, np.array([0.5, np.nan, 0.2]))
