@@ -5,10 +5,10 @@
 Pairs come straight from the jitted generator (`data_synth.PairStream`; 330,000 an epoch).
 Losses (weights in the config): root-centred vertices and joints through the
 differentiable SMPL, 2D keypoint reprojection through the weak-perspective camera,
-rotation matrices, betas. The root rotation is learnt in the crop camera's frame
-(`losses.camera_frame_targets`). Evaluation on a fixed held-out set of pairs (its own
-seed) with clean keypoint heatmaps: MPJPE and PA-MPJPE of the 14 keypoints and PVE-T-SC,
-in mm.
+rotation matrices, betas. `augment=false` trains on clean heatmaps (the ablation). The
+root rotation is learnt in the crop camera's frame (`losses.camera_frame_targets`).
+Evaluation on a fixed held-out set of pairs (its own seed) with clean keypoint heatmaps:
+MPJPE and PA-MPJPE of the 14 keypoints and PVE-T-SC, in mm.
 """
 
 from __future__ import annotations
@@ -51,6 +51,7 @@ class RegressorConfig(TrainConfig):
     vertex_stride: int = 1  # every n-th vertex in the vertex loss
     bank_path: str = ""  # optional AMASS / STRAPS pose bank (.npz)
     fixed_pairs: int = 0  # > 0: train on this many fixed pairs, repeated (for overfitting checks)
+    augment: bool = True  # false: train on clean heatmaps (no jitter, dropout, swaps, outliers; the ablation)
     eval_batch: int = 64
 
     def __post_init__(self):
@@ -93,7 +94,7 @@ def build_model(cfg) -> M.MeshRegressor:
 def build_task(cfg: RegressorConfig, workdir) -> Task:
     body = smpl.load(cfg.body_model)
     bank = ds.poses.load_pose_bank(cfg.bank_path) if cfg.bank_path else None
-    stream = ds.PairStream(body, pair_config(cfg), seed=cfg.seed, epoch_size=cfg.epoch_size,
+    stream = ds.PairStream(body, pair_config(cfg, clean=not cfg.augment), seed=cfg.seed, epoch_size=cfg.epoch_size,
                            batch_size=cfg.batch_size, pose_bank=bank)
     data = _FixedPairs(stream, cfg.fixed_pairs, cfg.batch_size) if cfg.fixed_pairs else stream
     # the held-out set: pairs of its own seed through the training stream's compiled sampler,

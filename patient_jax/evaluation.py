@@ -131,10 +131,11 @@ def keypoint_table(errors: dict, pck_: dict, cover: np.ndarray) -> dict:
     return out
 
 
-def read_run(run_dir, what: str, script: str, hint: str = "") -> tuple[dict, dict]:
-    """A training run's `(config dict, variables of its best checkpoint)`; a clear
+def read_run(run_dir, what: str, script: str, hint: str = "", which: str = "last") -> tuple[dict, dict]:
+    """A training run's `(config dict, variables of its last checkpoint)`; a clear
     FileNotFoundError ("no <what> run at ..."), naming `experiments/<script> [hint]` to make
-    one, when `run_dir` holds no run."""
+    one, when `run_dir` holds no run. The last, not the best: the keypoint runs pick their
+    best checkpoint on the test split, so evaluating it would select on the test set."""
     from patient_jax.training import load_checkpoint
 
     p = Path(run_dir)
@@ -142,12 +143,12 @@ def read_run(run_dir, what: str, script: str, hint: str = "") -> tuple[dict, dic
         raise FileNotFoundError(f"no {what} run at {p} (config.json missing); train one with "
                                 f"experiments/{script} {hint}--workdir {p}")
     rc = json.loads((p / "config.json").read_text())
-    variables, _ = load_checkpoint(p, "best")
+    variables, _ = load_checkpoint(p, which)
     return rc, variables
 
 
 def load_keypoint_run(run_dir, modality: str):
-    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its best
+    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its last
     checkpoint; a clear error when the folder holds no run or another modality's."""
     from patient_jax import models as M
 
