@@ -3,7 +3,8 @@
     python experiments/evaluate.py --runs out/runs --data out/slp --out out/eval
 
 `--runs` holds the runs of the training scripts: `rgb/` and `depth/` (train_keypoints.py),
-`fusion/` (train_fusion.py) and, optionally, `regressor/` (train_regressor.py). `--data` is an SLP-layout root: real SLP, or `patient-jax
+`fusion/` (train_fusion.py) and, optionally, `regressor/` (train_regressor.py) and the
+ablations reproduce.py makes. `--data` is an SLP-layout root: real SLP, or `patient-jax
 synth-slp` output (then every figure is on synthetic data, and the tables say so). Each
 lab present is evaluated on its test split: danaLab's subjects 91-102, and simLab (the
 shifted domain, test only).
@@ -18,8 +19,14 @@ Written to --out:
 - `table2b.md/json` (with a `regressor/` run, train_regressor.py, on data with `synth.npz`
   labels): 3D MPJPE, PA-MPJPE and PVE-T-SC of the regressor's mesh fed heatmaps drawn from
   the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover;
-- pictures per lab: `overlays_<lab>.png` (per cover: true keypoints green, predicted red,
-  on the depth and RGB crops, for RGBD and each branch), `score_hist_<lab>.png` (the
+- `regressor.md/json` (with `regressor/`, and `regressor_noaug/` when present): the
+  regressor alone on its held-out pairs (clean and augmented heatmaps) and on the danaLab
+  test crops from the true and the RGBD keypoints;
+- `table3.md/json` (with `table3/scarce_<n>/` runs, as reproduce.py makes them): the depth
+  detector fine-tuned on the same scarce labels from SimSiam on n unlabeled frames;
+- pictures per lab: `meshes_<lab>.png` (with a regressor: the true mesh and the one from
+  the RGBD keypoints over the depth crop, per cover), `overlays_<lab>.png` (per cover:
+  true keypoints green, predicted red, on the depth and RGB crops, for RGBD and each branch), `score_hist_<lab>.png` (the
   learned fusion score per cover), `worst8_<lab>.png` (the crops of largest RGBD error).
 All 14 labelled joints count (SLP labels occluded joints too).
 """
@@ -27,6 +34,7 @@ All 14 labelled joints count (SLP labels occluded joints too).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -95,58 +103,213 @@ def _script(name):
 
 
 MESH_INPUTS = ("true keypoints", "RGB", "D", "RGBD")
+MESH_METRICS = ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm")
 
 
-def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict:
-    """Table 2B: the regressor fed heatmaps drawn from each method's keypoints (and from the
-    true ones, its upper bound) on each lab's test crops; 3D MPJPE (hips' midpoint aligned)
-    and PA-MPJPE over the 14 keypoints and PVE-T-SC, mm, against `synth.npz`'s bodies (in
-    the depth camera's frame). Labs without synth.npz (real SLP) are skipped: no 3D labels."""
+@functools.lru_cache(maxsize=4)
+def load_regressor(run_dir: Path):
+    """A train_regressor.py run: `(config, body model, pair config, predict)`, where
+    `predict({"heatmaps": [B, h, h, 14]})` gives the mesh's `keypoints3d [B, 14, 3]`,
+    `vertices [B, V, 3]` and `joints [B, 24, 3]` (pelvis-relative, the crop camera's axes),
+    `betas [B, S]` and the weak-perspective `cam [B, 3]`."""
     import smpl
-    from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
-    raw, variables = read_run(runs / "regressor", "regressor", "train_regressor.py")
+
+    raw, variables = read_run(run_dir, "regressor", "train_regressor.py")
     tr = _script("train_regressor")
     rc = tr.RegressorConfig(**{k: v for k, v in raw.items() if k in tr.RegressorConfig.__dataclass_fields__})
-    body, net, pcfg = smpl.load(rc.body_model), tr.build_model(rc), tr.pair_config(rc, clean=True)
+    body, net = smpl.load(rc.body_model), tr.build_model(rc)
 
     @jit
     def predict(b):
         out, _ = net.apply(variables, b["heatmaps"])
-        return {"keypoints3d": smpl.keypoints(body, smpl.forward(body, out["betas"], out["rotmat"])),
-                "betas": out["betas"]}
+        o = smpl.forward(body, out["betas"], out["rotmat"])
+        root = o.joints[:, :1]
+        return {"keypoints3d": smpl.keypoints(body, o), "vertices": o.vertices - root, "joints": o.joints - root,
+                "betas": out["betas"], "cam": out["cam"]}
 
+    return rc, body, tr.pair_config(rc, clean=True), predict
+
+
+def test_truth(data: Path, lab: str, arrays: dict, num_betas: int) -> dict | None:
+    """The test crops' bodies from each subject's `synth.npz`, in the depth camera's frame:
+    `keypoints3d [N, 14, 3]`, `betas [N, S]`, and `pose [N, 24, 3]`, `transl [N, 3]`,
+    `R [N, 3, 3]`, `t [N, 3]` (table -> depth camera), `K [N, 3, 3]`. None when a subject has no synth.npz
+    (real SLP: no 3D labels)."""
+    rows = []
+    for subj, frame in zip(arrays["subject"], arrays["frame"]):
+        path = data / lab / f"{int(subj):05d}" / "synth.npz"
+        if not path.is_file():
+            return None
+        with np.load(path, allow_pickle=False) as z:
+            f = int(frame) - 1
+            rows.append({"keypoints3d": z["keypoints3d"][f] @ z["depth_R"].T + z["depth_t"],
+                         "betas": z["betas"][:num_betas], "pose": z["pose"][f], "transl": z["transl"][f],
+                         "R": z["depth_R"], "t": z["depth_t"], "K": z["depth_K"]})
+    return {k: np.stack([r[k] for r in rows]).astype(np.float32) for k in rows[0]} if rows else None
+
+
+def mesh_errors(predict, body, heatmaps: np.ndarray, kp_gt: np.ndarray, betas_gt: np.ndarray,
+                batch: int = 32) -> tuple[dict, dict]:
+    """Per-example 3D MPJPE (hips' midpoint aligned), PA-MPJPE over the 14 keypoints and
+    PVE-T-SC, mm, of the regressor fed `heatmaps`; and its outputs."""
+    from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
+
+    p = batched_apply(predict, {"heatmaps": heatmaps}, batch)
+    return {"mpjpe_mm": 1000 * np.asarray(mpjpe_3d(p["keypoints3d"], kp_gt)),
+            "pa_mpjpe_mm": 1000 * np.asarray(pa_mpjpe(p["keypoints3d"], kp_gt)),
+            "pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, p["betas"], betas_gt))}, p
+
+
+def _per_cover(per: dict, cover: np.ndarray | None) -> dict:
+    row = {}
+    for name, v in per.items():
+        row[name] = {"all": float(np.mean(v))}
+        for i, c in enumerate(COVERS):
+            if cover is not None and np.any(cover == i):
+                row[name][c] = float(np.mean(v[cover == i]))
+    return row
+
+
+def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32, run: str = "regressor",
+                    inputs=MESH_INPUTS) -> dict:
+    """Table 2B: the regressor fed heatmaps drawn from each method's keypoints (and from the
+    true ones, its upper bound) on each lab's test crops; 3D MPJPE (hips' midpoint aligned)
+    and PA-MPJPE over the 14 keypoints and PVE-T-SC, mm, against `synth.npz`'s bodies (in
+    the depth camera's frame). Labs without synth.npz (real SLP) are skipped: no 3D labels.
+    Returns `{lab: {input: {metric: {cover: mm}}}}`; the RGBD outputs are kept in
+    `keep[lab]["mesh"]` (for the pictures)."""
+    rc, body, pcfg, predict = load_regressor(runs / run)
     results = {}
     for lab, k in keep.items():
         a = k["arrays"]
-        gts = []
-        for subj, frame in zip(a["subject"], a["frame"]):
-            path = data / lab / f"{int(subj):05d}" / "synth.npz"
-            if not path.is_file():
-                break
-            with np.load(path, allow_pickle=False) as z:
-                kp = z["keypoints3d"][int(frame) - 1] @ z["depth_R"].T + z["depth_t"]  # table -> depth camera
-                gts.append((kp, z["betas"][:body.num_betas]))
-        if len(gts) != len(a["subject"]):
+        truth = test_truth(data, lab, a, body.num_betas)
+        if truth is None:
             continue
-        kp_gt = np.stack([g[0] for g in gts]).astype(np.float32)
-        betas_gt = np.stack([g[1] for g in gts]).astype(np.float32)
-        inputs = {"true keypoints": a["joints_frame"], **{m: k["xy"][m] for m in ("RGB", "D", "RGBD")}}
+        src = {"true keypoints": a["joints_frame"], **{m: k["xy"][m] for m in ("RGB", "D", "RGBD")}}
         res = {}
-        for m, xy in inputs.items():
-            hm, _ = crop_heatmaps(xy, pcfg)
-            p = batched_apply(predict, {"heatmaps": hm}, batch)
-            per = {"mpjpe_mm": 1000 * np.asarray(mpjpe_3d(p["keypoints3d"], kp_gt)),
-                   "pa_mpjpe_mm": 1000 * np.asarray(pa_mpjpe(p["keypoints3d"], kp_gt)),
-                   "pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, p["betas"], betas_gt))}
-            row = {}
-            for name, v in per.items():
-                row[name] = {"all": float(np.mean(v))}
-                for i, c in enumerate(COVERS):
-                    if np.any(a["cover"] == i):
-                        row[name][c] = float(np.mean(v[a["cover"] == i]))
-            res[m] = row
+        for m in inputs:
+            hm, box = crop_heatmaps(src[m], pcfg)
+            per, p = mesh_errors(predict, body, hm, truth["keypoints3d"], truth["betas"], batch)
+            res[m] = _per_cover(per, a["cover"])
+            if m == "RGBD":
+                k.setdefault("mesh", {})[run] = {"pred": p, "box": box, "truth": truth, "per": per,
+                                                 "heatmap_size": pcfg.heatmap_size}
         results[lab] = res
     return results
+
+
+REGRESSOR_RUNS = {"regressor": "trained with the pairs' input augmentation",
+                  "regressor_noaug": "trained on clean heatmaps (augment=false)"}
+
+
+def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict:
+    """The regressor alone, for each of `regressor/` and `regressor_noaug/` present: on its
+    held-out synthetic pairs (`eval_pairs` of `eval_seed`) with clean heatmaps (the upper
+    bound) and with the training augmentation's heatmaps, and on the danaLab test crops
+    from the true and the RGBD keypoints. `{run: {input: {metric: mm}}}`."""
+    import jax
+
+    import data_synth as ds
+
+    out = {}
+    for run in REGRESSOR_RUNS:
+        if not (runs / run / "config.json").is_file():
+            continue
+        rc, body, pcfg, predict = load_regressor(runs / run)
+        tr = _script("train_regressor")
+        pairs = ds.sample_pairs(jax.random.PRNGKey(rc.eval_seed), body, tr.pair_config(rc), rc.eval_pairs,
+                                chunk=rc.batch_size)
+        tgt_kp, tgt_b = np.asarray(pairs["keypoints3d"]), np.asarray(pairs["betas"])
+        row = {}
+        for name, hm in (("held-out pairs, clean heatmaps", np.asarray(ds.clean_heatmaps(pairs, tr.pair_config(rc)))),
+                         ("held-out pairs, augmented heatmaps", np.asarray(pairs["heatmaps"]))):
+            per, _ = mesh_errors(predict, body, hm, tgt_kp, tgt_b, batch)
+            row[name] = _per_cover(per, None)
+        if "danaLab" in keep:
+            mesh = evaluate_meshes(runs, data, {"danaLab": keep["danaLab"]}, batch, run, ("true keypoints", "RGBD"))
+            for m, r in mesh.get("danaLab", {}).items():
+                row[f"danaLab test, {m}"] = r
+        out[run] = row
+    return out
+
+
+def _unlabeled_frames(init: str) -> int:
+    """The number of unlabeled frames behind a fine-tune's `init` (0: from scratch): the
+    training depth frames the SimSiam run read (all of them, or its `num_frames` subset)."""
+    if not init:
+        return 0
+    cfg_path = Path(init) / "config.json"
+    if not cfg_path.is_file():
+        raise FileNotFoundError(f"Table 3: the SimSiam run {init} behind a fine-tune has no config.json")
+    rc = json.loads(cfg_path.read_text())
+    from patient_jax.datasets import SLPDataset
+
+    n = len(SLPDataset(rc["data_root"], split="train", modalities=("depth",)))  # load_depth_frames' frames
+    return min(n, int(rc["num_frames"])) if rc.get("num_frames") else n
+
+
+def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
+    """Table 3: the depth detectors of `runs/table3/scarce_<n>/` (fine-tuned on the same
+    scarce labels from SimSiam on n unlabeled frames, n = 0: from scratch) on the danaLab
+    test split: 2D MPJPE px per cover and PCK@0.3. `{}` without such runs."""
+    from patient_jax.datasets import SLPDataset
+
+    dirs = sorted((runs / "table3").glob("scarce_*")) if (runs / "table3").is_dir() else []
+    rows = []
+    for d in dirs:
+        if not (d / "config.json").is_file():
+            continue
+        model, v, rc = load_keypoint_run(d, "depth")
+        cache = CropCache(data, split="test", lab="danaLab", size=rc["input_size"], cache_dir=out / "data_cache")
+        a = cache.arrays
+        apply = jit(lambda b, model=model, v=v: {"hm": model.apply(v, b["image"])[0]})
+        hm = batched_apply(apply, {"image": eval_inputs(cache, "depth")}, batch)["hm"]
+        xy = decode_keypoints(hm, a["box"])
+        err = np.linalg.norm(xy - a["joints_frame"], axis=-1)
+        hits = np.asarray(pck(xy, a["joints_frame"], threshold=0.3))
+        n_train = len(SLPDataset(rc["data_root"], split="train", covers=tuple(rc["covers"]), modalities=("depth",),
+                                 lab=rc["lab"]))
+        t = keypoint_table({"D": err}, {"D": hits}, a["cover"])["D"]
+        rows.append({"run": d.name, "unlabeled_frames": _unlabeled_frames(rc.get("init", "")),
+                     "labelled_crops": max(1, int(round(rc["label_fraction"] * n_train))),
+                     "steps": rc["steps"], "mpjpe_px": t["mpjpe"], "pck03": t["pck"]})
+    rows.sort(key=lambda r: r["unlabeled_frames"])
+    return {"rows": rows} if rows else {}
+
+
+def write_table3(t3: dict, out: Path, data: Path) -> None:
+    tag = _data_tag(data)
+    (out / "table3.json").write_text(json.dumps({"data": tag, **t3}, indent=2))
+    rows = t3["rows"]
+    covers = [c for c in COVERS if c in rows[0]["mpjpe_px"]]
+    lines = [f"# Table 3: SimSiam pretraining data against the depth detector's 2D MPJPE ({tag})", "",
+             f"Every row fine-tunes the depth detector on the same {rows[0]['labelled_crops']} labelled training "
+             f"crops for {rows[0]['steps']} steps, from a SimSiam backbone pretrained on that many unlabeled "
+             "training depth frames (0: from scratch); danaLab test split, depth-frame px. The paper's Table 3 "
+             "is on real SLP with 256 x 256 input.", "",
+             "| unlabeled frames | all px | " + " | ".join(f"{c} px" for c in covers) + " | PCK@0.3 |",
+             "|---" * (3 + len(covers)) + "|"]
+    for r in rows:
+        lines.append(f"| {r['unlabeled_frames']} | {r['mpjpe_px']['all']:.2f} | "
+                     + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers) + f" | {100 * r['pck03']['all']:.1f} |")
+    (out / "table3.md").write_text("\n".join(lines) + "\n")
+
+
+def write_regressor_table(reg: dict, out: Path, data: Path) -> None:
+    tag = _data_tag(data)
+    (out / "regressor.json").write_text(json.dumps({"data": tag, "results": reg}, indent=2))
+    lines = [f"# The mesh regressor alone, mm ({tag})", "",
+             "MPJPE (hips' midpoint aligned), PA-MPJPE over the 14 keypoints, PVE-T-SC. Held-out pairs: the "
+             "run's own `eval_pairs` of `eval_seed`, their heatmaps clean (the upper bound) or drawn with the "
+             "training augmentation (jitter, dropout, swaps, outliers, amplitude and width). danaLab test: the "
+             "crops' heatmaps drawn from the true and the RGBD keypoints. The paper: PA-MPJPE 77.3 and PVE-T-SC "
+             "13.3 on SLP from RGBD.", ""]
+    for run, rows in reg.items():
+        lines += [f"## {run}: {REGRESSOR_RUNS[run]}", "", "| input | MPJPE | PA-MPJPE | PVE-T-SC |", "|---|---|---|---|"]
+        for name, r in rows.items():
+            lines.append(f"| {name} | " + " | ".join(f"{r[m]['all']:.1f}" for m in MESH_METRICS) + " |")
+        lines.append("")
+    (out / "regressor.md").write_text("\n".join(lines))
 
 
 def _data_tag(data: Path) -> str:
@@ -275,6 +438,71 @@ def write_pictures(keep: dict, out: Path, scale: int = 3) -> list[Path]:
     return written
 
 
+def _crop_K(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
+    """The depth camera's K for a crop of `box = (x0, y0, side)` resized to `size` px
+    (the crops' convention: p = (x - x0) * size / side - 0.5)."""
+    a = size / box[2]
+    A = np.array([[a, 0, -box[0] * a - 0.5], [0, a, -box[1] * a - 0.5], [0, 0, 1]])
+    return A @ K
+
+
+def _weak_K(cam: np.ndarray, pair_box: np.ndarray, h: int, box: np.ndarray, size: int, focal: float = 1e4):
+    """The weak-perspective camera `cam = (s, tx, ty)` on the pairs' `h`-px crop at
+    `pair_box` (frame px) as a near-orthographic pinhole (`focal` in heatmap px) into the depth
+    crop at `box`: `(K [3, 3], translation [3])` for the pelvis-relative mesh."""
+    t = np.array([cam[1], cam[2], 2 * focal / (h * cam[0])])
+    c = h / 2 - 0.5
+    K_h = np.array([[focal, 0, c], [0, focal, c], [0, 0, 1]])
+    g = pair_box[2] / h  # heatmap px -> frame px
+    to_frame = np.array([[g, 0, 0.5 * g + pair_box[0]], [0, g, 0.5 * g + pair_box[1]], [0, 0, 1]])
+    return _crop_K(to_frame @ K_h, box, size), t
+
+
+def write_mesh_pictures(keep: dict, out: Path, faces: np.ndarray, body, scale: int = 3) -> list[Path]:
+    """`meshes_<lab>.png`: per cover, the first test crop: RGB, the true mesh over the depth
+    crop (green), the regressor's mesh from the RGBD keypoints over it (red, placed by its
+    weak-perspective camera), with its PA-MPJPE."""
+    import cv2
+
+    import smpl
+    from patient_jax.viz import depth_image, label, render_mesh_camera
+
+    written = []
+    for lab, k in keep.items():
+        m = k.get("mesh", {}).get("regressor")
+        if m is None:
+            continue
+        a, tr, p = k["arrays"], m["truth"], m["pred"]
+        S = a["rgb"].shape[1]
+        T = S * scale
+        rows = []
+        for ci, c in enumerate(COVERS):
+            idx = np.flatnonzero(a["cover"] == ci)
+            if not len(idx):
+                continue
+            i = int(idx[0])
+            v_true = np.asarray(smpl.forward(body, tr["betas"][i], tr["pose"][i], tr["transl"][i]).vertices)
+            v_true = v_true @ tr["R"][i].T + tr["t"][i]
+            dep = cv2.resize(depth_image(a["depth"][i, ..., 0]), (T, T), interpolation=cv2.INTER_NEAREST)
+            rgb = cv2.resize(np.ascontiguousarray(a["rgb"][i][..., ::-1]), (T, T))
+            K_true = _crop_K(tr["K"][i], a["box"][i], S)
+            K_pred, t_pred = _weak_K(np.asarray(p["cam"][i]), m["box"][i], m["heatmap_size"], a["box"][i], S)
+            tiles = [label(rgb, f"{lab} {c}")]
+            for verts, K, col, text in ((v_true, K_true, (120, 220, 120), "true mesh"),
+                                        (np.asarray(p["vertices"][i]) + t_pred, K_pred, (110, 110, 235),
+                                         f"from RGBD kp: PA {m['per']['pa_mpjpe_mm'][i]:.0f} mm")):
+                r = render_mesh_camera(verts, faces, K, T, scale=scale, color=col)
+                mask = np.any(r != 255, -1, keepdims=True)
+                over = np.where(mask, (0.35 * dep + 0.65 * r).astype(np.uint8), dep)
+                tiles.append(label(over, text, (255, 255, 255)))
+            rows.append(np.concatenate(tiles, 1))
+        if rows:
+            path = out / f"meshes_{lab}.png"
+            cv2.imwrite(str(path), np.concatenate(rows, 0))
+            written.append(path)
+    return written
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--runs", default="out/runs", help="folder of the training runs (rgb/, depth/, fusion/)")
@@ -285,24 +513,40 @@ def main(argv=None) -> int:
     runs, data, out = Path(a.runs), Path(a.data), Path(a.out)
     try:
         res, keep = evaluate_keypoints(runs, data, out, a.batch)
-        mesh = {}
+        mesh, reg = {}, {}
         if (runs / "regressor" / "config.json").is_file():
             mesh = evaluate_meshes(runs, data, keep, a.batch)
+            reg = evaluate_regressor_alone(runs, data, keep, a.batch)
         else:
             print(f"evaluate: no regressor run at {runs / 'regressor'}: Table 2B skipped", file=sys.stderr)
+        t3 = evaluate_table3(runs, data, out, a.batch)
+        if not t3:
+            print(f"evaluate: no runs under {runs / 'table3'} (reproduce.py's scarce_<n>): Table 3 skipped",
+                  file=sys.stderr)
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
     write_tables(res, out, data, runs)
     pics = write_pictures(keep, out)
+    written = ["table1_2a.md", "table4.md"]
     if mesh:
         write_table2b(mesh, out, data)
+        body = load_regressor(runs / "regressor")[1]
+        pics += write_mesh_pictures(keep, out, np.asarray(body.faces), body)
+        written.append("table2b.md")
         for lab, r in mesh.items():
             print(f"{lab}: PA-MPJPE mm " + ", ".join(f"{m} {r[m]['pa_mpjpe_mm']['all']:.1f}" for m in r))
+    if reg:
+        write_regressor_table(reg, out, data)
+        written.append("regressor.md")
+    if t3:
+        write_table3(t3, out, data)
+        written.append("table3.md")
+        print("Table 3: D MPJPE px " + ", ".join(f"{r['unlabeled_frames']} frames {r['mpjpe_px']['all']:.2f}"
+                                                 for r in t3["rows"]))
     for lab, r in res.items():
         print(f"{lab}: 2D MPJPE px " + ", ".join(f"{m} {r['px'][m]['mpjpe']['all']:.2f}" for m in METHODS))
-    print(f"-> {out}/table1_2a.md, table4.md" + (", table2b.md" if mesh else "") + " (and .json), "
-          + ", ".join(p.name for p in pics))
+    print(f"-> {out}/" + ", ".join(written) + " (and .json), " + ", ".join(p.name for p in pics))
     return 0
 
 

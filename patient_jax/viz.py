@@ -57,11 +57,11 @@ def render_mesh(vertices, faces, view: str = "front", size: int = 512, color=(18
     return img
 
 
-def label(img: np.ndarray, text: str) -> np.ndarray:
+def label(img: np.ndarray, text: str, color=(30, 30, 30)) -> np.ndarray:
     import cv2
 
     out = img.copy()
-    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (30, 30, 30), 1, cv2.LINE_AA)
+    cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
     return out
 
 

@@ -73,3 +73,38 @@ def test_helpers_reject_bad_input():
         fuse(h, h[..., :13], np.ones(3))
     with pytest.raises(ValueError, match=r"in \[0, 1\]"):
         fuse(h, h, np.array([0.5, np.nan, 0.2]))
+
+
+def _evaluate_script():
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from experiment_checks import script
+
+    return script("evaluate")
+
+
+def test_mesh_picture_cameras_against_the_crop_maps():
+    """evaluate.py's cameras for the mesh pictures, against the maps written out step by step:
+    a depth-camera point through K and the crop convention p = (x - x0) * S / side - 0.5,
+    and a pelvis-relative point through the weak perspective s * (X_xy + t) on the pairs'
+    h-px crop, back to the frame, then into the depth crop."""
+    ev = _evaluate_script()
+    rs = np.random.default_rng(0)
+    K = np.array([[367.8, 0, 208.1], [0, 367.8, 259.7], [0, 0, 1]])
+    box, S = np.array([120.0, 80.0, 300.0]), 64
+    X = rs.normal(0, 0.3, (20, 3)) + [0, 0, 2.2]
+    uv = X[:, :2] / X[:, 2:] * 367.8 + [208.1, 259.7]
+    want = (uv - box[:2]) * S / box[2] - 0.5
+    p = X @ ev._crop_K(K, box, S).T
+    np.testing.assert_allclose(p[:, :2] / p[:, 2:], want, atol=1e-9)
+
+    cam, h, pair_box = np.array([0.9, 0.05, -0.1]), 64, np.array([100.0, 60.0, 350.0])
+    Xr = rs.normal(0, 0.3, (20, 3))
+    hm = (cam[0] * (Xr[:, :2] + cam[1:]) + 1) / 2 * h - 0.5  # losses.weak_perspective, by hand
+    frame = (hm + 0.5) * pair_box[2] / h + pair_box[:2]  # crop_heatmaps' map, inverted
+    want = (frame - box[:2]) * S / box[2] - 0.5
+    Kw, t = ev._weak_K(cam, pair_box, h, box, S, focal=1e8)
+    q = (Xr + t) @ Kw.T
+    np.testing.assert_allclose(q[:, :2] / q[:, 2:], want, atol=1e-4)

@@ -104,6 +104,8 @@ def test_train_fusion_smoke(keypoint_runs, tmp_path):
     runs.mkdir()
     for name, target in (("rgb", keypoint_runs["rgb"]), ("depth", keypoint_runs["depth"]), ("fusion", wd)):
         (runs / name).symlink_to(target)
+    (runs / "table3").mkdir()  # Table 3: a fine-tune from a SimSiam backbone (the depth run is one)
+    (runs / "table3" / "scarce_ssl").symlink_to(keypoint_runs["depth"])
     slp_root = json.loads((Path(keypoint_runs["depth"]) / "config.json").read_text())["data_root"]
     ev = script("evaluate")
     out = tmp_path / "eval"
@@ -133,4 +135,16 @@ def test_train_fusion_smoke(keypoint_runs, tmp_path):
         img = cv2.imread(str(out / name))
         assert img is not None and img.std() > 5, name  # a picture, not a blank
     assert cv2.imread(str(out / "overlays_danaLab.png")).shape[0] == 3 * 3 * 32  # a row per cover, crops x 3
+    # Table 3's row: the SimSiam run read every training depth frame on disk (2 frames x 3
+    # covers of subject 1: fewer than its num_frames), the fine-tune every training crop
+    train_frames = len(list((Path(slp_root) / "danaLab" / "00001" / "depth").glob("*/*.png")))
+    assert train_frames == 6
+    t3 = json.loads((out / "table3.json").read_text())
+    assert t3["data"].startswith("synthetic") and len(t3["rows"]) == 1
+    row = t3["rows"][0]
+    assert row["unlabeled_frames"] == train_frames and row["labelled_crops"] == train_frames
+    # the same detector as the depth branch of Table 1, on the same crops: the same error
+    assert abs(row["mpjpe_px"]["all"] - px["D"]["mpjpe"]["all"]) < 1e-3
+    assert set(row["mpjpe_px"]) == {"all", "uncover", "cover1", "cover2"} and 0 <= row["pck03"]["all"] <= 1
+    assert "| 6 |" in (out / "table3.md").read_text()
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2

@@ -41,10 +41,14 @@ def test_train_regressor_smoke(small_body, tmp_path):
         d = data / "danaLab" / f"{subj:05d}"
         d.mkdir(parents=True)
         np.savez(d / "synth.npz", keypoints3d=rs.normal(0, 0.3, (2, 14, 3)), depth_R=np.eye(3),
-                 depth_t=np.array([0.0, 0.0, 2.0]), betas=rs.normal(size=10))
+                 depth_t=np.array([0.0, 0.0, 2.0]), betas=rs.normal(size=10), pose=rs.normal(0, 0.2, (2, 24, 3)),
+                 transl=rs.normal(0, 0.05, (2, 3)), depth_K=np.array([[367.8, 0, 208.1], [0, 367.8, 259.7],
+                                                                      [0, 0, 1]]))
     n = 6
     a = {"subject": np.array([91, 91, 92, 92, 91, 92]), "frame": np.array([1, 2, 1, 2, 1, 2]),
-         "cover": np.array([0, 1, 2, 0, 1, 2]), "joints_frame": rs.uniform(100, 300, (n, 14, 2))}
+         "cover": np.array([0, 1, 2, 0, 1, 2]), "joints_frame": rs.uniform(100, 300, (n, 14, 2)),
+         "box": np.tile([[60.0, 100.0, 300.0]], (n, 1)), "rgb": rs.integers(0, 255, (n, 32, 32, 3), np.uint8),
+         "depth": rs.uniform(1.8, 2.2, (n, 32, 32, 1)).astype(np.float32)}
     keep = {"danaLab": {"arrays": a, "xy": {m: a["joints_frame"] + rs.normal(0, 5, (n, 14, 2))
                                             for m in ("RGB", "D", "RGBD")}}}
     mesh = ev.evaluate_meshes(runs, data, keep, batch=4)
@@ -56,6 +60,26 @@ def test_train_regressor_smoke(small_body, tmp_path):
             assert v["all"] > 0
     ev.write_table2b(mesh, tmp_path, data)
     assert "| true keypoints |" in (tmp_path / "table2b.md").read_text()
+    # the mesh picture: a row per cover (RGB, the true mesh, the predicted one), meshes drawn
+    import cv2
+
+    body = smpl.load(small_body)
+    (pic,) = ev.write_mesh_pictures(keep, tmp_path, np.asarray(body.faces), body)
+    img = cv2.imread(str(pic))
+    assert img.shape == (3 * 32 * 3, 3 * 32 * 3, 3) and img.std() > 5
+    # the regressor alone: held-out pairs (clean and augmented) and the test crops
+    reg = ev.evaluate_regressor_alone(runs, data, keep, batch=4)
+    assert list(reg) == ["regressor"]
+    assert set(reg["regressor"]) == {"held-out pairs, clean heatmaps", "held-out pairs, augmented heatmaps",
+                                     "danaLab test, true keypoints", "danaLab test, RGBD"}
+    # the test crops' rows are Table 2B's, computed again
+    assert reg["regressor"]["danaLab test, RGBD"] == mesh["danaLab"]["RGBD"]
+    # the clean held-out row is the run's own last evaluation (the same pairs, the last checkpoint)
+    last = rows(wd)[-1]
+    for m in ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"):
+        assert abs(reg["regressor"]["held-out pairs, clean heatmaps"][m]["all"] - last[f"eval/{m}"]) < 1e-2, m
+    ev.write_regressor_table(reg, tmp_path, data)
+    assert "| held-out pairs, clean heatmaps |" in (tmp_path / "regressor.md").read_text()
     with pytest.raises(FileNotFoundError, match="no regressor run"):
         ev.evaluate_meshes(tmp_path / "none", data, keep)
 
