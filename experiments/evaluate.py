@@ -55,7 +55,8 @@ METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
 
 
-def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=("danaLab", "simLab")) -> dict:
+def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=("danaLab", "simLab"),
+                       visible_only: bool = False) -> dict:
     m_rgb, v_rgb, c_rgb = load_keypoint_run(runs / "rgb", "rgb")
     m_dep, v_dep, c_dep = load_keypoint_run(runs / "depth", "depth")
     fus, v_fus, _ = load_fusion_run(runs / "fusion")
@@ -82,8 +83,13 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
+        tab = {m: err[m] for m in METHODS}
+        if visible_only:  # the tables over the joints the label flags visible (NaN elsewhere)
+            hide = lambda d: {m: np.where(a["visible"] > 0, v, np.nan) for m, v in d.items()}  # noqa: E731
+            tab, hits, cm = hide(tab), hide(hits), hide(cm)
         keep[lab] = {"xy": xy, "arrays": a, "score": np.asarray(s_learned), "err": err}
-        results[lab] = {"examples": int(len(gt)), "px": keypoint_table({m: err[m] for m in METHODS}, hits, a["cover"]),
+        results[lab] = {"examples": int(len(gt)), "joints": "visible only" if visible_only else "all 14",
+                        "px": keypoint_table(tab, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
                         "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
                         "mean_learned_score": float(np.mean(s_learned))}
@@ -322,7 +328,9 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
     out.mkdir(parents=True, exist_ok=True)
     (out / "table1_2a.json").write_text(json.dumps({"data": tag, "runs": str(runs), "results": results}, indent=2))
     lines = [f"# Table 1 / 2A: 2D MPJPE on {tag}", "",
-             "Per example, all 14 joints; px in the depth frame, cm at the depth under each true joint. "
+             "Per joint, " + ("the joints the labels flag visible" if any(r.get("joints") == "visible only"
+                                                                         for r in results.values())
+                              else "all 14 joints") + "; px in the depth frame, cm at the depth under each true joint. "
              "The paper's figures (real SLP, 256 x 256 input) are "
              + ", ".join(f"{m} {v}" for m, v in PAPER_T1.items()) + " px.", ""]
     for lab, res in results.items():
@@ -509,10 +517,13 @@ def main(argv=None) -> int:
     p.add_argument("--data", default="out/slp", help="SLP-layout root (danaLab/ and/or simLab/)")
     p.add_argument("--out", default="out/eval")
     p.add_argument("--batch", type=int, default=32)
+    p.add_argument("--visible-only", action="store_true",
+                   help="2D tables over the joints the labels flag visible (default: all 14, as SLP labels "
+                        "occluded joints too)")
     a = p.parse_args(argv)
     runs, data, out = Path(a.runs), Path(a.data), Path(a.out)
     try:
-        res, keep = evaluate_keypoints(runs, data, out, a.batch)
+        res, keep = evaluate_keypoints(runs, data, out, a.batch, visible_only=a.visible_only)
         mesh, reg = {}, {}
         if (runs / "regressor" / "config.json").is_file():
             mesh = evaluate_meshes(runs, data, keep, a.batch)

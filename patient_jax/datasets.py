@@ -62,6 +62,11 @@ def _load_joints(path: Path, frames_hint: int | None = None) -> np.ndarray:
     return j
 
 
+def _visible_value(flags: np.ndarray) -> int:
+    """The flag value meaning visible: the one most joints carry (ties: 1)."""
+    return 1 if np.mean(np.asarray(flags) != 0) >= 0.5 else 0
+
+
 class SLPDataset:
     """Examples of an SLP-layout folder (real SLP or `patient-jax synth-slp`).
 
@@ -75,8 +80,13 @@ class SLPDataset:
 
     `ds[i]` is a dict: `depth [H, W]` float32 metres (0 = missing), `rgb [H, W, 3]`
     uint8 warped into the depth frame, `joints [K, 2]` (0-based depth-frame px),
-    `visible [K]` (the label's flag row), `joints_rgb [K, 2]` (RGB px), `cover`,
-    `subject`, `frame`, and `extras` (ours only: `synth.npz` entries for that frame).
+    `visible [K]` (1 = visible, from the label's flag row), `joints_rgb [K, 2]` (RGB px),
+    `cover`, `subject`, `frame`, and `extras` (ours only: `synth.npz` entries for that frame).
+
+    LSP-style files disagree on which flag value means occluded, so it is read from the
+    data: over the selected subjects' files, the value most joints carry means visible
+    (most labelled joints of a lying patient are visible), kept as `visible_value`
+    (1, as synth-slp writes, or 0). Nonzero flags count as 1.
     """
 
     def __init__(self, root, split: str = "train", covers=COVERS, modalities=("rgb", "depth"),
@@ -111,6 +121,7 @@ class SLPDataset:
         self.labdir = labdir
         self._subj = {}
         self.index = []
+        flags = []
         for s in wanted:
             sdir = labdir / f"{s:05d}"
             joints = _load_joints(sdir / "joints_gt_RGB.mat")
@@ -125,9 +136,11 @@ class SLPDataset:
                     extras = {k: z[k] for k in z.files}
             self._subj[s] = dict(dir=sdir, joints=joints, rgb2depth=np.linalg.inv(h_depth) @ h_rgb, extras=extras)
             n = joints.shape[2]
+            flags.append(joints[2].ravel())
             for c in self.covers:
                 for f in range(1, n + 1):
                     self.index.append((s, c, f))
+        self.visible_value = _visible_value(np.concatenate(flags)) if flags else 1
 
     def __len__(self) -> int:
         return len(self.index)
@@ -144,7 +157,8 @@ class SLPDataset:
         d = info["dir"]
         j = info["joints"][:, :, f - 1]
         joints_rgb = j[:2].T - 1.0  # 1-based -> 0-based
-        out = dict(subject=s, cover=c, frame=f, visible=j[2].astype(np.float32), joints_rgb=joints_rgb,
+        vis = (j[2] != 0) if self.visible_value else (j[2] == 0)
+        out = dict(subject=s, cover=c, frame=f, visible=vis.astype(np.float32), joints_rgb=joints_rgb,
                    joints=apply_homography(info["rgb2depth"], joints_rgb).astype(np.float32))
         if "depth" in self.modalities:
             raw = _load_npy(d / "depthRaw" / c / f"{f:06d}.npy", "depth image")

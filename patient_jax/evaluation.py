@@ -116,17 +116,18 @@ def keypoint_table(errors: dict, pck_: dict, cover: np.ndarray) -> dict:
     """`errors` and `pck_`: `{method: [N, K]}` per-joint errors and PCK hits; `cover [N]`
     (indices into COVERS). Returns `{method: {"mpjpe": {"all", cover...}, "pck": {"all",
     cover...}, "pck_joint": {joint: value}}}`; per-cover entries only for covers present.
-    The means skip NaN (joints of unknown depth, in centimetres)."""
+    The means skip NaN (joints of unknown depth, in centimetres; joints left out, e.g. those
+    not flagged visible)."""
     out = {}
     cover = np.asarray(cover)
     for m, e in errors.items():
-        row = {"mpjpe": {"all": float(np.nanmean(e))}, "pck": {"all": float(np.mean(pck_[m]))}}
+        row = {"mpjpe": {"all": float(np.nanmean(e))}, "pck": {"all": float(np.nanmean(pck_[m]))}}
         for i, c in enumerate(COVERS):
             sel = cover == i
             if sel.any():
                 row["mpjpe"][c] = float(np.nanmean(e[sel]))
-                row["pck"][c] = float(np.mean(pck_[m][sel]))
-        row["pck_joint"] = {n: float(v) for n, v in zip(JOINT_NAMES, np.mean(pck_[m], 0))}
+                row["pck"][c] = float(np.nanmean(pck_[m][sel]))
+        row["pck_joint"] = {n: float(v) for n, v in zip(JOINT_NAMES, np.nanmean(pck_[m], 0))}
         out[m] = row
     return out
 

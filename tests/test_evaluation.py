@@ -59,6 +59,15 @@ def test_keypoint_table_against_numpy_means():
     np.testing.assert_allclose(t["pck"]["cover2"], hits[cover == 2].mean())
     assert list(t["pck_joint"]) == list(JOINT_NAMES)
     np.testing.assert_allclose(t["pck_joint"]["Head"], hits[:, 13].mean())
+    # evaluate --visible-only: joints not flagged visible are NaN in errors and hits, and left out
+    vis = rng.uniform(size=(9, 14)) > 0.25
+    ev, hv = np.where(vis, e, np.nan), np.where(vis, hits, np.nan)
+    t = keypoint_table({"X": ev}, {"X": hv}, cover)["X"]
+    keep = vis & ~np.isnan(e)
+    np.testing.assert_allclose(t["mpjpe"]["all"], e[keep].mean())
+    np.testing.assert_allclose(t["pck"]["all"], hits[vis].mean())
+    np.testing.assert_allclose(t["pck"]["cover2"], hits[vis & (cover == 2)[:, None]].mean())
+    np.testing.assert_allclose(t["pck_joint"]["R_Knee"], hits[vis[:, 1], 1].mean())
 
 
 def test_helpers_reject_bad_input():

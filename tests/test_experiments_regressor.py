@@ -80,6 +80,11 @@ def test_train_regressor_smoke(small_body, tmp_path):
         assert abs(reg["regressor"]["held-out pairs, clean heatmaps"][m]["all"] - last[f"eval/{m}"]) < 1e-2, m
     ev.write_regressor_table(reg, tmp_path, data)
     assert "| held-out pairs, clean heatmaps |" in (tmp_path / "regressor.md").read_text()
+    # real SLP (no synth.npz: no 3D labels): the lab is skipped, not guessed
+    real = tmp_path / "real"
+    for subj in (91, 92):
+        (real / "danaLab" / f"{subj:05d}").mkdir(parents=True)
+    assert ev.evaluate_meshes(runs, real, keep, batch=4) == {}
     with pytest.raises(FileNotFoundError, match="no regressor run"):
         ev.evaluate_meshes(tmp_path / "none", data, keep)
 

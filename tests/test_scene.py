@@ -211,7 +211,7 @@ def _hand_made_slp(root, frames=2):
     joints = np.zeros((3, 14, frames))
     joints[0] = rng.uniform(100, 400, (14, frames))
     joints[1] = rng.uniform(200, 800, (14, frames))
-    joints[2] = rng.integers(0, 2, (14, frames))
+    joints[2] = rng.uniform(size=(14, frames)) < 0.8  # 1 = visible, most joints
     sdir.mkdir(parents=True)
     savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": joints})
     h_rgb = np.array([[0.2, 0.0, 3.0], [0.0, 0.2, 1.0], [0, 0, 1]])
@@ -242,6 +242,17 @@ def test_reads_a_hand_made_slp_folder(tmp_path):
     np.testing.assert_allclose(ex["joints"], p[:, :2] / p[:, 2:], rtol=1e-5)
     np.testing.assert_array_equal(ex["visible"], joints[2, :, 1])
     np.testing.assert_allclose(ex["depth"], 2.102, atol=1e-6)
+    assert ds.visible_value == 1 and 0 < ex["visible"].sum() < 14
+    # a file whose flag row means the opposite (0 = visible, as in some LSP-style sets) reads the same
+    from scipy.io import loadmat
+    mat = tmp_path / "danaLab" / "00091" / "joints_gt_RGB.mat"
+    flipped = loadmat(mat)["joints_gt"]
+    flipped[2] = 1 - flipped[2]
+    savemat(mat, {"joints_gt": flipped})
+    ds2 = SLPDataset(tmp_path, split="test", covers=("uncover",))
+    assert ds2.visible_value == 0
+    np.testing.assert_array_equal(ds2[1]["visible"], joints[2, :, 1])
+    savemat(mat, {"joints_gt": joints})
     # the RGB dot at the R_Ankle lands on the mapped joint in the depth frame
     u, v = ex["joints"][0]
     g = ex["rgb"][..., 0].astype(float)

@@ -1,0 +1,74 @@
+"""experiments/reproduce.py: its plan runs in dependency order, and its driver skips finished
+steps, stops at a failing one, goes on from there when run again, and writes the report."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from experiment_checks import script  # noqa: E402
+
+
+def _sets(step):
+    a = list(step.argv)
+    return dict(a[i + 1].split("=", 1) for i in range(len(a) - 1) if a[i] == "--set")
+
+
+def test_plan_runs_every_step_after_what_it_reads(tmp_path):
+    rp = script("reproduce")
+    steps = rp.plan(tmp_path)
+    names = [s.name for s in steps]
+    assert len(set(names)) == len(names) and names[-1] == "evaluate"
+    made = set()  # run folders written so far
+    data_done = False
+    for s in steps:
+        a = list(s.argv)
+        if "synth-slp" in a:
+            assert not made, f"{s.name}: data rendered after training began"
+            continue
+        data_done = True
+        sets = _sets(s)
+        for key in ("init", "rgb_run", "depth_run"):
+            if key in sets:
+                assert sets[key] in made, f"{s.name} reads {sets[key]} before it is made"
+        if "--workdir" in a:
+            wd = a[a.index("--workdir") + 1]
+            assert wd not in made, f"{s.name}: a second run into {wd}"
+            made.add(wd)
+        if "data_root" in sets:
+            assert sets["data_root"] == str(tmp_path / "slp")
+    assert data_done
+    # Table 3: every fine-tune on the same scarce labels and steps, every SimSiam run the same steps
+    scarce = [_sets(s) for s in steps if s.name.startswith("scarce_")]
+    assert len(scarce) == 1 + len(rp.SSL_FRAMES) >= 4
+    assert len({(x["label_fraction"], x["steps"]) for x in scarce}) == 1
+    assert sum("init" not in x for x in scarce) == 1  # one from scratch
+    ssl = [_sets(s) for s in steps if s.name.startswith("ssl_")]
+    assert [int(x["num_frames"]) for x in ssl] == sorted(rp.SSL_FRAMES) and len({x["steps"] for x in ssl}) == 1
+    assert _sets(next(s for s in steps if s.name == "regressor_noaug"))["augment"] == "false"
+
+
+def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monkeypatch, capsys):
+    rp = script("reproduce")
+    count, gate = tmp_path / "count.txt", tmp_path / "gate"
+    bump = f"p = r'{count}'; import os; n = int(open(p).read()) if os.path.exists(p) else 0; open(p, 'w').write(str(n + 1))"
+    steps = [rp.Step("first", ("-c", bump), "counts its runs", 0.1),
+             rp.Step("second", ("-c", f"import os, sys; sys.exit(0 if os.path.exists(r'{gate}') else 3)"),
+                     "fails until the gate exists", 0.1)]
+    monkeypatch.setattr(rp, "plan", lambda out: steps)
+    out = tmp_path / "out"
+    assert rp.main(["--out", str(out)]) == 1  # the second step fails
+    assert "step second failed (exit 3)" in capsys.readouterr().err
+    assert (out / "steps" / "first.json").is_file() and not (out / "steps" / "second.json").exists()
+    assert count.read_text() == "1"
+    gate.touch()
+    assert rp.main(["--out", str(out)]) == 0
+    assert count.read_text() == "1"  # the finished step was skipped
+    assert (out / "steps" / "second.json").is_file()
+    report = (out / "REPORT.md").read_text()
+    assert "| first | counts its runs |" in report and "| second |" in report and "synthetic" in report
+    assert rp.main(["--out", str(out), "--only", "first", "--force"]) == 0
+    assert count.read_text() == "2"
+    assert rp.main(["--out", str(out), "--list"]) == 0
+    assert "done" in capsys.readouterr().out
+    assert rp.main(["--out", str(out), "--only", "nope"]) == 2
+    assert rp.main(["--out", str(out), "--force"]) == 2
