@@ -157,13 +157,16 @@ def test_truth(data: Path, lab: str, arrays: dict, num_betas: int) -> dict | Non
 def mesh_errors(predict, body, heatmaps: np.ndarray, kp_gt: np.ndarray, betas_gt: np.ndarray,
                 batch: int = 32) -> tuple[dict, dict]:
     """Per-example 3D MPJPE (hips' midpoint aligned), PA-MPJPE over the 14 keypoints and
-    PVE-T-SC, mm, of the regressor fed `heatmaps`; and its outputs."""
+    PVE-T-SC, mm, of the regressor fed `heatmaps`, and the PVE-T-SC of the mean shape (what
+    no shape estimate scores); and the regressor's outputs."""
     from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
 
     p = batched_apply(predict, {"heatmaps": heatmaps}, batch)
     return {"mpjpe_mm": 1000 * np.asarray(mpjpe_3d(p["keypoints3d"], kp_gt)),
             "pa_mpjpe_mm": 1000 * np.asarray(pa_mpjpe(p["keypoints3d"], kp_gt)),
-            "pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, p["betas"], betas_gt))}, p
+            "pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, p["betas"], betas_gt)),
+            # the baseline of no shape estimate at all: the mean shape (betas = 0)
+            "mean_shape_pve_t_sc_mm": 1000 * np.asarray(pve_t_sc(body, np.zeros_like(betas_gt), betas_gt))}, p
 
 
 def _per_cover(per: dict, cover: np.ndarray | None) -> dict:
@@ -239,6 +242,12 @@ def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32
     return out
 
 
+def _save(out: Path, name: str, payload: dict, lines: list) -> None:
+    """`out/<name>.json` (the payload) and `out/<name>.md` (the lines)."""
+    (out / f"{name}.json").write_text(json.dumps(payload, indent=2))
+    (out / f"{name}.md").write_text("\n".join(lines).rstrip("\n") + "\n")
+
+
 def _unlabeled_frames(init: str) -> int:
     """The number of unlabeled frames behind a fine-tune's `init` (0: from scratch): the
     training depth frames the SimSiam run read (all of them, or its `num_frames` subset)."""
@@ -285,7 +294,6 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
 
 def write_table3(t3: dict, out: Path, data: Path) -> None:
     tag = _data_tag(data)
-    (out / "table3.json").write_text(json.dumps({"data": tag, **t3}, indent=2))
     rows = t3["rows"]
     covers = [c for c in COVERS if c in rows[0]["mpjpe_px"]]
     lines = [f"# Table 3: SimSiam pretraining data against the depth detector's 2D MPJPE ({tag})", "",
@@ -298,24 +306,26 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
     for r in rows:
         lines.append(f"| {r['unlabeled_frames']} | {r['mpjpe_px']['all']:.2f} | "
                      + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers) + f" | {100 * r['pck03']['all']:.1f} |")
-    (out / "table3.md").write_text("\n".join(lines) + "\n")
+    _save(out, "table3", {"data": tag, **t3}, lines)
 
 
 def write_regressor_table(reg: dict, out: Path, data: Path) -> None:
     tag = _data_tag(data)
-    (out / "regressor.json").write_text(json.dumps({"data": tag, "results": reg}, indent=2))
     lines = [f"# The mesh regressor alone, mm ({tag})", "",
              "MPJPE (hips' midpoint aligned), PA-MPJPE over the 14 keypoints, PVE-T-SC. Held-out pairs: the "
              "run's own `eval_pairs` of `eval_seed`, their heatmaps clean (the upper bound) or drawn with the "
              "training augmentation (jitter, dropout, swaps, outliers, amplitude and width). danaLab test: the "
-             "crops' heatmaps drawn from the true and the RGBD keypoints. The paper: PA-MPJPE 77.3 and PVE-T-SC "
-             "13.3 on SLP from RGBD.", ""]
+             "crops' heatmaps drawn from the true and the RGBD keypoints. The last column is the PVE-T-SC of "
+             "the mean shape (betas = 0), what no shape estimate scores. The paper: PA-MPJPE 77.3 and "
+             "PVE-T-SC 13.3 on SLP from RGBD.", ""]
     for run, rows in reg.items():
-        lines += [f"## {run}: {REGRESSOR_RUNS[run]}", "", "| input | MPJPE | PA-MPJPE | PVE-T-SC |", "|---|---|---|---|"]
+        lines += [f"## {run}: {REGRESSOR_RUNS[run]}", "",
+                  "| input | MPJPE | PA-MPJPE | PVE-T-SC | PVE-T-SC of the mean shape |", "|---|---|---|---|---|"]
         for name, r in rows.items():
-            lines.append(f"| {name} | " + " | ".join(f"{r[m]['all']:.1f}" for m in MESH_METRICS) + " |")
+            lines.append(f"| {name} | " + " | ".join(f"{r[m]['all']:.1f}" for m in
+                                                     (*MESH_METRICS, "mean_shape_pve_t_sc_mm")) + " |")
         lines.append("")
-    (out / "regressor.md").write_text("\n".join(lines))
+    _save(out, "regressor", {"data": tag, "results": reg}, lines)
 
 
 def _data_tag(data: Path) -> str:
@@ -326,7 +336,6 @@ def _data_tag(data: Path) -> str:
 def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
     tag = _data_tag(data)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table1_2a.json").write_text(json.dumps({"data": tag, "runs": str(runs), "results": results}, indent=2))
     lines = [f"# Table 1 / 2A: 2D MPJPE on {tag}", "",
              "Per joint, " + ("the joints the labels flag visible" if any(r.get("joints") == "visible only"
                                                                          for r in results.values())
@@ -345,12 +354,11 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
             lines.append(f"| {m} | {px['all']:.2f} | " + " | ".join(f"{px[c]:.2f}" for c in covers)
                          + f" | {cm['all']:.2f} | " + " | ".join(f"{cm[c]:.2f}" for c in covers) + " |")
         lines.append("")
-    (out / "table1_2a.md").write_text("\n".join(lines))
+    _save(out, "table1_2a", {"data": tag, "runs": str(runs), "results": results}, lines)
     limbs = JOINT_NAMES[:12]
     t4 = {lab: {m: {**{j: 100 * res["px"][m]["pck_joint"][j] for j in limbs},
                     "mean": 100 * float(np.mean([res["px"][m]["pck_joint"][j] for j in limbs]))}
                 for m in ("RGB", "D", "RGBD")} for lab, res in results.items()}
-    (out / "table4.json").write_text(json.dumps({"data": tag, "pck03_percent": t4}, indent=2))
     lines = [f"# Table 4: PCK@0.3 (torso) per joint, % ({tag})", "",
              "The paper's RGBD mean on SLP is 97.9.", ""]
     for lab, rows in t4.items():
@@ -358,12 +366,11 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
         for m, row in rows.items():
             lines.append(f"| {m} | " + " | ".join(f"{row[j]:.1f}" for j in limbs) + f" | {row['mean']:.1f} |")
         lines.append("")
-    (out / "table4.md").write_text("\n".join(lines))
+    _save(out, "table4", {"data": tag, "pck03_percent": t4}, lines)
 
 
 def write_table2b(mesh: dict, out: Path, data: Path) -> None:
     tag = _data_tag(data)
-    (out / "table2b.json").write_text(json.dumps({"data": tag, "results": mesh}, indent=2))
     lines = [f"# Table 2B: the mesh from the regressor fed each input, mm ({tag})", "",
              "3D MPJPE (hips' midpoint aligned) and PA-MPJPE over the 14 keypoints, PVE-T-SC of the "
              "shape. The regressor sees heatmaps drawn from the keypoints in the pairs' crop. "
@@ -377,7 +384,7 @@ def write_table2b(mesh: dict, out: Path, data: Path) -> None:
         for m, row in res.items():
             lines.append(f"| {m} | " + " | ".join(f"{row[n][c]:.1f}" for n, c in cols) + " |")
         lines.append("")
-    (out / "table2b.md").write_text("\n".join(lines))
+    _save(out, "table2b", {"data": tag, "results": mesh}, lines)
 
 
 def _to_crop(xy, box, size):

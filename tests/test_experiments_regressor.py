@@ -54,7 +54,7 @@ def test_train_regressor_smoke(small_body, tmp_path):
     mesh = ev.evaluate_meshes(runs, data, keep, batch=4)
     assert set(mesh["danaLab"]) == set(ev.MESH_INPUTS)
     for row in mesh["danaLab"].values():
-        assert set(row) == {"mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"}
+        assert set(row) == {"mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm", "mean_shape_pve_t_sc_mm"}
         for v in row.values():
             assert set(v) == {"all", "uncover", "cover1", "cover2"} and all(np.isfinite(x) for x in v.values())
             assert v["all"] > 0
