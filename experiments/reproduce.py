@@ -115,6 +115,7 @@ def run_step(out: Path, step: Step) -> dict:
     log = out / "logs" / f"{step.name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     cmd = [sys.executable, *step.argv]
+    commit = _commit()  # the code the step starts with
     t0 = time.perf_counter()
     with open(log, "a") as f:
         f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
@@ -127,7 +128,7 @@ def run_step(out: Path, step: Step) -> dict:
         raise RuntimeError(f"step {step.name} failed (exit {rc}) after {wall:.0f} s; the end of {log}:\n"
                            + "\n".join(tail))
     rec = {"step": step.name, "what": step.what, "command": "python " + " ".join(step.argv), "wall_s": wall,
-           "commit": _commit(), "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+           "commit": commit, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
     m = _marker(out, step)
     m.parent.mkdir(parents=True, exist_ok=True)
     m.write_text(json.dumps(rec, indent=2))
