@@ -98,6 +98,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
     return results, keep
 
 
+@functools.lru_cache(maxsize=None)
 def _script(name):
     import importlib.util
 
@@ -141,16 +142,20 @@ def test_truth(data: Path, lab: str, arrays: dict, num_betas: int) -> dict | Non
     `keypoints3d [N, 14, 3]`, `betas [N, S]`, and `pose [N, 24, 3]`, `transl [N, 3]`,
     `R [N, 3, 3]`, `t [N, 3]` (table -> depth camera), `K [N, 3, 3]`. None when a subject has no synth.npz
     (real SLP: no 3D labels)."""
-    rows = []
-    for subj, frame in zip(arrays["subject"], arrays["frame"]):
+    files = {}  # each subject's synth.npz, read once
+    for subj in np.unique(arrays["subject"]):
         path = data / lab / f"{int(subj):05d}" / "synth.npz"
         if not path.is_file():
             return None
         with np.load(path, allow_pickle=False) as z:
-            f = int(frame) - 1
-            rows.append({"keypoints3d": z["keypoints3d"][f] @ z["depth_R"].T + z["depth_t"],
-                         "betas": z["betas"][:num_betas], "pose": z["pose"][f], "transl": z["transl"][f],
-                         "R": z["depth_R"], "t": z["depth_t"], "K": z["depth_K"]})
+            files[int(subj)] = {k: z[k] for k in ("keypoints3d", "betas", "pose", "transl", "depth_R", "depth_t",
+                                                  "depth_K")}
+    rows = []
+    for subj, frame in zip(arrays["subject"], arrays["frame"]):
+        z, f = files[int(subj)], int(frame) - 1
+        rows.append({"keypoints3d": z["keypoints3d"][f] @ z["depth_R"].T + z["depth_t"],
+                     "betas": z["betas"][:num_betas], "pose": z["pose"][f], "transl": z["transl"][f],
+                     "R": z["depth_R"], "t": z["depth_t"], "K": z["depth_K"]})
     return {k: np.stack([r[k] for r in rows]).astype(np.float32) for k in rows[0]} if rows else None
 
 
