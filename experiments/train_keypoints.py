@@ -26,7 +26,7 @@ from patient_jax.config import TrainConfig  # noqa: E402
 from patient_jax.evaluation import batched_apply, keypoint_errors, summarise_keypoints  # noqa: E402
 from patient_jax.experiment import run  # noqa: E402
 from patient_jax.input_pipeline import AugConfig, CropCache, KeypointSource, eval_inputs  # noqa: E402
-from patient_jax.losses import heatmap_mse  # noqa: E402
+from patient_jax.losses import heatmap_cross_entropy, heatmap_mse  # noqa: E402
 from patient_jax.training import Task  # noqa: E402
 from patient_jax.xla import jit  # noqa: E402
 
@@ -43,6 +43,9 @@ class KeypointConfig(TrainConfig):
     label_fraction: float = 1.0
     use_visible: bool = False  # weight the loss by the label's flag row
     sigma: float = 0.0  # heatmap px; 0: 2 * (heatmap size / 64)
+    # "mse": heatmap MSE (HRNet's recipe); "softmax": spatial cross-entropy on logits (the
+    # HRNet head="softmax"), which learns in hundreds of steps where the MSE first predicts zero
+    loss: str = "mse"
     init: str = ""  # a SimSiam run folder or backbone .npz for the backbone
     rotation: float = 30.0
     scale: float = 0.25
@@ -57,6 +60,8 @@ class KeypointConfig(TrainConfig):
             raise ValueError(f"KeypointConfig: modality must be 'rgb' or 'depth', got {self.modality!r}")
         if self.arch not in M.HRNET_ARCHS:
             raise ValueError(f"KeypointConfig: arch must be one of {sorted(M.HRNET_ARCHS)}, got {self.arch!r}")
+        if self.loss not in ("mse", "softmax"):
+            raise ValueError(f"KeypointConfig: loss must be 'mse' or 'softmax', got {self.loss!r}")
         if self.input_size % 32:
             raise ValueError(f"KeypointConfig: input_size must be a multiple of 32, got {self.input_size}")
 
@@ -71,15 +76,21 @@ def get_config(variant: str = "cpu") -> KeypointConfig:
         # HRNet-W18-small at 64 x 64 (16 x 16 heatmaps, sigma 1): about 55 examples/s on 2 cores
         return KeypointConfig(arch="w18_small", input_size=64, sigma=1.0, steps=1000, batch_size=32, lr=2e-3,
                               warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10, min_lr_ratio=0.02)
+    if variant == "shipped":
+        # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
+        # heatmaps), spatial cross-entropy; about 23 examples/s on 2 cores
+        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=900, batch_size=32,
+                              lr=2e-3, warmup_steps=50, eval_every=300, checkpoint_every=150, log_every=10,
+                              min_lr_ratio=0.02)
     if variant == "paper":
         # HRNet-W32 at 256 x 256; Adam 1e-3, about 210 epochs of SLP's 12,150 training frames
         return KeypointConfig(arch="w32", input_size=256, steps=80_000, batch_size=32, lr=1e-3, warmup_steps=1000,
                               eval_every=2000, checkpoint_every=2000, log_every=50, min_lr_ratio=0.01, eval_batch=64)
-    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu or paper")
+    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
 
 
 def build_model(cfg) -> M.HRNet:
-    return M.hrnet(cfg.arch, num_joints=14)
+    return M.hrnet(cfg.arch, num_joints=14, head="softmax" if cfg.loss == "softmax" else "linear")
 
 
 def build_task(cfg: KeypointConfig, workdir) -> Task:
@@ -99,9 +110,12 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
         return model.init(key, batch["image"][:1])
 
     def loss(params, bs, batch, key):
-        (hm, _), upd = model.apply({"params": params, "batch_stats": bs}, batch["image"], train=True,
-                              mutable=["batch_stats"])
+        (hm, aux), upd = model.apply({"params": params, "batch_stats": bs}, batch["image"], train=True,
+                                mutable=["batch_stats"])
         mse = heatmap_mse(hm, batch["heatmaps"], batch["weights"])
+        if cfg.loss == "softmax":
+            ce = heatmap_cross_entropy(aux["logits"], batch["heatmaps"], batch["weights"])
+            return ce, {"heatmap_mse": mse, "heatmap_ce": ce}, upd["batch_stats"]
         return mse, {"heatmap_mse": mse}, upd["batch_stats"]
 
     apply = jit(lambda v, b: {"heatmaps": model.apply(v, b["image"])[0]})

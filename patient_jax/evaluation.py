@@ -156,7 +156,8 @@ def load_keypoint_run(run_dir, modality: str):
     rc, variables = read_run(run_dir, "keypoint", "train_keypoints.py", f"--set modality={modality} ")
     if rc.get("modality") != modality:
         raise ValueError(f"{run_dir} is a {rc.get('modality')!r} detector, expected {modality!r}")
-    return M.hrnet(rc["arch"], num_joints=14), variables, rc
+    head = "softmax" if rc.get("loss") == "softmax" else "linear"
+    return M.hrnet(rc["arch"], num_joints=14, head=head), variables, rc
 
 
 def load_fusion_run(run_dir):

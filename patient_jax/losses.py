@@ -4,6 +4,8 @@ Letters: B batch, h heatmap size, K = 14 keypoints, J = 24 joints, S = 10 betas,
 
 - `heatmap_mse(pred [B, h, h, K], target, weights [B, K])`: HRNet's joints MSE,
   `0.5 * mean_{b,y,x,k} w_bk (pred - target)^2`.
+- `heatmap_cross_entropy(logits, target, weights)`: spatial softmax cross-entropy against
+  the normalised target (the `head="softmax"` detectors).
 - `camera_frame_targets(pair)`: the regressor learns the root orientation in the crop
   camera's frame (what the heatmaps show; HMR/SPIN): `R_root_cam = cam_R @ R_root`.
   The pairs and `synth.npz` store the root in the table frame.
@@ -24,7 +26,7 @@ from jax.typing import ArrayLike
 import smpl
 from smpl.rotations import matrix_to_axis_angle, matrix_to_rot6d
 
-__all__ = ["heatmap_mse", "camera_frame_targets", "weak_perspective", "fit_weak_perspective",
+__all__ = ["heatmap_mse", "heatmap_cross_entropy", "camera_frame_targets", "weak_perspective", "fit_weak_perspective",
            "regressor_losses"]
 
 
@@ -38,6 +40,25 @@ def heatmap_mse(pred: ArrayLike, target: ArrayLike, weights: ArrayLike | None = 
     if w.shape != (p.shape[0], p.shape[-1]):
         raise ValueError(f"heatmap_mse: weights must be [B, K] = {(p.shape[0], p.shape[-1])}, got {tuple(w.shape)}")
     return 0.5 * jnp.mean(w[:, None, None, :] * (p - t) ** 2)
+
+
+def heatmap_cross_entropy(logits: ArrayLike, target: ArrayLike, weights: ArrayLike | None = None) -> jax.Array:
+    """Spatial cross-entropy: per example and joint, `-sum_yx q log softmax(logits)` with
+    `q = target / sum(target)` (the Gaussian made a distribution), weighted by `weights [B, K]`
+    and averaged over batch and joints. Unlike the MSE it cannot be lowered by predicting zero
+    everywhere, which is where MSE heatmap training sits for its first thousands of steps."""
+    z, t = jnp.asarray(logits, jnp.float32), jnp.asarray(target, jnp.float32)
+    if z.shape != t.shape or z.ndim != 4:
+        raise ValueError(f"heatmap_cross_entropy: expected logits and target [B, h, w, K] of one shape, got "
+                         f"{tuple(z.shape)} and {tuple(t.shape)}")
+    w = jnp.ones((z.shape[0], z.shape[-1])) if weights is None else jnp.asarray(weights, jnp.float32)
+    if w.shape != (z.shape[0], z.shape[-1]):
+        raise ValueError(f"heatmap_cross_entropy: weights must be [B, K] = {(z.shape[0], z.shape[-1])}, got "
+                         f"{tuple(w.shape)}")
+    logp = jax.nn.log_softmax(z.reshape(z.shape[0], -1, z.shape[-1]), axis=1)
+    q = t.reshape(logp.shape)
+    q = q / jnp.maximum(jnp.sum(q, axis=1, keepdims=True), 1e-12)
+    return jnp.mean(w * -jnp.sum(q * logp, axis=1))
 
 
 def camera_frame_targets(pair: dict) -> dict:

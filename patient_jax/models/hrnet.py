@@ -18,7 +18,8 @@ channels to K heatmaps. HRNet-W32 with 17 joints has 28.5 M parameters.
 - "branches": the last stage's per-branch outputs (before its final fusion),
   `[B, H/4, W/4, w]`, `[B, H/8, W/8, 2w]`, `[B, H/16, W/16, 4w]`, `[B, H/32, W/32, 8w]`;
 - "pooled" `[B, 15w]`: the global average of every branch, concatenated
-  (what SimSiam's projector reads).
+  (what SimSiam's projector reads);
+- "logits" `[B, H/4, W/4, K]` (`head="softmax"` only): the spatial logits.
 """
 
 from __future__ import annotations
@@ -89,6 +90,11 @@ class HRNet(nn.Module):
     num_blocks: int = 4  # basic blocks per branch (stages 2-4)
     stage1_blocks: int = 4
     stem_width: int = 64
+    # "linear": the head's output is the heatmap (trained by MSE, HRNet's recipe);
+    # "softmax": the head gives per-joint spatial logits (trained by cross-entropy against the
+    # normalised Gaussian), and the heatmap is `exp(logits - max)`: peak 1, Gaussian where the
+    # logits are quadratic, so the consumers of heatmaps (decoding, fusion) take it unchanged
+    head: str = "linear"
     dtype: Any = jnp.float32
 
     @nn.compact
@@ -127,7 +133,12 @@ class HRNet(nn.Module):
         aux = {"features": feats, "branches": tuple(ys), "pooled": pooled}
         if not self.num_joints:
             return feats, aux
+        if self.head not in ("linear", "softmax"):
+            raise ValueError(f"HRNet: head must be 'linear' or 'softmax', got {self.head!r}")
         heatmaps = conv(self.num_joints, 1, use_bias=True, dtype=self.dtype, name="head")(feats)
+        if self.head == "softmax":
+            aux["logits"] = heatmaps
+            heatmaps = jnp.exp(heatmaps - jnp.max(heatmaps, axis=(1, 2), keepdims=True))
         return heatmaps, aux
 
 
