@@ -52,21 +52,51 @@ class Step:
     minutes: float  # the expected wall time on the 2-core CPU (for --list)
 
 
-def plan(out: Path) -> list[Step]:
+def _helpers(out: Path):
     slp, runs = str(out / "slp"), out / "runs"
     cli = ("-m", "patient_jax.cli", "synth-slp", "--out", slp)
     ex = lambda name: str(ROOT / "experiments" / f"{name}.py")  # noqa: E731
     data = f"data_root={slp}"
 
-    def train(script, wd, *sets, on_slp=True):
+    def train(script, wd, *sets, on_slp=True, config="cpu"):
         sets = (data, *sets) if on_slp else sets
-        return (ex(script), "--config", "cpu", "--workdir", str(runs / wd), "--no-progress",
+        return (ex(script), "--config", config, "--workdir", str(runs / wd), "--no-progress",
                 *[a for s in sets for a in ("--set", s)])
 
-    steps = [
+    return slp, runs, cli, ex, train
+
+
+def _data_steps(cli) -> list[Step]:
+    return [
         Step("data_test", (*cli, "--subjects", "91-102", "--frames", "6"), "danaLab test split: 216 frames", 3),
         *[Step(f"data_train_{i}", (*cli, "--subjects", f"{lo}-{lo + 9}", "--frames", "12"),
-               f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)],
+               f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)]]
+
+
+def plan_shipped(out: Path) -> list[Step]:
+    """The shipped weights (`patient_jax/pretrained/synthetic-small.npz`): the `shipped`
+    configs of the detectors, the fusion score and the small regressor on the same training
+    data, then `patient-jax bundle` of the four runs."""
+    slp, runs, cli, ex, train = _helpers(out)
+    sh = runs / "shipped"
+    return [
+        *_data_steps(cli),
+        Step("shipped_rgb", train("train_keypoints", "shipped/rgb", "modality=rgb", config="shipped"),
+             "shipped RGB detector (W18-small, 96 x 96, cross-entropy)", 25),
+        Step("shipped_depth", train("train_keypoints", "shipped/depth", "modality=depth", config="shipped"),
+             "shipped depth detector (from scratch)", 25),
+        Step("shipped_fusion", train("train_fusion", "shipped/fusion", f"rgb_run={sh / 'rgb'}",
+                                     f"depth_run={sh / 'depth'}", config="shipped"), "shipped fusion score", 8),
+        Step("shipped_regressor", train("train_regressor", "shipped/regressor", on_slp=False, config="shipped"),
+             "shipped mesh regressor (half-width ResNet-18)", 12),
+    ]
+
+
+def plan(out: Path) -> list[Step]:
+    slp, runs, cli, ex, train = _helpers(out)
+    data = f"data_root={slp}"
+    steps = [
+        *_data_steps(cli),
         Step("data_simlab", (*cli, "--lab", "simLab", "--subjects", "7", "--frames", "6"),
              "the shifted domain (simLab): 126 frames", 2),
         Step("simsiam", train("pretrain_simsiam", "simsiam"), "SimSiam on every training depth frame", 14),
@@ -149,17 +179,22 @@ def _md_file(path: Path) -> str:
     return "\n".join(("#" + line) if line.startswith("#") else line for line in text) + "\n"
 
 
-def write_report(out: Path, steps: list[Step]) -> Path:
+PLANS = {"paper": plan, "shipped": plan_shipped}
+REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md"}
+
+
+def write_report(out: Path, steps: list[Step], name: str = "REPORT.md") -> Path:
     """`OUT/REPORT.md` and `OUT/timings.json`: the machine, each step's command, commit and
     wall time, then evaluate.py's tables as it wrote them."""
     recs = [json.loads(_marker(out, s).read_text()) for s in steps if _marker(out, s).is_file()]
     total = sum(r["wall_s"] for r in recs)
     info = machine()
-    (out / "timings.json").write_text(json.dumps({"machine": info, "steps": recs, "total_s": total}, indent=2))
+    (out / name.replace("REPORT", "timings").replace(".md", ".json")).write_text(json.dumps({"machine": info, "steps": recs, "total_s": total}, indent=2))
     lines = ["# patient-jax: the reproduced experiments (synthetic data only)", "",
              "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
              "synthetic pairs, not on real SLP or patients.**", "",
-             f"Made by `python experiments/reproduce.py --out {out}`.", "",
+             f"Made by `python experiments/reproduce.py --out {out}"
+             + ("" if name == "REPORT.md" else " --plan shipped") + "`.", "",
              f"Machine: {info['platform']}, {info['cpus']} CPUs, Python {info['python']}, jax {info['jax']} "
              f"({info['backend']}).", "",
              "| step | what | wall time | commit | command |", "|---|---|---|---|---|"]
@@ -168,9 +203,9 @@ def write_report(out: Path, steps: list[Step]) -> Path:
                      f"`{r['command'].replace(str(ROOT) + '/', '')}` |")
     lines += [f"| all | | {total / 60:.1f} min | | |", ""]
     ev = out / "eval"
-    for name in ("table1_2a", "table4", "table2b", "regressor", "table3"):
-        lines.append(_md_file(ev / f"{name}.md"))
-    path = out / "REPORT.md"
+    for table in ("table1_2a", "table4", "table2b", "regressor", "table3"):
+        lines.append(_md_file(ev / f"{table}.md"))
+    path = out / name
     path.write_text("\n".join(lines))
     return path
 
@@ -178,12 +213,14 @@ def write_report(out: Path, steps: list[Step]) -> Path:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="out/repro", help="where the data, runs, evaluation and report go")
+    p.add_argument("--plan", choices=sorted(PLANS), default="paper",
+                   help="paper: every experiment behind RESULTS.md; shipped: the weights inside the package")
     p.add_argument("--list", action="store_true", help="print the plan and what is done, run nothing")
     p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
     a = p.parse_args(argv)
     out = Path(a.out).absolute()
-    steps = plan(out)
+    steps = PLANS[a.plan](out)
     names = [s.name for s in steps]
     if a.only:
         bad = [n for n in a.only if n not in names]
@@ -213,7 +250,7 @@ def main(argv=None) -> int:
             print(f"reproduce: {e}", file=sys.stderr)
             return 1
         tqdm.write(f"{s.name}: done in {rec['wall_s'] / 60:.1f} min")
-    report = write_report(out, steps)
+    report = write_report(out, steps, REPORTS[a.plan])
     print(f"reproduce: -> {report}")
     return 0
 

@@ -48,13 +48,13 @@ def get_config(variant: str = "cpu") -> FusionConfig:
     if variant == "smoke":
         return FusionConfig(steps=12, batch_size=4, checkpoint_every=4, eval_every=6, dim=16, heads=2, grid=4,
                             hidden=16, lr=3e-3, eval_batch=8)
-    if variant == "cpu":
+    if variant in ("cpu", "shipped"):  # shipped: the same recipe on the shipped detectors
         return FusionConfig(steps=600, batch_size=32, lr=5e-4, weight_decay=0.01, optimizer="adamw",
                             warmup_steps=30, eval_every=150, checkpoint_every=150, log_every=10)
     if variant == "paper":
         return FusionConfig(steps=20_000, batch_size=32, lr=5e-4, weight_decay=0.01, optimizer="adamw",
                             warmup_steps=500, eval_every=1000, checkpoint_every=1000, log_every=50)
-    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu or paper")
+    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
 
 
 def build_task(cfg: FusionConfig, workdir) -> Task:

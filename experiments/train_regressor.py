@@ -38,7 +38,7 @@ from patient_jax.xla import jit  # noqa: E402
 @dataclasses.dataclass(frozen=True)
 class RegressorConfig(TrainConfig):
     body_model: str = "open"  # "open" or an SMPL .pkl/.npz path
-    arch: str = "resnet18"  # "resnet18" or "tiny"
+    arch: str = "resnet18"  # "resnet18", "small" (half-width trunk, the shipped weights') or "tiny"
     heatmap_size: int = 64
     epoch_size: int = 330_000
     eval_pairs: int = 512
@@ -56,8 +56,8 @@ class RegressorConfig(TrainConfig):
 
     def __post_init__(self):
         super().__post_init__()
-        if self.arch not in ("resnet18", "tiny"):
-            raise ValueError(f"RegressorConfig: arch must be 'resnet18' or 'tiny', got {self.arch!r}")
+        if self.arch not in ("resnet18", "small", "tiny"):
+            raise ValueError(f"RegressorConfig: arch must be 'resnet18', 'small' or 'tiny', got {self.arch!r}")
         if self.heatmap_size % 32:
             raise ValueError(f"RegressorConfig: heatmap_size must be a multiple of 32, got {self.heatmap_size}")
 
@@ -72,10 +72,14 @@ def get_config(variant: str = "cpu") -> RegressorConfig:
         # ResNet-18 at 64 x 64 x 14, batch 64: about 1.8 s a step on 2 cores (the SMPL losses included)
         return RegressorConfig(steps=500, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=125,
                                checkpoint_every=125, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
+    if variant == "shipped":
+        # the weights inside the package (patient_jax/weights): the half-width regressor
+        return RegressorConfig(arch="small", steps=800, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=200,
+                               checkpoint_every=200, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "paper":
         return RegressorConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000, eval_every=5000,
                                checkpoint_every=5000, log_every=50, eval_pairs=4096)
-    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu or paper")
+    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
 
 
 def pair_config(cfg: RegressorConfig, clean: bool = False) -> ds.PairConfig:
@@ -88,7 +92,7 @@ def pair_config(cfg: RegressorConfig, clean: bool = False) -> ds.PairConfig:
 
 
 def build_model(cfg) -> M.MeshRegressor:
-    return M.MeshRegressorTiny() if cfg.arch == "tiny" else M.MeshRegressor()
+    return {"tiny": M.MeshRegressorTiny, "small": M.MeshRegressorSmall, "resnet18": M.MeshRegressor}[cfg.arch]()
 
 
 def build_task(cfg: RegressorConfig, workdir) -> Task:

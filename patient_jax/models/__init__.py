@@ -12,7 +12,7 @@ from patient_jax.models.fusion import (Attention, AttentiveFusion, AttentiveFusi
                                        fusion_labels, fusion_loss)
 from patient_jax.models.hrnet import HRNET_ARCHS, HRNet, HRNetTiny, HRNetW18, HRNetW18Small, HRNetW32, HRNetW48, hrnet
 from patient_jax.models.layers import BatchNorm, Conv, conv2d
-from patient_jax.models.regressor import (MeshRegressor, MeshRegressorTiny, default_init_pose,
+from patient_jax.models.regressor import (MeshRegressor, MeshRegressorSmall, MeshRegressorTiny, default_init_pose,
                                           weak_perspective_to_translation)
 from patient_jax.models.resnet import PoseResNet, ResNet, ResNet18, ResNet34, ResNet50, ResNetTiny
 from patient_jax.models.simsiam import DepthAugConfig, SimSiam, augment_depth, augment_depth_batch, simsiam_loss
@@ -20,7 +20,7 @@ from patient_jax.models.transfer import TransferReport, flatten_variables, trans
 
 __all__ = [
     "Attention", "AttentiveFusion", "AttentiveFusionTiny", "BatchNorm", "Conv", "DepthAugConfig", "HRNet",
-    "HRNetTiny", "HRNetW18", "HRNetW18Small", "HRNET_ARCHS", "hrnet", "HRNetW32", "HRNetW48", "MeshRegressor", "MeshRegressorTiny", "PoseResNet",
+    "HRNetTiny", "HRNetW18", "HRNetW18Small", "HRNET_ARCHS", "hrnet", "HRNetW32", "HRNetW48", "MeshRegressor", "MeshRegressorSmall", "MeshRegressorTiny", "PoseResNet",
     "RGBDKeypointNet", "ResNet", "ResNet18", "ResNet34", "ResNet50", "ResNetTiny", "SimSiam", "TransferReport",
     "augment_depth", "augment_depth_batch", "conv2d", "decode_heatmaps", "default_init_pose", "flatten_variables",
     "fusion_labels", "fusion_loss", "gaussian_blur", "heatmap_to_image", "simsiam_loss", "transfer_params",

@@ -115,6 +115,15 @@ class MeshRegressor(nn.Module):
         return out, {"features": feats, "iterations": tuple(iters)}
 
 
+def MeshRegressorSmall(**kw) -> MeshRegressor:
+    """The shipped weights' regressor: a half-width ResNet-18 trunk (widths 32-256) and 512
+    hidden units, 3.4 M parameters against the full one's 13 M."""
+    from patient_jax.models.resnet import ResNet18
+
+    dtype = kw.get("dtype", jnp.float32)
+    return MeshRegressor(backbone=ResNet18(width=32, dtype=dtype), hidden=kw.pop("hidden", 512), **kw)
+
+
 def MeshRegressorTiny(**kw) -> MeshRegressor:
     """A small regressor for tests (tiny ResNet trunk, 64 hidden units)."""
     from patient_jax.models.resnet import ResNetTiny
