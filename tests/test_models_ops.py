@@ -171,3 +171,36 @@ def test_xla_jit_options_and_results():
     f = lambda x: jnp.tanh(x) @ x.T  # noqa: E731
     x = jnp.arange(12.0).reshape(3, 4) / 10
     np.testing.assert_allclose(np.asarray(xla.jit(f)(x)), np.asarray(jax.jit(f)(x)), rtol=1e-6)
+
+
+def test_heatmap_cross_entropy_against_numpy_and_the_softmax_head():
+    import jax.numpy as jnp
+
+    from patient_jax import models as M
+    from patient_jax.losses import heatmap_cross_entropy
+
+    rng = np.random.default_rng(1)
+    z = rng.normal(size=(2, 5, 6, 3)).astype(np.float32)
+    t = rng.random((2, 5, 6, 3)).astype(np.float32)
+    w = np.array([[1, 0, 1], [1, 1, 0.5]], np.float32)
+    zf = z.reshape(2, 30, 3)
+    logp = zf - np.log(np.exp(zf).sum(1, keepdims=True))
+    q = t.reshape(2, 30, 3) / t.reshape(2, 30, 3).sum(1, keepdims=True)
+    want = np.mean(w * -(q * logp).sum(1))
+    np.testing.assert_allclose(float(heatmap_cross_entropy(z, t, w)), want, rtol=1e-5)
+    # the minimum over logits is at log(q): the entropy of q
+    ent = np.mean(-(q * np.log(q)).sum(1))
+    np.testing.assert_allclose(float(heatmap_cross_entropy(np.log(t), t)), ent, rtol=1e-5)
+    with pytest.raises(ValueError, match="one shape"):
+        heatmap_cross_entropy(z, t[:1])
+    with pytest.raises(ValueError, match="weights must be"):
+        heatmap_cross_entropy(z, t, w[:, :2])
+    # head="softmax": heatmaps are exp(logits - max), peak 1, and the logits are in aux
+    net = M.hrnet("micro", num_joints=4, head="softmax")
+    x = jnp.asarray(rng.normal(size=(1, 32, 32, 3)), jnp.float32)
+    v = net.init(jax.random.PRNGKey(0), x)
+    hm, aux = net.apply(v, x)
+    lg = np.asarray(aux["logits"])
+    np.testing.assert_allclose(np.asarray(hm), np.exp(lg - lg.max(axis=(1, 2), keepdims=True)), rtol=1e-5)
+    with pytest.raises(ValueError, match="head must be"):
+        M.hrnet("micro", num_joints=4, head="sigmoid").init(jax.random.PRNGKey(0), x)

@@ -1,0 +1,213 @@
+"""predict's parts against hand-made frames and OpenCV; its input checks; bundles' errors.
+
+The whole `predict` with trained weights is tested in test_pretrained.py (the shipped
+weights) and test_experiments_keypoints.py (a bundle of smoke runs, the CLI)."""
+
+import json
+
+import cv2
+import jax
+import numpy as np
+import pytest
+
+from patient_jax import inference as I
+
+H, W = 512, 424
+K = I.SLP_DEPTH_K
+
+
+def scene(patient=True, tilt=0.0):
+    """A hand-made depth frame: floor at 2.85 m; a mattress (x 120-300, y 60-460) on the plane
+    z = 2.1 + tilt * (x - 212) / 424; a 0.15 m high box patient at x 180-240, y 100-400."""
+    y, x = np.mgrid[:H, :W].astype(np.float32)
+    d = np.full((H, W), 2.85, np.float32)
+    bed = (x >= 120) & (x <= 300) & (y >= 60) & (y <= 460)
+    d[bed] = (2.1 + tilt * (x - 212) / 424)[bed]
+    if patient:
+        body = (x >= 180) & (x <= 240) & (y >= 100) & (y <= 400)
+        d[body] -= 0.15
+    d[::37, ::41] = 0.0  # missing pixels
+    return d
+
+
+@pytest.mark.parametrize("tilt", [0.0, 0.05])
+def test_find_patient_on_a_hand_made_frame(tilt):
+    cfg = I.PredictConfig()
+    box, presence, height = (np.asarray(a) for a in I.find_patient(scene(tilt=tilt), cfg))
+    assert presence == 1.0
+    # the mattress sits at height 0, the patient 0.15 m above it (the plane fit in inverse depth is exact)
+    assert abs(np.median(height[200:300, 130:170])) < 2e-3
+    assert abs(np.median(height[150:350, 190:230]) - 0.15) < 5e-3
+    # the box: the patient's x 180-240, y 100-400 (1st-99th percentiles), 1.1 x its 300 px height, centred
+    x0, y0, side = box
+    cx, cy = x0 + side / 2 - 0.5, y0 + side / 2 - 0.5
+    assert abs(cx - 210) < 2 and abs(cy - 250) < 4
+    assert abs(side - (1.1 * 300 + 1)) < 10
+
+
+def test_find_patient_on_an_empty_table():
+    cfg = I.PredictConfig()
+    box, presence, height = (np.asarray(a) for a in I.find_patient(scene(patient=False), cfg))
+    assert presence < 0.05
+    assert np.abs(np.median(height[100:400, 130:290])) < 2e-3
+    # nobody there: the box falls back to the whole frame, centred
+    assert box[2] == max(H, W)
+
+
+def test_crop_frames_matches_opencv():
+    rng = np.random.default_rng(0)
+    img = rng.random((H, W, 3)).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), 3)  # smooth: OpenCV interpolates in 1/32 px steps
+    depth = rng.random((H, W)).astype(np.float32)
+    box = np.array([37.3, 61.8, 301.7], np.float32)
+    S = 96
+    s = S / box[2]
+    A = np.array([[s, 0, -box[0] * s - 0.5], [0, s, -box[1] * s - 0.5]])
+    want = cv2.warpAffine(img, A, (S, S), flags=cv2.INTER_LINEAR)
+    got = np.asarray(I.crop_frames(img, box, S, 1))
+    np.testing.assert_allclose(got[1:-1, 1:-1], want[1:-1, 1:-1], atol=2e-3)
+    want_d = cv2.warpAffine(depth, A, (S, S), flags=cv2.INTER_NEAREST)
+    got_d = np.asarray(I.crop_frames(depth[..., None], box, S, 0))[..., 0]
+    assert np.mean(got_d == want_d) > 0.99
+    # outside the frame: zeros
+    far = np.asarray(I.crop_frames(img, np.array([-500.0, -500.0, 100.0]), 8, 1))
+    assert np.all(far == 0)
+
+
+def test_keypoint_box_is_the_crops_box():
+    from patient_jax.datasets import crop_example
+
+    kp = np.array([[100.0, 50.0], [180.0, 400.0], [150.0, 200.0]], np.float32)
+    want = crop_example({"joints": kp, "visible": np.ones(3), "subject": 1, "frame": 1, "cover": "uncover"},
+                        64)["box"]
+    np.testing.assert_allclose(np.asarray(I.keypoint_box(kp, 1.2)), want, rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cfg = I.PredictConfig(input_size=32, rgb_arch="micro", depth_arch="micro", fusion_dim=16, fusion_heads=2,
+                          fusion_grid=4, fusion_hidden=16, regressor_arch="tiny", regressor_heatmap_size=32,
+                          regressor_sigma=1.0)
+    import smpl
+    from smpl.testing import random_model
+
+    return I.init_params(jax.random.PRNGKey(0), cfg, random_model())
+
+
+def frame(patient=True):
+    d = scene(patient)
+    rgb = np.full((H, W, 3), 0.5, np.float32)
+    return np.concatenate([rgb, d[..., None]], -1)
+
+
+def test_predict_rejects_bad_input(tiny):
+    f = frame()
+    bad = [
+        (f[..., 0], "expected rgbd \\[H, W, 4\\]"),
+        (f[None, None], "expected rgbd"),
+        (f[..., :3], "expected 4 channels"),
+    ]
+    for x, msg in bad:
+        with pytest.raises(ValueError, match=msg):
+            I.predict(tiny, x)
+    nan = f.copy()
+    nan[10, 10, 3] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        I.predict(tiny, nan)
+    neg = f.copy()
+    neg[10, 10, 3] = -1
+    with pytest.raises(ValueError, match="metres >= 0"):
+        I.predict(tiny, neg)
+    empty = f.copy()
+    empty[..., 3] = 0
+    with pytest.raises(ValueError, match="all depth is missing"):
+        I.predict(tiny, np.stack([f, empty]))
+    loud = f.copy()
+    loud[0, 0, 0] = 300
+    with pytest.raises(ValueError, match="RGB must be in"):
+        I.predict(tiny, loud)
+    with pytest.raises(ValueError, match="intrinsics must be \\[3, 3\\] or \\[B, 3, 3\\]"):
+        I.predict(tiny, f, np.eye(2))
+    with pytest.raises(ValueError, match="with B = 2"):
+        I.predict(tiny, np.stack([f, f]), np.stack([K, K, K]))
+    with pytest.raises(ValueError, match="positive focal"):
+        I.predict(tiny, f, np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="at least 32 x 32"):
+        I.predict(tiny, f[:16, :16])
+    with pytest.raises(ValueError, match="PredictParams"):
+        I.predict({"rgb": {}}, f)
+    with pytest.raises(ValueError, match="uint8"):
+        I.predict(tiny, f.astype(np.uint8))
+
+
+def test_predict_batch_agrees_with_single_frames_and_compiles_once(tiny):
+    a, b = frame(), frame(patient=False)
+    b[..., :3] = 0.3
+    n0 = I.TRACES["predict"]
+    one = I.predict(tiny, a)
+    I.predict(tiny, a * np.array([1, 1, 1, 1], np.float32))  # a second call of the same shape: no retrace
+    assert I.TRACES["predict"] == n0 + 1
+    both = I.predict(tiny, np.stack([a, b]), np.stack([K, K]))
+    assert I.TRACES["predict"] == n0 + 2
+    for name in ("keypoints", "score", "vertices", "transl", "box", "confidence"):
+        np.testing.assert_allclose(np.asarray(getattr(both, name))[0], np.asarray(getattr(one, name)), rtol=1e-4,
+                                   atol=1e-4, err_msg=name)
+    # uint8-valued RGB is scaled: the same frame given as 0-255 floats predicts the same
+    c = a.copy()
+    c[..., :3] = np.round(c[..., :3] * 255)
+    np.testing.assert_allclose(np.asarray(I.predict(tiny, c).keypoints), np.asarray(I.predict(tiny, c / np.array(
+        [255, 255, 255, 1], np.float32)).keypoints), atol=1e-3)
+    # the empty table: no crash, finite outputs, (almost) no confidence
+    assert np.all(np.isfinite(np.asarray(both.vertices)))
+    assert float(both.presence[1]) < 0.05 and float(np.max(both.confidence[1])) < 0.05
+    assert float(both.presence[0]) == 1.0
+    # shapes of the documented fields
+    V = tiny.body.num_vertices
+    assert both.keypoints.shape == (2, 14, 2) and both.vertices.shape == (2, V, 3)
+    assert both.joints3d.shape == (2, 24, 3) and both.keypoints3d.shape == (2, 14, 3)
+    assert both.pose.shape == (2, 24, 3) and both.betas.shape == (2, 10) and both.score.shape == (2,)
+    # smplx semantics of transl: forward(body, betas, pose, transl) gives the vertices
+    import smpl
+
+    o = smpl.forward(tiny.body, np.asarray(one.betas), np.asarray(one.pose), np.asarray(one.transl))
+    np.testing.assert_allclose(np.asarray(o.vertices), np.asarray(one.vertices), atol=2e-4)
+
+
+def test_bundle_round_trip_and_errors(tiny, tmp_path):
+    p = I.save_bundle(tiny, tmp_path / "b.npz", meta={"what": "test"})
+    back = I.load_bundle(p, tiny.body)
+    assert back.config == tiny.config
+    a = jax.tree.leaves(tiny.rgb)
+    b = jax.tree.leaves(back.rgb)
+    assert len(a) == len(b)
+    # float16 storage: within float16's precision
+    for x, y in zip(a, b):
+        np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=2e-3, atol=1e-4)
+    with pytest.raises(FileNotFoundError, match="bundle not found"):
+        I.load_bundle(tmp_path / "nope.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="cannot read bundle"):
+        I.load_bundle(tmp_path / "junk.npz")
+    np.savez(tmp_path / "other.npz", a=np.zeros(3))
+    with pytest.raises(ValueError, match="not a patient-jax bundle"):
+        I.load_bundle(tmp_path / "other.npz")
+    # a missing and a misshapen entry
+    with np.load(p, allow_pickle=False) as z:
+        flat = {k: z[k] for k in z.files}
+    key = next(k for k in flat if k.startswith("rgb/params/head"))
+    cut = {k: v for k, v in flat.items() if k != key}
+    np.savez(tmp_path / "cut.npz", **cut)
+    with pytest.raises(ValueError, match="missing"):
+        I.load_bundle(tmp_path / "cut.npz", tiny.body)
+    flat[key] = np.zeros((1, 2, 3), np.float16)
+    np.savez(tmp_path / "shape.npz", **flat)
+    with pytest.raises(ValueError, match="has shape"):
+        I.load_bundle(tmp_path / "shape.npz", tiny.body)
+    cfg = json.loads(str(flat["__config__"]))
+    cfg["passes"] = 5
+    flat["__config__"] = np.array(json.dumps(cfg))
+    np.savez(tmp_path / "cfg.npz", **flat)
+    with pytest.raises(ValueError, match="passes must be 1 or 2"):
+        I.load_bundle(tmp_path / "cfg.npz", tiny.body)
+    with pytest.raises(FileNotFoundError, match="synthetic-small"):
+        I.load_pretrained("no-such-weights")
