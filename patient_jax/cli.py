@@ -4,6 +4,11 @@
     patient-jax body [--model open] [--out DIR]   pictures and meshes of the body model
     patient-jax synth-pairs [--n 16] [--out DIR]  a PNG grid of synthetic training pairs
     patient-jax info [--model open]               summary of a body model file
+    patient-jax predict (--rgb IMG --depth D [--intrinsics K] | --slp ROOT --subject N --frame F --cover C)
+                        [--weights synthetic-small|BUNDLE] --out DIR     keypoints, score and mesh of a frame
+    patient-jax bundle --runs DIR | --rgb R --depth D --fusion F --regressor G, --out FILE.npz
+                                                  training runs -> one predict bundle
+    patient-jax quickstart [--out DIR] [--train]  render held-out scenes, predict, evaluate, REPORT.md
 """
 
 from __future__ import annotations
@@ -271,6 +276,61 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_predict(args) -> int:
+    import jax
+
+    from patient_jax.frames import read_rgbd, slp_rgbd, write_prediction
+    from patient_jax.inference import load_pretrained, predict
+
+    if bool(args.slp) == bool(args.rgb or args.depth):
+        raise ValueError("give either --rgb IMG --depth DEPTH, or --slp ROOT --subject N --frame F --cover C")
+    if args.slp:
+        if args.subject is None or args.frame is None:
+            raise ValueError("--slp needs --subject and --frame (and --cover, default uncover)")
+        rgbd, K, _ = slp_rgbd(args.slp, args.subject, args.frame, args.cover, args.lab)
+        if args.intrinsics:
+            from patient_jax.frames import read_intrinsics
+            K = read_intrinsics(args.intrinsics)
+    else:
+        if not (args.rgb and args.depth):
+            raise ValueError("--rgb and --depth go together")
+        rgbd, K = read_rgbd(args.rgb, args.depth, args.intrinsics)
+    params = load_pretrained(args.weights)
+    t0 = time.perf_counter()
+    pred = jax.block_until_ready(predict(params, rgbd, K))
+    files = write_prediction(args.out, pred, rgbd, K, params.body, str(args.weights))
+    print(f"predict ({time.perf_counter() - t0:.1f} s with the compile): score P(RGB more reliable) = "
+          f"{float(pred.score):.2f}; wrote {files['json']}, {files['mesh']}, {files['overlay']}")
+    return 0
+
+
+def cmd_bundle(args) -> int:
+    from patient_jax.inference import bundle_runs, load_bundle
+
+    runs = {k: getattr(args, k) for k in ("rgb", "depth", "fusion", "regressor")}
+    if args.runs:
+        for k in runs:
+            runs[k] = runs[k] or str(Path(args.runs) / k)
+    missing = [k for k, v in runs.items() if not v]
+    if missing:
+        raise ValueError(f"bundle: no run given for {missing}; pass --runs DIR (with rgb/, depth/, fusion/, "
+                         f"regressor/) or --{' --'.join(missing)}")
+    path = bundle_runs(runs["rgb"], runs["depth"], runs["fusion"], runs["regressor"], args.out, args.dtype,
+                       args.passes)
+    p = load_bundle(path)
+    print(f"bundle: {path} ({path.stat().st_size / 1e6:.1f} MB, {args.dtype}); config {p.config}")
+    return 0
+
+
+def cmd_quickstart(args) -> int:
+    from patient_jax.quickstart import run_quickstart
+
+    report = run_quickstart(args.out, weights=args.weights, subjects=args.subjects, frames=args.frames,
+                            seed=args.seed, train=args.train, batch=args.batch)
+    print(f"quickstart: the report is {report}")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="patient-jax", description="3D patient modeling in JAX")
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -314,6 +374,39 @@ def main(argv: list[str] | None = None) -> int:
     i = sub.add_parser("info", help="summary of a body model file")
     i.add_argument("--model", default="open")
     i.set_defaults(fn=cmd_info)
+
+    pr = sub.add_parser("predict", help="keypoints, fusion score and mesh of one RGB-D frame")
+    pr.add_argument("--rgb", help="RGB image registered to the depth frame")
+    pr.add_argument("--depth", help="depth map: .npy (metres or mm) or 16-bit .png (mm)")
+    pr.add_argument("--intrinsics", help="the depth camera's K: .npy or a text file of 9 numbers (default SLP's)")
+    pr.add_argument("--slp", help="an SLP-layout root (real SLP or patient-jax synth-slp)")
+    pr.add_argument("--subject", type=int)
+    pr.add_argument("--frame", type=int, help="1-based frame number")
+    pr.add_argument("--cover", default="uncover", choices=("uncover", "cover1", "cover2"))
+    pr.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"))
+    pr.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    pr.add_argument("--out", default="out/predict", help="output folder")
+    pr.set_defaults(fn=cmd_predict)
+
+    bu = sub.add_parser("bundle", help="training runs -> one predict bundle (.npz)")
+    bu.add_argument("--runs", help="a folder with rgb/, depth/, fusion/ and regressor/ runs")
+    for k in ("rgb", "depth", "fusion", "regressor"):
+        bu.add_argument(f"--{k}", help=f"the {k} run folder (overrides --runs)")
+    bu.add_argument("--out", required=True, help="the bundle file to write (.npz)")
+    bu.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="weight storage")
+    bu.add_argument("--passes", type=int, default=2, choices=(1, 2), help="detector passes in predict")
+    bu.set_defaults(fn=cmd_bundle)
+
+    q = sub.add_parser("quickstart", help="render held-out scenes, predict, evaluate, write REPORT.md")
+    q.add_argument("--out", default="out/quickstart", help="output folder")
+    q.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    q.add_argument("--subjects", default="91-94", help="held-out danaLab subject ids to render (91-102: the test split)")
+    q.add_argument("--frames", type=int, default=2, help="poses per subject, each under the 3 covers")
+    q.add_argument("--seed", type=int, default=2026, help="scene seed (the training data used seed 0)")
+    q.add_argument("--batch", type=int, default=8, help="frames per predict call")
+    q.add_argument("--train", action="store_true",
+                   help="first train the whole pipeline at a tiny scale (about 10 min) and use its weights")
+    q.set_defaults(fn=cmd_quickstart)
 
     args = p.parse_args(argv)
     try:

@@ -84,12 +84,20 @@ def test_simsiam_smoke_and_its_backbone_in_the_depth_detector(ssl_run, keypoint_
     assert m and int(m.group(1)) > 20 and int(m.group(2)) == 0
 
 
-def test_train_fusion_smoke(keypoint_runs, tmp_path):
+@pytest.fixture(scope="module")
+def fusion_run(keypoint_runs, tmp_path_factory):
+    keypoint_runs = keypoint_runs[0]
+    wd = tmp_path_factory.mktemp("fusion")
+    assert script("train_fusion").main(["--config", "smoke", "--workdir", str(wd), "--set",
+                                        f"rgb_run={keypoint_runs['rgb']}", "--set",
+                                        f"depth_run={keypoint_runs['depth']}", *LONG]) == 0
+    return wd
+
+
+def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     keypoint_runs = keypoint_runs[0]
     mod = script("train_fusion")
-    wd = tmp_path / "fusion"
-    assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"rgb_run={keypoint_runs['rgb']}",
-                     "--set", f"depth_run={keypoint_runs['depth']}", *LONG]) == 0
+    wd = fusion_run
     loss = check_run(wd, 200, ("mpjpe_px", "rgb_mpjpe_px", "depth_mpjpe_px", "accuracy", "mpjpe_px/cover1"))
     falls(loss, 0.3)
     ev = rows(wd)[-1]
@@ -148,3 +156,76 @@ def test_train_fusion_smoke(keypoint_runs, tmp_path):
     assert set(row["mpjpe_px"]) == {"all", "uncover", "cover1", "cover2"} and 0 <= row["pck03"]["all"] <= 1
     assert "| 6 |" in (out / "table3.md").read_text()
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2
+
+
+def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp_root, tmp_path):
+    """`patient-jax bundle` of the smoke runs (and a smoke regressor on a small body), read by
+    `load_pretrained(path)`, predicting a rendered frame; `patient-jax predict` writes its files."""
+    import cv2
+
+    from patient_jax import cli, load_pretrained, predict
+    from patient_jax.inference import SLP_DEPTH_K
+
+    kp = keypoint_runs[0]
+    from smpl.testing import random_model
+
+    body = smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path / "body.npz")
+    reg = tmp_path / "reg"
+    assert script("train_regressor").main(["--config", "smoke", "--workdir", str(reg), "--set",
+                                           f"body_model={body}"]) == 0
+    out = tmp_path / "b.npz"
+    assert cli.main(["bundle", "--rgb", str(kp["rgb"]), "--depth", str(kp["depth"]), "--fusion", str(fusion_run),
+                     "--regressor", str(reg), "--out", str(out)]) == 0
+    params = load_pretrained(out)
+    assert params.config.input_size == 32 and params.config.rgb_arch == "micro"
+    assert params.config.regressor_arch == "tiny" and params.body.num_vertices == 400
+    # the bundle holds the runs' last checkpoints (float16)
+    from patient_jax.training import load_checkpoint
+
+    v, _ = load_checkpoint(kp["depth"], "last")
+    np.testing.assert_allclose(np.asarray(params.depth["params"]["head"]["kernel"]),
+                               np.asarray(v["params"]["head"]["kernel"]), rtol=2e-3, atol=1e-4)
+    # a wrong run for a branch: a clear error, exit 2
+    assert cli.main(["bundle", "--rgb", str(kp["depth"]), "--depth", str(kp["depth"]), "--fusion", str(fusion_run),
+                     "--regressor", str(reg), "--out", str(tmp_path / "bad.npz")]) == 2
+    assert cli.main(["bundle", "--runs", str(tmp_path / "none"), "--out", str(tmp_path / "bad.npz")]) == 2
+
+    # the CLI on one synthetic SLP frame: its three files
+    od = tmp_path / "pred"
+    assert cli.main(["predict", "--slp", str(slp_root), "--subject", "91", "--frame", "1", "--cover", "cover1",
+                     "--weights", str(out), "--out", str(od)]) == 0
+    d = json.loads((od / "prediction.json").read_text())
+    assert len(d["keypoints_px"]) == 14 and len(d["pose_axis_angle"]) == 24 and len(d["betas"]) == 10
+    assert 0 <= d["score_rgb_more_reliable"] <= 1 and "synthetic data only" in d["note"]
+    import trimesh
+
+    mesh = trimesh.load(od / "mesh.ply", process=False)
+    assert mesh.vertices.shape == (400, 3)
+    # camera coordinates: the mesh lies in front of the camera, about as far as the bed (2 m)
+    assert 1.0 < float(np.median(mesh.vertices[:, 2])) < 3.5
+    img = cv2.imread(str(od / "overlay.png"))
+    assert img is not None and img.shape == (512, 2 * 424, 3) and img.std() > 5
+    # the same frame from files: --rgb and --depth (16-bit PNG, mm), --intrinsics as text
+    from patient_jax.frames import slp_rgbd
+
+    rgbd, K, _ = slp_rgbd(slp_root, 91, 1, "cover1")
+    cv2.imwrite(str(tmp_path / "rgb.png"), np.round(rgbd[..., 2::-1] * 255).astype(np.uint8))
+    cv2.imwrite(str(tmp_path / "depth.png"), np.round(rgbd[..., 3] * 1000).astype(np.uint16))
+    np.savetxt(tmp_path / "K.txt", K)
+    od2 = tmp_path / "pred2"
+    assert cli.main(["predict", "--rgb", str(tmp_path / "rgb.png"), "--depth", str(tmp_path / "depth.png"),
+                     "--intrinsics", str(tmp_path / "K.txt"), "--weights", str(out), "--out", str(od2)]) == 0
+    d2 = json.loads((od2 / "prediction.json").read_text())
+    np.testing.assert_allclose(d2["keypoints_px"], d["keypoints_px"], atol=1.0)
+    # bad command lines: exit 2 with a message
+    assert cli.main(["predict", "--rgb", str(tmp_path / "rgb.png"), "--weights", str(out), "--out", str(od2)]) == 2
+    assert cli.main(["predict", "--slp", str(slp_root), "--subject", "91", "--frame", "9", "--weights", str(out),
+                     "--out", str(od2)]) == 2
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((10, 10, 3), np.uint8))
+    assert cli.main(["predict", "--rgb", str(small), "--depth", str(tmp_path / "depth.png"), "--weights", str(out),
+                     "--out", str(od2)]) == 2
+    # predict in-process agrees with the CLI's file
+    p = predict(params, rgbd, K)
+    np.testing.assert_allclose(np.asarray(p.keypoints), d["keypoints_px"], atol=0.02)
+    assert SLP_DEPTH_K.shape == (3, 3)
