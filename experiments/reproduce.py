@@ -76,7 +76,7 @@ def _data_steps(cli) -> list[Step]:
 def plan_shipped(out: Path) -> list[Step]:
     """The shipped weights (`patient_jax/pretrained/synthetic-small.npz`): the `shipped`
     configs of the detectors, the fusion score and the small regressor on the same training
-    data, then `patient-jax bundle` of the four runs."""
+    data, then `patient-jax bundle` of the four runs (copied into the package by hand)."""
     slp, runs, cli, ex, train = _helpers(out)
     sh = runs / "shipped"
     return [
@@ -89,6 +89,8 @@ def plan_shipped(out: Path) -> list[Step]:
                                      f"depth_run={sh / 'depth'}", config="shipped"), "shipped fusion score", 8),
         Step("shipped_regressor", train("train_regressor", "shipped/regressor", on_slp=False, config="shipped"),
              "shipped mesh regressor (half-width ResNet-18)", 12),
+        Step("shipped_bundle", ("-m", "patient_jax.cli", "bundle", "--runs", str(sh), "--out",
+                                str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
     ]
 
 
@@ -179,11 +181,13 @@ def _md_file(path: Path) -> str:
     return "\n".join(("#" + line) if line.startswith("#") else line for line in text) + "\n"
 
 
-PLANS = {"paper": plan, "shipped": plan_shipped}
+PLANS = {"paper": "plan", "shipped": "plan_shipped"}  # by name: looked up when run (tests replace them)
 REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md"}
+TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": ()}
 
 
-def write_report(out: Path, steps: list[Step], name: str = "REPORT.md") -> Path:
+def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
+                 tables=("table1_2a", "table4", "table2b", "regressor", "table3")) -> Path:
     """`OUT/REPORT.md` and `OUT/timings.json`: the machine, each step's command, commit and
     wall time, then evaluate.py's tables as it wrote them."""
     recs = [json.loads(_marker(out, s).read_text()) for s in steps if _marker(out, s).is_file()]
@@ -203,7 +207,7 @@ def write_report(out: Path, steps: list[Step], name: str = "REPORT.md") -> Path:
                      f"`{r['command'].replace(str(ROOT) + '/', '')}` |")
     lines += [f"| all | | {total / 60:.1f} min | | |", ""]
     ev = out / "eval"
-    for table in ("table1_2a", "table4", "table2b", "regressor", "table3"):
+    for table in tables:
         lines.append(_md_file(ev / f"{table}.md"))
     path = out / name
     path.write_text("\n".join(lines))
@@ -220,7 +224,7 @@ def main(argv=None) -> int:
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
     a = p.parse_args(argv)
     out = Path(a.out).absolute()
-    steps = PLANS[a.plan](out)
+    steps = globals()[PLANS[a.plan]](out)
     names = [s.name for s in steps]
     if a.only:
         bad = [n for n in a.only if n not in names]
@@ -250,7 +254,7 @@ def main(argv=None) -> int:
             print(f"reproduce: {e}", file=sys.stderr)
             return 1
         tqdm.write(f"{s.name}: done in {rec['wall_s'] / 60:.1f} min")
-    report = write_report(out, steps, REPORTS[a.plan])
+    report = write_report(out, steps, REPORTS[a.plan], TABLES[a.plan])
     print(f"reproduce: -> {report}")
     return 0
 

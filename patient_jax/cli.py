@@ -326,7 +326,7 @@ def cmd_quickstart(args) -> int:
     from patient_jax.quickstart import run_quickstart
 
     report = run_quickstart(args.out, weights=args.weights, subjects=args.subjects, frames=args.frames,
-                            seed=args.seed, train=args.train, batch=args.batch)
+                            seed=args.seed, train=args.train, batch=args.batch, lab=args.lab, data=args.data)
     print(f"quickstart: the report is {report}")
     return 0
 
@@ -404,6 +404,8 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--frames", type=int, default=2, help="poses per subject, each under the 3 covers")
     q.add_argument("--seed", type=int, default=2026, help="scene seed (the training data used seed 0)")
     q.add_argument("--batch", type=int, default=8, help="frames per predict call")
+    q.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"), help="simLab: the shifted domain")
+    q.add_argument("--data", help="evaluate on this SLP-layout root's --subjects instead of rendering")
     q.add_argument("--train", action="store_true",
                    help="first train the whole pipeline at a tiny scale (about 10 min) and use its weights")
     q.set_defaults(fn=cmd_quickstart)

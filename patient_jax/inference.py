@@ -50,6 +50,7 @@ from jax.typing import ArrayLike
 import smpl
 from patient_jax import models as M
 from patient_jax.input_pipeline import network_depth, network_rgb
+from patient_jax.xla import jit
 
 __all__ = ["PredictConfig", "PredictParams", "Prediction", "predict", "load_pretrained", "load_bundle",
            "save_bundle", "bundle_runs", "init_params", "find_patient", "crop_frames", "SLP_DEPTH_K", "PRETRAINED",
@@ -390,10 +391,13 @@ def _predict_one(params: PredictParams, rgbd, K):
 TRACES = {"predict": 0}  # how often the jitted predict was traced (a test counts recompiles)
 
 
-@jax.jit
-def _predict_batch(params: PredictParams, rgbd: jax.Array, K: jax.Array) -> Prediction:
+def _predict_impl(params: PredictParams, rgbd: jax.Array, K: jax.Array) -> Prediction:
     TRACES["predict"] += 1
     return Prediction(**jax.vmap(_predict_one, in_axes=(None, 0, 0))(params, rgbd, K))
+
+
+# the project's CPU compiler options (patient_jax.xla): faster to compile and to run
+_predict_batch = jit(_predict_impl)
 
 
 # --------------------------------------------------------------------------- the public call

@@ -33,12 +33,12 @@ ROOT = Path(__file__).resolve().parent.parent
 COVERS = ("uncover", "cover1", "cover2")
 
 
-def _run(cmd: list[str], log: Path) -> None:
+def _run(cmd: list[str], log: Path, cwd: Path) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "a") as f:
         f.write("\n=== " + " ".join(cmd) + "\n")
         f.flush()
-        rc = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT).returncode
+        rc = subprocess.run(cmd, cwd=cwd, stdout=f, stderr=subprocess.STDOUT).returncode
     if rc:
         tail = "\n".join(log.read_text().splitlines()[-20:])
         raise RuntimeError(f"quickstart --train: `{' '.join(cmd)}` failed (exit {rc}); the end of {log}:\n{tail}")
@@ -49,10 +49,11 @@ def train_tiny(out: Path, progress: bool = True) -> Path:
     on 4 training and 2 test subjects): about 6 minutes on 2 cores. Returns the bundle."""
     from tqdm import tqdm
 
-    ex = ROOT / "experiments"
-    if not (ex / "train_keypoints.py").is_file():
-        raise FileNotFoundError(f"quickstart --train needs the repository's experiments/ folder (not found at {ex}); "
-                                f"run it from a clone installed with `pip install -e .`")
+    found = [d for d in (ROOT, Path.cwd()) if (d / "experiments" / "train_keypoints.py").is_file()]
+    if not found:
+        raise FileNotFoundError(f"quickstart --train needs the repository's experiments/ folder (not in {ROOT} nor "
+                                f"{Path.cwd()}); run it from the root of a clone")
+    ex = found[0] / "experiments"
     out = Path(out).absolute()
     slp, runs, logs = out / "slp", out / "runs", out / "logs"
     py = [sys.executable]
@@ -76,7 +77,7 @@ def train_tiny(out: Path, progress: bool = True) -> Path:
     times = {}
     for name, cmd in tqdm(steps, desc="quickstart --train", unit="step", disable=not progress):
         t0 = time.perf_counter()
-        _run(cmd, logs / f"{name}.log")
+        _run(cmd, logs / f"{name}.log", ex.parent)
         times[name] = time.perf_counter() - t0
     from patient_jax.inference import bundle_runs
 
@@ -86,11 +87,11 @@ def train_tiny(out: Path, progress: bool = True) -> Path:
     return bundle
 
 
-def _frames(root: Path, lab: str):
+def _frames(root: Path, lab: str, subjects=None):
     from patient_jax.datasets import SLPDataset
     from patient_jax.inference import SLP_DEPTH_K
 
-    ds = SLPDataset(root, split="all", lab=lab)
+    ds = SLPDataset(root, split="all", lab=lab, subjects=subjects)
     rows = []
     for i in range(len(ds)):
         e = ds[i]
@@ -179,7 +180,7 @@ def write_report(out: Path, res: dict, info: dict) -> Path:
              "**Synthetic SLP-layout scenes rendered by `patient-jax synth-slp`, not patients.** These weights "
              "were trained on synthetic data only, have never been validated on real patients, and are not a "
              "medical device.", "",
-             f"Weights: `{info['weights']}`. Held-out set: danaLab subjects {info['subjects']} x {info['frames']} "
+             f"Weights: `{info['weights']}`. Held-out set: {info['lab']} subjects {info['subjects']} x {info['frames']} "
              f"poses x 3 covers = {info['n']} full frames, scene seed {info['seed']}; `predict` found each patient "
              f"itself (no ground-truth box). Wall time {info['wall_s']:.0f} s (predict {info['predict_s']:.1f} s "
              f"with its compile).", "",
@@ -208,8 +209,9 @@ def write_report(out: Path, res: dict, info: dict) -> Path:
 
 def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", frames: int = 2, seed: int = 2026,
                    train: bool = False, batch: int = 8, lab: str = "danaLab", meshes: int = 3,
-                   progress: bool = True) -> Path:
-    """The quickstart (module docstring); returns `OUT/REPORT.md`."""
+                   progress: bool = True, data=None) -> Path:
+    """The quickstart (module docstring); returns `OUT/REPORT.md`. `data`: an existing
+    SLP-layout root to evaluate on instead of rendering (its `subjects`, every frame)."""
     import cv2
 
     import smpl
@@ -230,9 +232,16 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
         weights = str(train_tiny(out / "train", progress))
     params = load_pretrained(weights)
     body = params.body
-    slp = out / "slp"
-    write_slp(slp, smpl.load("open"), subjects, frames, seed=seed, lab=lab, progress=progress)
-    rows = [r for r in _frames(slp, lab) if r["subject"] in subjects]
+    if data is None:
+        slp = out / "slp"
+        write_slp(slp, smpl.load("open"), subjects, frames, seed=seed, lab=lab, progress=progress)
+    else:
+        slp = Path(data)
+        if not (slp / lab).is_dir():
+            raise FileNotFoundError(f"quickstart --data: no {lab}/ under {slp}")
+    rows = [r for r in _frames(slp, lab, subjects) if r["subject"] in subjects]
+    if not rows:
+        raise FileNotFoundError(f"quickstart: no frames of {lab} subjects {subjects} under {slp}")
     t1 = time.perf_counter()
     pred = predict_all(params, rows, batch, progress)
     t_pred = time.perf_counter() - t1
@@ -256,7 +265,9 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
         for i, r in enumerate(rows):
             w.writerow([r["subject"], r["frame"], COVERS[r["cover"]], f"{pred.score[i]:.3f}",
                         f"{pred.presence[i]:.3f}", f"{err[i]:.2f}", *[f"{v:.4f}" for v in pred.transl[i]]])
-    info = {"weights": str(weights), "subjects": subjects, "frames": frames, "seed": seed, "n": len(rows),
+    if data is not None:
+        frames, seed = len({(r["subject"], r["frame"]) for r in rows}) // len(subjects), f"of {slp}"
+    info = {"weights": str(weights), "subjects": subjects, "frames": frames, "seed": seed, "n": len(rows), "lab": lab,
             "predict_s": t_pred, "wall_s": time.perf_counter() - t0, "data": "synthetic"}
     (out / "metrics.json").write_text(json.dumps({"info": info, "results": res}, indent=2))
     return write_report(out, res, info)

@@ -37,7 +37,8 @@ def rng():
 # to the workers in collection order. The slowest files go first, so that neither worker is
 # left alone with a long one at the end (xdist's own reordering, by test count, would send
 # these few-but-long files last).
-_SLOWEST_FIRST = ("test_experiments_keypoints.py", "test_experiments_regressor.py", "test_synth_pairs.py",
+_SLOWEST_FIRST = ("test_experiments_keypoints.py", "test_pretrained.py", "test_experiments_regressor.py",
+                  "test_inference.py", "test_synth_pairs.py",
                   "test_training.py", "test_models_train.py", "test_smpl_forward.py", "test_scene.py",
                   "test_conventions.py", "test_models_arch.py", "test_open_model.py")
 

@@ -47,6 +47,25 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     assert _sets(next(s for s in steps if s.name == "regressor_noaug"))["augment"] == "false"
 
 
+def test_the_shipped_plan_trains_on_the_same_data_and_bundles_its_runs(tmp_path):
+    rp = script("reproduce")
+    steps = rp.plan_shipped(tmp_path)
+    names = [s.name for s in steps]
+    paper = {s.name: s.argv for s in rp.plan(tmp_path)}
+    data = [s for s in steps if "synth-slp" in s.argv]
+    assert data and all(paper[s.name] == s.argv for s in data)  # the paper plan's data steps, shared
+    train = [s for s in steps if "--workdir" in s.argv]
+    assert [s.name for s in train] == ["shipped_rgb", "shipped_depth", "shipped_fusion", "shipped_regressor"]
+    assert all(s.argv[s.argv.index("--config") + 1] == "shipped" for s in train)
+    wd = {s.name: s.argv[s.argv.index("--workdir") + 1] for s in train}
+    f = _sets(steps[names.index("shipped_fusion")])
+    assert f["rgb_run"] == wd["shipped_rgb"] and f["depth_run"] == wd["shipped_depth"]
+    b = steps[-1]
+    assert b.name == "shipped_bundle" and "bundle" in b.argv
+    runs = Path(b.argv[b.argv.index("--runs") + 1])
+    assert {str(runs / k) for k in ("rgb", "depth", "fusion", "regressor")} == set(wd.values())
+
+
 def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monkeypatch, capsys):
     rp = script("reproduce")
     count, gate = tmp_path / "count.txt", tmp_path / "gate"

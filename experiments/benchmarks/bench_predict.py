@@ -1,0 +1,162 @@
+"""`predict` end to end on the CPU, against the sum of the PyTorch networks, in one run.
+
+    python experiments/benchmarks/bench_predict.py                       # torch in this Python
+    python experiments/benchmarks/bench_predict.py --torch-python /path/to/venv/bin/python
+
+Cases (float32, full 512 x 424 SLP frames, medians over --reps after a warm-up call):
+1. the shipped config (`load_pretrained()`: two HRNet-W18-small at 96 x 96, fusion, the
+   small regressor, the open body model; two detector passes), batch 1 and 8;
+2. the paper's config: two HRNet-W32 at 256 x 256, the attentive fusion, a ResNet-18
+   regressor and SMPL (the open body model), one detector pass, random weights; batch 1 and 8.
+   Also with two passes, as the shipped config runs.
+Both include everything `predict` does: finding the patient, the crops, decoding, the
+regressor's heatmaps, SMPL and the placement.
+
+PyTorch (in a subprocess of `--torch-python`, default this interpreter, where torch and
+timm import; skipped otherwise): timm `hrnet_w32` (stem + four stages) twice at 256 x 256
+plus timm `resnet18(in_chans=14)` at 64 x 64, channels_last, `no_grad`, as many threads
+as cores: only the networks, no pre- or post-processing. The ratio printed is our
+`predict` time / that sum (<= 1.0: predict is no slower than the PyTorch networks alone).
+Results go to --out/results.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def median_time(fn, reps: int) -> float:
+    fn()  # warm-up (compile)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts)
+
+
+def torch_sum(reps: int) -> dict:
+    import timm
+    import torch
+
+    torch.set_num_threads(os.cpu_count() or 1)
+    cl = torch.channels_last
+    hr = [timm.create_model("hrnet_w32", pretrained=False).eval().to(memory_format=cl) for _ in range(2)]
+    rn = timm.create_model("resnet18", pretrained=False, in_chans=14, num_classes=0).eval().to(memory_format=cl)
+
+    def backbone(m, x):
+        x = m.act1(m.bn1(m.conv1(x)))
+        x = m.act2(m.bn2(m.conv2(x)))
+        return m.stages(x)
+
+    out = {"torch": torch.__version__, "timm": timm.__version__, "threads": torch.get_num_threads()}
+    with torch.no_grad():
+        for b in (1, 8):
+            x = torch.rand(b, 3, 256, 256).to(memory_format=cl)
+            h = torch.rand(b, 14, 64, 64).to(memory_format=cl)
+            out[f"sum_b{b}"] = median_time(lambda: (backbone(hr[0], x), backbone(hr[1], x), rn(h)), reps)
+            out[f"hrnet_w32_b{b}"] = median_time(lambda: backbone(hr[0], x), reps)
+            out[f"resnet18_b{b}"] = median_time(lambda: rn(h), reps)
+    return out
+
+
+def frames(batch: int):
+    import numpy as np
+
+    # a rendered-looking frame is not needed for timing: a bed plane with a raised body
+    y, x = np.mgrid[:512, :424].astype(np.float32)
+    d = np.full((512, 424), 2.85, np.float32)
+    bed = (x >= 120) & (x <= 300) & (y >= 60) & (y <= 460)
+    d[bed] = 2.1
+    d[(x >= 180) & (x <= 240) & (y >= 100) & (y <= 400)] -= 0.15
+    rgb = np.random.default_rng(0).random((512, 424, 3)).astype(np.float32)
+    f = np.concatenate([rgb, d[..., None]], -1)
+    return np.repeat(f[None], batch, 0)
+
+
+def jax_cases(reps: int) -> dict:
+    import jax
+
+    from patient_jax import inference as I
+
+    out = {}
+    shipped = I.load_pretrained() if I.PRETRAINED["synthetic-small"].is_file() else None
+    cases = []
+    if shipped is not None:
+        cases.append(("shipped", shipped))
+    paper = I.PredictConfig(input_size=256, rgb_arch="w32", depth_arch="w32", head="linear",
+                            regressor_arch="resnet18", passes=1)
+    p1 = I.init_params(jax.random.PRNGKey(0), paper)
+    cases.append(("paper", p1))
+    cases.append(("paper_2pass", I.PredictParams(rgb=p1.rgb, depth=p1.depth, fusion=p1.fusion, regressor=p1.regressor,
+                                                 body=p1.body, config=I.PredictConfig(
+                                                     **{**paper.__dict__, "passes": 2}))))
+    for name, params in cases:
+        for b in (1, 8):
+            x = frames(b)
+            t0 = time.perf_counter()
+            jax.block_until_ready(I.predict(params, x))
+            compile_s = time.perf_counter() - t0
+            t = median_time(lambda: jax.block_until_ready(I.predict(params, x)), reps)
+            out[f"{name}_b{b}"] = t
+            out[f"{name}_b{b}_compile_s"] = compile_s
+            print(f"[jax] predict {name} batch {b}: {t * 1e3:.1f} ms ({t * 1e3 / b:.1f} ms a frame; first call "
+                  f"{compile_s:.1f} s)", flush=True)
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--reps", type=int, default=10)
+    p.add_argument("--torch-python", default=sys.executable, help="a Python with torch and timm")
+    p.add_argument("--skip-torch", action="store_true")
+    p.add_argument("--torch-only", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--out", default="out/bench_predict")
+    args = p.parse_args(argv)
+    if args.torch_only:
+        print(json.dumps(torch_sum(args.reps)))
+        return 0
+    import jax
+
+    res: dict = {"jax": jax.__version__, "cores": os.cpu_count(), "reps": args.reps}
+    print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores", flush=True)
+    t = None
+    if not args.skip_torch:  # first, so that neither measurement shares the cores with the other's threads
+        r = subprocess.run([args.torch_python, __file__, "--torch-only", "--reps", str(args.reps)],
+                           capture_output=True, text=True)
+        if r.returncode:
+            print(f"PyTorch reference skipped ({args.torch_python}: {r.stderr.strip().splitlines()[-1:]}); "
+                  f"install torch and timm, or pass --torch-python", flush=True)
+        else:
+            t = json.loads(r.stdout.strip().splitlines()[-1])
+            res["pytorch"] = t
+            print(f"[torch {t['torch']}, timm {t['timm']}, {t['threads']} threads] 2 x hrnet_w32 + resnet18: "
+                  f"batch 1 {t['sum_b1'] * 1e3:.1f} ms, batch 8 {t['sum_b8'] * 1e3:.1f} ms", flush=True)
+    res["jax_predict"] = ours = jax_cases(args.reps)
+    if t is not None:
+        res["ratios"] = {}
+        print(f"{'case':40s} {'predict ms':>10s} {'torch ms':>9s} {'ratio':>6s}")
+        for name in ("paper", "paper_2pass", "shipped"):
+            for b in (1, 8):
+                k = f"{name}_b{b}"
+                if k in ours:
+                    ratio = ours[k] / t[f"sum_b{b}"]
+                    res["ratios"][k] = ratio
+                    print(f"{name + ' config, batch ' + str(b):40s} {ours[k] * 1e3:10.1f} "
+                          f"{t[f'sum_b{b}'] * 1e3:9.1f} {ratio:6.2f}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "results.json").write_text(json.dumps(res, indent=2))
+    print(f"wrote {out / 'results.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
