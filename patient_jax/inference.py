@@ -226,12 +226,14 @@ def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tupl
     valid = z > 0
     zq = jnp.where(valid, z, jnp.inf)
     near = jnp.sort(zq)[jnp.maximum(0, (jnp.sum(valid) // 100) - 1)]  # the 1st percentile: the nearest surface
-    w = (valid & (z < near + 0.55)).astype(jnp.float32)
+    support = valid & (z < near + 0.55)
     inv = jnp.where(valid, 1.0 / jnp.where(valid, z, 1.0), 0.0)
-    coef = _fit_plane(u, v, inv, w)
-    for _ in range(4):
+    coef = _fit_plane(u, v, inv, support.astype(jnp.float32))
+    for _ in range(6):
         zp = 1.0 / jnp.maximum(coef[0] * u + coef[1] * v + coef[2], 1e-3)
-        w = (valid & (z > zp - 0.02) & (z < zp + 0.05)).astype(jnp.float32)
+        # drop what stands above the fit (the patient, the pillow); keep what lies below it, so
+        # that a first fit lifted by a large patient still sinks onto the mattress
+        w = (support & (z > zp - 0.02) & (z < zp + 0.3)).astype(jnp.float32)
         coef = _fit_plane(u, v, inv, w)
     Y, X = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
     zp = 1.0 / jnp.maximum(coef[0] * X / W + coef[1] * Y / H + coef[2], 1e-3)
