@@ -11,6 +11,14 @@ The body model lives in the top-level package `smpl`; synthetic data in
 
 __version__ = "0.1.0"
 
-from patient_jax.inference import Prediction, PredictParams, load_pretrained, predict  # noqa: E402
-
 __all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "__version__"]
+
+
+def __getattr__(name):
+    # lazily: importing the package must not import JAX's backend (jax.distributed.initialize
+    # has to run before anything touches it, see patient_jax.training)
+    if name in ("Prediction", "PredictParams", "load_pretrained", "predict"):
+        from patient_jax import inference
+
+        return getattr(inference, name)
+    raise AttributeError(f"module 'patient_jax' has no attribute {name!r}")

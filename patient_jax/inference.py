@@ -505,6 +505,9 @@ def _nest(flat: dict) -> dict:
     return out
 
 
+_BUNDLES: dict = {}  # (path, mtime, size, body) -> PredictParams: params are immutable, reading costs seconds
+
+
 def load_bundle(path, body: smpl.BodyModel | None = None) -> PredictParams:
     """A `save_bundle` file -> `PredictParams` (float32). `body`: the body model to use
     (default: `smpl.load(config.body_model)`, the open model for the shipped weights).
@@ -513,6 +516,16 @@ def load_bundle(path, body: smpl.BodyModel | None = None) -> PredictParams:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"bundle not found: {path} (make one with `patient-jax bundle`)")
+    st = path.stat()
+    key = (str(path.resolve()), st.st_mtime_ns, st.st_size, None if body is None else id(body))
+    if key not in _BUNDLES:
+        if len(_BUNDLES) > 4:
+            _BUNDLES.clear()
+        _BUNDLES[key] = _read_bundle(path, body)
+    return _BUNDLES[key]
+
+
+def _read_bundle(path: Path, body) -> PredictParams:
     try:
         with np.load(path, allow_pickle=False) as z:
             flat = {k: z[k] for k in z.files}

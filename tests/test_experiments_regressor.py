@@ -148,7 +148,9 @@ def test_errors_are_clear(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "unknown key 'modalty'" in err and "modality" in err and "data_root" in err
     assert kp.main(["--config", "huge", "--workdir", str(tmp_path / "a")]) == 2
-    assert "smoke, cpu or paper" in capsys.readouterr().err
+    assert "smoke, cpu, shipped or paper" in capsys.readouterr().err
+    assert kp.main(["--config", "smoke", "--workdir", str(tmp_path / "a"), "--set", "loss=l1"]) == 2
+    assert "loss must be 'mse' or 'softmax'" in capsys.readouterr().err
     assert kp.main(["--config", "smoke", "--workdir", str(tmp_path / "a"), "--set", "modality=ir"]) == 2
     assert "modality must be 'rgb' or 'depth'" in capsys.readouterr().err
     ss = script("pretrain_simsiam")

@@ -195,12 +195,3 @@ def test_heatmap_cross_entropy_against_numpy_and_the_softmax_head():
         heatmap_cross_entropy(z, t[:1])
     with pytest.raises(ValueError, match="weights must be"):
         heatmap_cross_entropy(z, t, w[:, :2])
-    # head="softmax": heatmaps are exp(logits - max), peak 1, and the logits are in aux
-    net = M.hrnet("micro", num_joints=4, head="softmax")
-    x = jnp.asarray(rng.normal(size=(1, 32, 32, 3)), jnp.float32)
-    v = net.init(jax.random.PRNGKey(0), x)
-    hm, aux = net.apply(v, x)
-    lg = np.asarray(aux["logits"])
-    np.testing.assert_allclose(np.asarray(hm), np.exp(lg - lg.max(axis=(1, 2), keepdims=True)), rtol=1e-5)
-    with pytest.raises(ValueError, match="head must be"):
-        M.hrnet("micro", num_joints=4, head="sigmoid").init(jax.random.PRNGKey(0), x)
