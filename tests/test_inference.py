@@ -87,8 +87,7 @@ def test_keypoint_box_is_the_crops_box():
 def tiny():
     cfg = I.PredictConfig(input_size=32, rgb_arch="micro", depth_arch="micro", fusion_dim=16, fusion_heads=2,
                           fusion_grid=4, fusion_hidden=16, regressor_arch="tiny", regressor_heatmap_size=32,
-                          regressor_sigma=1.0)
-    import smpl
+                          regressor_sigma=1.0, passes=1)  # one pass: a smaller graph to compile
     from smpl.testing import random_model
 
     return I.init_params(jax.random.PRNGKey(0), cfg, random_model())
