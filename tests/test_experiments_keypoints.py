@@ -175,7 +175,7 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
                                            f"body_model={body}"]) == 0
     out = tmp_path / "b.npz"
     assert cli.main(["bundle", "--rgb", str(kp["rgb"]), "--depth", str(kp["depth"]), "--fusion", str(fusion_run),
-                     "--regressor", str(reg), "--out", str(out)]) == 0
+                     "--regressor", str(reg), "--out", str(out), "--passes", "1"]) == 0
     params = load_pretrained(out)
     assert params.config.input_size == 32 and params.config.rgb_arch == "micro"
     assert params.config.regressor_arch == "tiny" and params.body.num_vertices == 400
@@ -229,3 +229,25 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
     p = predict(params, rgbd, K)
     np.testing.assert_allclose(np.asarray(p.keypoints), d["keypoints_px"], atol=0.02)
     assert SLP_DEPTH_K.shape == (3, 3)
+
+    # patient-jax quickstart at a test size, on this module's frames (--data: no rendering)
+    qs = tmp_path / "qs"
+    assert cli.main(["quickstart", "--out", str(qs), "--weights", str(out), "--data", str(slp_root), "--subjects",
+                     "91-91", "--batch", "1"]) == 0
+    text = (qs / "REPORT.md").read_text()
+    assert "synthetic" in text.lower() and "not a medical device" in text
+    for c in ("all", "uncover", "cover1", "cover2"):
+        assert f"| {c} |" in text
+    m = json.loads((qs / "metrics.json").read_text())
+    assert m["info"]["n"] == 2 * 3 and m["results"]["uncover"]["frames"] == 2
+    for c in m["results"].values():
+        assert all(np.isfinite(v) for v in c.values()) and 0 <= c["RGBD pck03_%"] <= 100
+    # its numbers are the frames' own: the fused 2D error recomputed here from predictions.csv
+    rows = (qs / "predictions.csv").read_text().splitlines()
+    assert len(rows) == 1 + 6 and rows[0].startswith("subject,frame,cover,score")
+    err = np.mean([float(r.split(",")[5]) for r in rows[1:]])
+    assert abs(err - m["results"]["all"]["RGBD mpjpe_px"]) < 0.01
+    for c in ("uncover", "cover1", "cover2"):
+        img = cv2.imread(str(qs / f"sheet_{c}.png"))
+        assert img is not None and img.std() > 5
+    assert len(list((qs / "meshes").glob("*.ply"))) == 3

@@ -1,5 +1,5 @@
 """The shipped weights (`load_pretrained()`) through `predict` on freshly rendered held-out
-frames, and `patient-jax quickstart` at a test size.
+frames (the quickstart is tested with a smoke bundle in test_experiments_keypoints.py).
 
 The frames: danaLab test-split subjects (the weights saw subjects 1-30 only) with a scene
 seed the training data never used; the metrics here are numpy, written out below, not
@@ -14,7 +14,7 @@ import pytest
 from patient_jax import inference as I
 
 SUBJECTS = [95, 96, 97, 98]
-BATCH = 4  # the quickstart's and the tests' predict batch: one compile for the module
+BATCH = 4  # the uncovered frames: one predict call
 # PCK@0.3 on these 4 uncovered frames: the shipped weights score 0.875 (one frame of the four at 0.5);
 # on the 72 uncovered frames of the danaLab test split, 0.902 (MODEL_CARD.md)
 PCK_FLOOR = 0.80
@@ -22,11 +22,12 @@ PCK_FLOOR = 0.80
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
-    from patient_jax.quickstart import run_quickstart
+    import smpl
+    from data_synth.slp import write_slp
 
-    out = tmp_path_factory.mktemp("quickstart")
-    report = run_quickstart(out, subjects=SUBJECTS, frames=1, seed=7, batch=BATCH, meshes=2, progress=False)
-    return out, report
+    out = tmp_path_factory.mktemp("held_out")
+    write_slp(out / "slp", smpl.load("open"), SUBJECTS, 1, seed=7, progress=False)
+    return out, None
 
 
 @pytest.fixture(scope="module")
@@ -39,27 +40,6 @@ def test_the_shipped_file_is_small_and_complete(shipped):
     assert path.stat().st_size <= 25e6
     assert (path.parent / "MODEL_CARD.md").is_file()
     assert shipped.config.passes == 2 and shipped.config.head == "softmax"
-
-
-def test_quickstart_writes_its_report(quick):
-    out, report = quick
-    text = report.read_text()
-    assert "synthetic" in text.lower() and "not a medical device" in text
-    for c in ("all", "uncover", "cover1", "cover2"):
-        assert f"| {c} |" in text
-    m = json.loads((out / "metrics.json").read_text())
-    assert m["info"]["n"] == len(SUBJECTS) * 3
-    r = m["results"]
-    assert r["all"]["frames"] == 12 and r["uncover"]["frames"] == 4
-    for c in r.values():
-        assert all(np.isfinite(v) for v in c.values())
-        assert 0 <= c["RGBD pck03_%"] <= 100 and 0 <= c["score"] <= 1
-    for c in ("uncover", "cover1", "cover2"):
-        img = cv2.imread(str(out / f"sheet_{c}.png"))
-        assert img is not None and img.std() > 5
-    assert len(list((out / "meshes").glob("*.ply"))) == 2
-    rows = (out / "predictions.csv").read_text().splitlines()
-    assert len(rows) == 1 + 12 and rows[0].startswith("subject,frame,cover,score")
 
 
 def _uncovered(out):
@@ -78,7 +58,8 @@ def test_shipped_weights_find_and_pose_uncovered_patients(quick, shipped):
     assert len(exs) == BATCH
     n0 = I.TRACES["predict"]
     p = I.predict(shipped, x, K)
-    assert I.TRACES["predict"] == n0  # the quickstart compiled this shape already
+    I.predict(shipped, x, K)
+    assert I.TRACES["predict"] == n0 + 1  # one compile for the shape
     gt = np.stack([e["joints"] for e in exs])
     err = np.linalg.norm(np.asarray(p.keypoints) - gt, axis=-1)  # [B, 14] px
     torso = np.linalg.norm(gt[:, 8] - gt[:, 3], axis=-1)  # R_Shoulder - L_Hip
