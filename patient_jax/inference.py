@@ -54,7 +54,7 @@ from patient_jax.xla import jit
 
 __all__ = ["PredictConfig", "PredictParams", "Prediction", "predict", "load_pretrained", "load_bundle",
            "save_bundle", "bundle_runs", "init_params", "find_patient", "crop_frames", "SLP_DEPTH_K", "PRETRAINED",
-           "TORSO"]
+           "TORSO", "mattress_plane", "plane_in_camera", "keypoint_box"]
 
 # SLP's depth camera (REFERENCE.md): f = 367.8 px, principal point (208.1, 259.7)
 SLP_DEPTH_K = np.array([[367.8, 0.0, 208.1], [0.0, 367.8, 259.7], [0.0, 0.0, 1.0]], np.float32)
@@ -205,17 +205,10 @@ def _fit_plane(u, v, w_inv_z, w):
     return jnp.linalg.solve(M_, Aw.T @ w_inv_z)
 
 
-def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """`depth [H, W]` metres (0 = missing) -> `(box [3], presence [], height [H, W])`.
-
-    The mattress plane: on a grid of every `plane_stride`-th pixel, inverse depth is fitted
-    linearly in the pixel coordinates (a plane in the camera's frame), first on the pixels
-    within 0.55 m of the nearest surface (the patient, the bed; not the floor 0.75 m below
-    the mattress), then four times on those not more than 2 cm above, nor 5 cm below, the
-    last fit: the patient always lies above the plane, so the fit sinks onto the mattress.
-    `height` is the plane's depth minus the frame's (metres above it, 0 where missing); the
-    foreground (height > `fg_height`) gives the box: the 1st-99th percentile extent in x
-    and y, `fg_box_scale` x its longer side, centred."""
+def mattress_plane(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> jax.Array:
+    """`depth [H, W]` metres (0 = missing) -> `coef [3]`: the mattress plane as inverse depth
+    linear in the pixel coordinates, `1 / z = a u / W + b v / H + c` (`find_patient`'s fit;
+    `plane_in_camera` turns it into a plane in the camera's frame)."""
     d = jnp.asarray(depth, jnp.float32)
     H, W = d.shape
     st = cfg.plane_stride
@@ -235,6 +228,38 @@ def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tupl
         # that a first fit lifted by a large patient still sinks onto the mattress
         w = (support & (z > zp - 0.02) & (z < zp + 0.3)).astype(jnp.float32)
         coef = _fit_plane(u, v, inv, w)
+    return coef
+
+
+def plane_in_camera(coef: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> tuple[jax.Array, jax.Array]:
+    """`mattress_plane`'s `coef [3]`, the intrinsics `K [3, 3]` and the frame's `(H, W)` ->
+    `(normal [3], offset [])` in the camera's frame: `height(P) = normal . P + offset` is a
+    point's distance above the plane, towards the camera (the unit normal points at it).
+
+    With `u = fx X / Z + cx` (and v alike), `1 / Z = a u / W + b v / H + c` is `m . P = 1`
+    for `m = (a fx / W, b fy / H, a cx / W + b cy / H + c)`, so `height = (1 - m . P) / |m|`."""
+    a, b, c = jnp.asarray(coef, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    H, W = shape
+    m = jnp.stack([a * K[0, 0] / W, b * K[1, 1] / H, a * K[0, 2] / W + b * K[1, 2] / H + c])
+    n = jnp.linalg.norm(m)
+    return -m / n, 1.0 / n
+
+
+def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`depth [H, W]` metres (0 = missing) -> `(box [3], presence [], height [H, W])`.
+
+    The mattress plane (`mattress_plane`): on a grid of every `plane_stride`-th pixel, inverse
+    depth is fitted linearly in the pixel coordinates (a plane in the camera's frame), first on
+    the pixels within 0.55 m of the nearest surface (the patient, the bed; not the floor 0.75 m
+    below the mattress), then six times on those not more than 2 cm above, nor 30 cm below,
+    the last fit: the patient always lies above the plane, so the fit sinks onto the mattress.
+    `height` is the plane's depth minus the frame's (metres above it, 0 where missing); the
+    foreground (height > `fg_height`) gives the box: the 1st-99th percentile extent in x
+    and y, `fg_box_scale` x its longer side, centred."""
+    d = jnp.asarray(depth, jnp.float32)
+    H, W = d.shape
+    coef = mattress_plane(d, cfg)
     Y, X = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
     zp = 1.0 / jnp.maximum(coef[0] * X / W + coef[1] * Y / H + coef[2], 1e-3)
     height = jnp.where(d > 0, zp - d, 0.0)
