@@ -11,7 +11,7 @@ The body model lives in the top-level package `smpl`; synthetic data in
 
 __version__ = "0.1.0"
 
-__all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "__version__"]
+__all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "refine", "RefineConfig", "__version__"]
 
 
 def __getattr__(name):
@@ -21,4 +21,8 @@ def __getattr__(name):
         from patient_jax import inference
 
         return getattr(inference, name)
+    if name in ("refine", "RefineConfig"):
+        from patient_jax import fitting
+
+        return getattr(fitting, name)
     raise AttributeError(f"module 'patient_jax' has no attribute {name!r}")

@@ -1,0 +1,174 @@
+"""`patient_jax.fitting.refine`: recovery on a noiseless synthetic frame, its terms, its errors.
+
+The frame is made here: the open body lying supine on a flat mattress under a camera looking
+straight down (half SLP's resolution), its depth rasterized (`data_synth.render`) over the
+mattress plane, no noise, no cover; the 2D keypoints are the true ones projected."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from scipy.ndimage import minimum_filter
+
+import smpl
+from data_synth import render
+from data_synth.poses import euler_to_matrix
+from patient_jax import fitting as F
+from patient_jax.inference import Prediction, keypoint_box
+from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
+
+H, W = 256, 212
+K = np.array([[183.9, 0, 104.0], [0, 183.9, 129.8], [0, 0, 1]], np.float32)
+CAM_HEIGHT = 2.0
+CFG = F.RefineConfig(steps=60, points=160, grid=40, vertex_stride=6)
+
+
+def _camera_params(body, betas, pose_table, transl_table, R, t):
+    """SMPL parameters in the camera frame for a body posed in the table frame."""
+    j0 = np.asarray(smpl.rest_joints(body, betas)[0])
+    root = R @ np.asarray(axis_angle_to_matrix(pose_table[0]))
+    pose = np.concatenate([np.asarray(matrix_to_axis_angle(root))[None], pose_table[1:]])
+    return pose.astype(np.float32), (R @ (j0 + transl_table) + t - j0).astype(np.float32)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    body = smpl.load("open")
+    rng = np.random.default_rng(3)
+    betas = (0.5 * rng.normal(size=10)).astype(np.float32)
+    pose = np.zeros((24, 3), np.float32)
+    pose[0] = [-np.pi / 2, 0, 0]  # supine, head towards -z
+    pose[16], pose[17] = [0, 0, -1.2], [0, 0, 1.2]  # arms down by the sides
+    pose[4], pose[5] = [0.3, 0, 0], [0.2, 0, 0]  # knees a little bent
+    o = smpl.forward(body, betas, pose)
+    v = np.asarray(o.vertices)
+    transl = np.array([-o.joints[0, 0], -v[:, 1].min(), -0.1 - o.joints[0, 2]], np.float32)
+    R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)  # looking down, image up = head end
+    t = -R @ np.array([0, CAM_HEIGHT, 0], np.float32)
+    pc, tc = _camera_params(body, betas, pose, transl, R, t)
+    oc = smpl.forward(body, betas, pc, tc)
+    r = jax.jit(lambda vc: render.rasterize(vc, body.faces, K, (H, W)))(oc.vertices)
+    depth = np.where(np.asarray(r["mask"]), np.minimum(np.asarray(r["depth"]), CAM_HEIGHT), CAM_HEIGHT)
+    rgbd = np.concatenate([np.full((H, W, 3), 0.5, np.float32), depth[..., None].astype(np.float32)], -1)
+    kp3 = np.asarray(smpl.keypoints(body, oc))
+    kp2 = kp3[:, :2] / kp3[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    truth = dict(pose=pc, transl=tc, betas=betas, joints=np.asarray(oc.joints), kp2=kp2.astype(np.float32))
+    return body, rgbd, truth
+
+
+def _prediction(body, pose, betas, transl, kp2):
+    o = smpl.forward(body, betas, pose, transl)
+    kp = jnp.asarray(kp2)
+    return Prediction(keypoints=kp, confidence=jnp.ones(14), keypoints_rgb=kp, keypoints_depth=kp,
+                      score=jnp.float32(0.5), box=keypoint_box(kp, 1.2), presence=jnp.float32(1.0),
+                      pose=jnp.asarray(pose), betas=jnp.asarray(betas), transl=jnp.asarray(transl),
+                      vertices=o.vertices, joints3d=o.joints, keypoints3d=smpl.keypoints(body, o))
+
+
+@pytest.fixture(scope="module")
+def fitted(scene):
+    body, rgbd, truth = scene
+    rng = np.random.default_rng(0)
+    pose = truth["pose"].copy()
+    pose[1:] += rng.normal(0, 0.08, (23, 3)).astype(np.float32)
+    pose[0] = np.asarray(matrix_to_axis_angle(axis_angle_to_matrix(pose[0]) @ axis_angle_to_matrix(
+        jnp.array([0.0, 0.0, 0.06]))))
+    # the shape starts right (the betas are barely observable in one view; the test is about pose
+    # and placement), the translation 5.8 cm off, the root turned 0.06 rad, every joint N(0, 0.08) rad off
+    start = _prediction(body, pose, truth["betas"], truth["transl"] + np.array([0.03, -0.03, 0.04], np.float32),
+                        truth["kp2"])
+    n0 = F.TRACES["refine"]
+    out, aux = F.refine(body, start, rgbd, K, CFG)
+    out2, _ = F.refine(body, start, rgbd, K, CFG)  # the same shapes and config: no new trace
+    return start, out, aux, F.TRACES["refine"] - n0, out2
+
+
+def test_refine_recovers_a_perturbed_start_on_a_noiseless_frame(scene, fitted):
+    body, _, truth = scene
+    start, out, aux, traces, out2 = fitted
+    # the translation: where it puts the root joint, within 1 cm (it started 5.8 cm off); `transl`
+    # itself moves with the betas' rest pelvis (smplx semantics)
+    assert np.linalg.norm(np.asarray(start.joints3d[0]) - truth["joints"][0]) > 0.05
+    assert np.linalg.norm(np.asarray(out.joints3d[0]) - truth["joints"][0]) < 0.01
+    # the pose, by where it puts the joints (the angles themselves are not all observable: a
+    # limb's twist about its own axis barely moves its surface, and the pose prior holds the fit
+    # near its start, as it holds it near the regressor's estimate): the root-aligned joint error
+    # falls by more than half and ends under 2.5 cm (a limb's radius), from about 6 cm
+    def aligned(j):
+        return np.linalg.norm((j - j[:1]) - (truth["joints"] - truth["joints"][:1]), axis=-1).mean()
+
+    e0, e1 = aligned(np.asarray(start.joints3d)), aligned(np.asarray(out.joints3d))
+    assert e1 < 0.45 * e0 and e1 < 0.025, (e0, e1)
+    # its outputs are consistent: smplx semantics, as predict's
+    o = smpl.forward(body, out.betas, out.pose, out.transl)
+    np.testing.assert_allclose(o.vertices, out.vertices, atol=2e-4)
+    # a second call of the same shapes did not trace again, and gives the same result
+    assert traces == 1
+    np.testing.assert_allclose(out2.vertices, out.vertices, atol=1e-6)
+
+
+def test_refine_lowers_its_own_loss(fitted):
+    _, _, aux, _, _ = fitted
+    assert float(aux["after"]["total"]) < 0.5 * float(aux["before"]["total"])
+    assert float(aux["after"]["depth"]) < float(aux["before"]["depth"])
+    curve = np.asarray(aux["curve"])
+    assert curve.shape == (CFG.steps,) and curve[-1] < curve[0]
+    # the total is the weighted sum of the reported terms
+    total = sum(getattr(CFG, "w_" + k) * float(aux["after"][k]) for k in F.TERMS)
+    assert total == pytest.approx(float(aux["after"]["total"]), rel=1e-5)
+
+
+def test_free_space_is_zero_behind_the_surface_and_positive_in_front():
+    depth = np.full((40, 30), 2.0, np.float32)
+    depth[5, 5] = 0.0  # missing
+    Kt = np.array([[50.0, 0, 15.0], [0, 50.0, 20.0], [0, 0, 1]], np.float32)
+
+    def at(u, v, z):  # a camera-frame point projecting to pixel (u, v) at depth z
+        return [(u - 15.0) / 50.0 * z, (v - 20.0) / 50.0 * z, z]
+
+    pts = np.array([at(10, 10, 2.3), at(10, 10, 2.0), at(12, 30, 1.85), at(5, 5, 1.0), at(100, 10, 1.0)], np.float32)
+    ahead = np.asarray(F.free_space(pts, depth, Kt))
+    np.testing.assert_allclose(ahead, [0.0, 0.0, 0.15, 0.0, 0.0], atol=1e-6)  # behind, on, in front, missing, off
+    np.testing.assert_allclose(F.free_space(pts, depth, Kt, margin=0.05)[2], 0.10, atol=1e-6)
+    # the silhouette window: the nearest valid depth within the radius, as scipy's minimum filter
+    rng = np.random.default_rng(1)
+    d = rng.uniform(1.5, 2.5, (30, 20)).astype(np.float32)
+    d[rng.uniform(size=d.shape) < 0.2] = 0
+    ref = minimum_filter(np.where(d > 0, d, np.inf), size=5, mode="constant", cval=np.inf)
+    np.testing.assert_allclose(F.nearest_depth(d, 2), np.where(np.isfinite(ref), ref, 0), atol=1e-7)
+
+
+def test_euler_decomposition_inverts_the_samplers_convention():
+    ang = np.random.default_rng(2).uniform(-1.2, 1.2, (50, 3)).astype(np.float32)
+    R = np.asarray(euler_to_matrix(ang))
+    np.testing.assert_allclose(F.euler_from_matrix(R), ang, atol=2e-5)
+
+
+def test_refine_bad_inputs(scene, fitted):
+    body, rgbd, _ = scene
+    start = fitted[0]
+    with pytest.raises(ValueError, match="Prediction"):
+        F.refine(body, {"pose": 0}, rgbd, K)
+    with pytest.raises(ValueError, match="BodyModel"):
+        F.refine("open", start, rgbd, K)
+    with pytest.raises(ValueError, match="holds 1 frame"):
+        F.refine(body, start, np.stack([rgbd, rgbd]), K)
+    with pytest.raises(ValueError, match="4 channels"):
+        F.refine(body, start, rgbd[..., :3], K)
+    with pytest.raises(ValueError, match="intrinsics"):
+        F.refine(body, start, rgbd, np.eye(2))
+    bad = dataclasses.replace(start, vertices=start.vertices[:100])
+    with pytest.raises(ValueError, match="does not fit the body model"):
+        F.refine(body, bad, rgbd, K)
+    with pytest.raises(ValueError, match="TablePlane"):
+        F.refine(body, start, rgbd, K, table=(np.zeros(3), 0.0))
+    with pytest.raises(ValueError, match="RefineConfig"):
+        F.refine(body, start, rgbd, K, config={"steps": 3})
+    with pytest.raises(ValueError, match="w_depth"):
+        F.RefineConfig(w_depth=-1.0)
+    with pytest.raises(ValueError, match="steps"):
+        F.RefineConfig(steps=-1)
+    with pytest.raises(ValueError, match="depth_sigma"):
+        F.RefineConfig(depth_sigma=0.0)
