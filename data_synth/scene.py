@@ -44,7 +44,7 @@ from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix
 
 __all__ = ["COVERS", "COVERAGE", "MATERIALS", "LAB_CONFIGS", "SceneConfig", "lab_config", "sample_subject", "sample_scene", "sample_scenes",
-           "render_scene", "render_scenes", "scene_geometry", "body_materials", "plane_homography"]
+           "render_scene", "render_scenes", "empty_table", "scene_geometry", "body_materials", "plane_homography"]
 
 COVERS = ("uncover", "cover1", "cover2")
 COVERAGE = ("half", "three_quarter", "full")
@@ -658,6 +658,15 @@ def render_scene(key: jax.Array, model: smpl.BodyModel, scene: dict, cover: jax.
         kp_rgb=proj(Kr, scene["rgb_R"], scene["rgb_t"]), occluded=occ,
         overflow=dv["overflow"] + rv["overflow"], blocks=jnp.stack([dv["blocks"], rv["blocks"]]),
         cover=jnp.asarray(cover, jnp.int32))
+
+
+def empty_table(scene: dict) -> dict:
+    """The same scene with nobody on the table: the body is moved 10 m under the floor (the
+    floor hides it; the pillow keeps its own shape), for a table calibration frame with the
+    scene's cameras. Render it uncovered."""
+    out = dict(scene)
+    out["transl"] = jnp.asarray(scene["transl"]).at[..., 1].add(-10.0)
+    return out
 
 
 @partial(jax.jit, static_argnums=(4,))

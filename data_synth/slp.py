@@ -91,7 +91,7 @@ def subject_key(seed: int, lab: str, subject: int) -> jax.Array:
 
 def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, seed: int = 0,
               cfg: S.SceneConfig | None = None, lab: str = "danaLab", first_subject: int = 1,
-              batch: int = 3, progress: bool = True) -> dict:
+              batch: int = 3, progress: bool = True, empty: bool = False) -> dict:
     """Render subjects x `frames` x 3 covers into `out` (see the module docstring).
 
     `subjects` is a count (ids `first_subject`, `first_subject + 1`, ...) or a sequence of
@@ -100,7 +100,8 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
     a key folded with the lab's name first, so that simLab's subject 1 is not danaLab's), so
     a subject does not depend on how many others are written, nor on the call that wrote
     it. `cfg` defaults to the lab's scene config (`scene.lab_config`: simLab is the shifted
-    domain). Returns a summary dict; `synth.json` lists every subject written under
+    domain). `empty`: also an empty-table depth frame per subject with its rig
+    (`depthRaw/empty/000001.npy`, the table calibration's frame). Returns a summary dict; `synth.json` lists every subject written under
     `out/lab` so far."""
     cfg = S.lab_config(lab) if cfg is None else cfg
     if isinstance(subjects, (int, np.integer)):
@@ -156,6 +157,11 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
                     if cover == 0:
                         labels.append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
                 bar.update(len(idx))
+        if empty:
+            sub = jax.tree_util.tree_map(lambda x: jnp.repeat(x[:1], batch, 0), S.empty_table(scenes))
+            r = S.render_scenes(jax.random.fold_in(k_render, 999_999), model, sub, jnp.zeros((batch,)), cfg)
+            (sdir / "depthRaw" / "empty").mkdir(parents=True, exist_ok=True)
+            np.save(sdir / "depthRaw" / "empty" / f"{1:06d}.npy", np.asarray(r["depth_mm"][0]))
         first = labels
         kp_rgb = np.stack([x["kp_rgb"] for x in first])
         kp_depth = np.stack([x["kp_depth"] for x in first])
