@@ -279,8 +279,22 @@ def cmd_demo(args) -> int:
 def cmd_predict(args) -> int:
     import jax
 
-    from patient_jax.frames import read_rgbd, slp_rgbd, write_prediction
+    from patient_jax.frames import write_prediction
     from patient_jax.inference import load_pretrained, predict
+
+    rgbd, K = _frame_input(args)
+    params = load_pretrained(args.weights)
+    t0 = time.perf_counter()
+    pred = jax.block_until_ready(predict(params, rgbd, K))
+    files = write_prediction(args.out, pred, rgbd, K, params.body, str(args.weights))
+    print(f"predict ({time.perf_counter() - t0:.1f} s with the compile): score P(RGB more reliable) = "
+          f"{float(pred.score):.2f}; wrote {files['json']}, {files['mesh']}, {files['overlay']}")
+    return 0
+
+
+def _frame_input(args):
+    """The RGB-D frame and K of `predict`'s and `isocenter`'s input flags."""
+    from patient_jax.frames import read_rgbd, slp_rgbd
 
     if bool(args.slp) == bool(args.rgb or args.depth):
         raise ValueError("give either --rgb IMG --depth DEPTH, or --slp ROOT --subject N --frame F --cover C")
@@ -291,16 +305,35 @@ def cmd_predict(args) -> int:
         if args.intrinsics:
             from patient_jax.frames import read_intrinsics
             K = read_intrinsics(args.intrinsics)
+        return rgbd, K
+    if not (args.rgb and args.depth):
+        raise ValueError("--rgb and --depth go together")
+    return read_rgbd(args.rgb, args.depth, args.intrinsics)
+
+
+def cmd_isocenter(args) -> int:
+    from patient_jax.fitting import RefineConfig
+    from patient_jax.frames import read_depth
+    from patient_jax.inference import load_pretrained
+    from patient_jax.isocenter import load_calibration, run_isocenter, save_calibration, table_plane
+
+    if bool(args.empty_depth) == bool(args.calibration):
+        raise ValueError("give the table's calibration: --empty-depth DEPTH (an empty-table frame) or "
+                         "--calibration FILE.json (a saved one)")
+    rgbd, K = _frame_input(args)
+    if args.empty_depth:
+        table = table_plane(read_depth(args.empty_depth), K)
+        if args.save_calibration:
+            save_calibration(table, args.save_calibration)
     else:
-        if not (args.rgb and args.depth):
-            raise ValueError("--rgb and --depth go together")
-        rgbd, K = read_rgbd(args.rgb, args.depth, args.intrinsics)
+        table = load_calibration(args.calibration)
     params = load_pretrained(args.weights)
-    t0 = time.perf_counter()
-    pred = jax.block_until_ready(predict(params, rgbd, K))
-    files = write_prediction(args.out, pred, rgbd, K, params.body, str(args.weights))
-    print(f"predict ({time.perf_counter() - t0:.1f} s with the compile): score P(RGB more reliable) = "
-          f"{float(pred.score):.2f}; wrote {files['json']}, {files['mesh']}, {files['overlay']}")
+    cfg = False if args.no_refine else RefineConfig(**({} if args.refine_steps is None else
+                                                       {"steps": args.refine_steps}))
+    d = run_isocenter(rgbd, K, params, table, args.protocol, args.out, args.isocenter_height, cfg, str(args.weights))
+    print(f"isocenter {args.protocol}: thickness {d['thickness_m'] * 1000:.0f} mm, centre {d['centre_height_m'] * 1000:.0f} "
+          f"mm above the table; move the table {d['table_move_m'] * 1000:+.0f} mm; wrote {args.out}/isocenter.json, "
+          f"side_view.png, mesh.ply")
     return 0
 
 
@@ -326,9 +359,22 @@ def cmd_quickstart(args) -> int:
     from patient_jax.quickstart import run_quickstart
 
     report = run_quickstart(args.out, weights=args.weights, subjects=args.subjects, frames=args.frames,
-                            seed=args.seed, train=args.train, batch=args.batch, lab=args.lab, data=args.data)
+                            seed=args.seed, train=args.train, batch=args.batch, lab=args.lab, data=args.data,
+                            refine=not args.no_refine)
     print(f"quickstart: the report is {report}")
     return 0
+
+
+def _frame_flags(pr) -> None:
+    pr.add_argument("--rgb", help="RGB image registered to the depth frame")
+    pr.add_argument("--depth", help="depth map: .npy (metres or mm) or 16-bit .png (mm)")
+    pr.add_argument("--intrinsics", help="the depth camera's K: .npy or a text file of 9 numbers (default SLP's)")
+    pr.add_argument("--slp", help="an SLP-layout root (real SLP or patient-jax synth-slp)")
+    pr.add_argument("--subject", type=int)
+    pr.add_argument("--frame", type=int, help="1-based frame number")
+    pr.add_argument("--cover", default="uncover", choices=("uncover", "cover1", "cover2"))
+    pr.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"))
+    pr.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -376,17 +422,22 @@ def main(argv: list[str] | None = None) -> int:
     i.set_defaults(fn=cmd_info)
 
     pr = sub.add_parser("predict", help="keypoints, fusion score and mesh of one RGB-D frame")
-    pr.add_argument("--rgb", help="RGB image registered to the depth frame")
-    pr.add_argument("--depth", help="depth map: .npy (metres or mm) or 16-bit .png (mm)")
-    pr.add_argument("--intrinsics", help="the depth camera's K: .npy or a text file of 9 numbers (default SLP's)")
-    pr.add_argument("--slp", help="an SLP-layout root (real SLP or patient-jax synth-slp)")
-    pr.add_argument("--subject", type=int)
-    pr.add_argument("--frame", type=int, help="1-based frame number")
-    pr.add_argument("--cover", default="uncover", choices=("uncover", "cover1", "cover2"))
-    pr.add_argument("--lab", default="danaLab", choices=("danaLab", "simLab"))
-    pr.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    _frame_flags(pr)
     pr.add_argument("--out", default="out/predict", help="output folder")
     pr.set_defaults(fn=cmd_predict)
+
+    io = sub.add_parser("isocenter", help="CT isocentering: a body part's thickness and the table move")
+    _frame_flags(io)
+    io.add_argument("--protocol", required=True, choices=("abdomen", "thorax", "head", "pelvis"))
+    io.add_argument("--empty-depth", help="an empty-table depth frame (.npy or 16-bit .png) to calibrate from")
+    io.add_argument("--calibration", help="a saved calibration (.json, --save-calibration writes one)")
+    io.add_argument("--save-calibration", help="write the --empty-depth calibration to this .json")
+    io.add_argument("--isocenter-height", type=float, default=0.15,
+                    help="the isocentre's height above the table's current surface, metres")
+    io.add_argument("--no-refine", action="store_true", help="measure predict's mesh without the depth refinement")
+    io.add_argument("--refine-steps", type=int, help="refine's Adam steps (default RefineConfig's)")
+    io.add_argument("--out", default="out/isocenter_frame", help="output folder")
+    io.set_defaults(fn=cmd_isocenter)
 
     bu = sub.add_parser("bundle", help="training runs -> one predict bundle (.npz)")
     bu.add_argument("--runs", help="a folder with rgb/, depth/, fusion/ and regressor/ runs")
@@ -408,6 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     q.add_argument("--data", help="evaluate on this SLP-layout root's --subjects instead of rendering")
     q.add_argument("--train", action="store_true",
                    help="first train the whole pipeline at a tiny scale (about 10 min) and use its weights")
+    q.add_argument("--no-refine", action="store_true", help="skip the depth refinement and the isocentering")
     q.set_defaults(fn=cmd_quickstart)
 
     args = p.parse_args(argv)

@@ -6,11 +6,13 @@
 2. A fresh held-out synthetic SLP set (`OUT/slp/`: danaLab test-split subjects, a scene
    seed the training data never used, every frame under the three covers).
 3. `predict` on every frame (full frames: no ground-truth box).
-4. The metrics against the scenes' ground truth (`patient_jax.metrics`), per cover: 2D
+4. `refine` (the depth fit, `patient_jax.fitting`) on every frame, and CT isocentering
+   (`patient_jax.isocenter`) with each rig calibrated on its empty-table frame.
+5. The metrics against the scenes' ground truth (`patient_jax.metrics`), per cover: 2D
    MPJPE (px) and PCK@0.3 of the RGB, depth and fused keypoints; the mesh's PA-MPJPE, its
    MPJPE with the pelvis aligned, and its absolute 3D error in the camera frame (how far
    the placed mesh is from the patient), PVE-T-SC; the fusion score.
-5. `OUT/REPORT.md` (the tables), `metrics.json`, `predictions.csv`, a contact sheet of
+6. `OUT/REPORT.md` (the tables), `metrics.json`, `predictions.csv`, a contact sheet of
    overlays per cover (`sheet_<cover>.png`) and the first frames' meshes (`meshes/`).
 
 Letters: N frames, K = 14 keypoints.
@@ -104,6 +106,9 @@ def _frames(root: Path, lab: str, subjects=None):
             R, t = ext["depth_R"], ext["depth_t"]
             row["keypoints3d"] = (ext["keypoints3d"] @ R.T + t).astype(np.float32)
             row["betas"] = np.asarray(ext["betas"], np.float32)
+            for k in ("pose", "transl", "depth_R", "depth_t"):
+                if k in ext:
+                    row[k] = np.asarray(ext[k], np.float32)
         rows.append(row)
     return rows
 
@@ -175,7 +180,7 @@ def _sheet(rows, pred, faces, idx, cols: int = 4, width: int = 420):
     return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
 
 
-def write_report(out: Path, res: dict, info: dict) -> Path:
+def write_report(out: Path, res: dict, info: dict, clinical: dict | None = None) -> Path:
     lines = ["# patient-jax quickstart (synthetic data only)", "",
              "**Synthetic SLP-layout scenes rendered by `patient-jax synth-slp`, not patients.** These weights "
              "were trained on synthetic data only, have never been validated on real patients, and are not a "
@@ -198,6 +203,23 @@ def write_report(out: Path, res: dict, info: dict) -> Path:
         for c, r in res.items():
             lines.append(f"| {c} | {r['PA-MPJPE mm']:.1f} | {r['MPJPE mm (hips aligned)']:.1f} | "
                          f"{r['placed MPJPE mm (camera frame)']:.1f} | {r['PVE-T-SC mm']:.1f} |")
+    if clinical:
+        lines += ["", f"## Depth refinement (`refine`, {clinical['refine_s']:.0f} s with its compile), mm", "",
+                  "| cover | method | abs MPJPE (camera frame) | root-aligned MPJPE | PA-MPJPE | translation |",
+                  "|---|---|---|---|---|---|"]
+        for c in res:
+            for m in ("predict", "refine"):
+                r = clinical["mesh"][m].get(c)
+                if r:
+                    lines.append(f"| {c} | {m} | {r['abs_mpjpe']:.1f} | {r['mpjpe']:.1f} | {r['pa_mpjpe']:.1f} | "
+                                 f"{r['transl_err']:.1f} |")
+        if "isocenter_mm" in clinical:
+            iso = clinical["isocenter_mm"]
+            lines += ["", "## CT isocentering: mean centre-height error, mm (the table calibrated on each rig's empty-table "
+                      "frame; the paper: 5.3 / 7.5 / 8.1 on real CT patients)", "",
+                      "| method | " + " | ".join(iso["predict"]) + " |", "|---|" + "---|" * len(iso["predict"])]
+            for m in ("predict", "refine"):
+                lines.append(f"| {m} | " + " | ".join(f"{v:.1f}" for v in iso[m].values()) + " |")
     lines += ["", "Pictures: `sheet_<cover>.png` (per frame: RGB with the RGB (blue), depth (orange) and fused (red) "
               "keypoints; depth with the placed mesh, the fused keypoints and the detector's box). Meshes: "
               "`meshes/*.ply` (camera coordinates, metres). Every number: `metrics.json`; every frame: "
@@ -209,7 +231,7 @@ def write_report(out: Path, res: dict, info: dict) -> Path:
 
 def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", frames: int = 2, seed: int = 2026,
                    train: bool = False, batch: int = 8, lab: str = "danaLab", meshes: int = 3,
-                   progress: bool = True, data=None) -> Path:
+                   progress: bool = True, data=None, refine: bool = True) -> Path:
     """The quickstart (module docstring); returns `OUT/REPORT.md`. `data`: an existing
     SLP-layout root to evaluate on instead of rendering (its `subjects`, every frame)."""
     import cv2
@@ -234,7 +256,7 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
     body = params.body
     if data is None:
         slp = out / "slp"
-        write_slp(slp, smpl.load("open"), subjects, frames, seed=seed, lab=lab, progress=progress)
+        write_slp(slp, smpl.load("open"), subjects, frames, seed=seed, lab=lab, progress=progress, empty=True)
     else:
         slp = Path(data)
         if not (slp / lab).is_dir():
@@ -246,6 +268,7 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
     pred = predict_all(params, rows, batch, progress)
     t_pred = time.perf_counter() - t1
     res = evaluate_predictions(pred, rows, body)
+    clinical = _clinical(params, pred, rows, slp, lab, batch, progress) if refine else None
     faces = np.asarray(body.faces)
     cover = np.array([r["cover"] for r in rows])
     for i, c in enumerate(COVERS):
@@ -269,5 +292,38 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
         frames, seed = len({(r["subject"], r["frame"]) for r in rows}) // len(subjects), f"of {slp}"
     info = {"weights": str(weights), "subjects": subjects, "frames": frames, "seed": seed, "n": len(rows), "lab": lab,
             "predict_s": t_pred, "wall_s": time.perf_counter() - t0, "data": "synthetic"}
-    (out / "metrics.json").write_text(json.dumps({"info": info, "results": res}, indent=2))
-    return write_report(out, res, info)
+    (out / "metrics.json").write_text(json.dumps({"info": info, "results": res, "clinical": clinical}, indent=2))
+    return write_report(out, res, info, clinical)
+
+
+def _clinical(params, pred, rows, slp: Path, lab: str, batch: int, progress: bool) -> dict | None:
+    """`refine` on every frame, and the isocentering errors where the rigs have empty-table
+    frames (`write_slp(..., empty=True)`); None without 3D truth."""
+    import jax
+
+    from patient_jax.clinical import PROTOCOLS, isocenter_errors, mesh_errors, refine_all, summarise, true_meshes
+    from patient_jax.frames import read_depth
+    from patient_jax.isocenter import table_plane
+
+    if not all("pose" in r for r in rows):
+        return None
+    body = params.body
+    tables = {}
+    for s in sorted({r["subject"] for r in rows}):
+        f = slp / lab / f"{s:05d}" / "depthRaw" / "empty" / f"{1:06d}.npy"
+        if f.is_file():
+            r0 = next(r for r in rows if r["subject"] == s)
+            tables[s] = table_plane(read_depth(f), r0["K"], key=jax.random.PRNGKey(s))
+    tabs = [tables[r["subject"]] for r in rows] if len(tables) == len({r["subject"] for r in rows}) else None
+    t0 = time.perf_counter()
+    ref, _, _ = refine_all(body, pred, rows, None, tabs, batch, progress)
+    t_ref = time.perf_counter() - t0
+    truth = true_meshes(rows, body)
+    cover = np.array([r["cover"] for r in rows])
+    out = {"refine_s": t_ref, "mesh": {"predict": summarise(mesh_errors(pred, truth, body), cover),
+                                       "refine": summarise(mesh_errors(ref, truth, body), cover)}}
+    if tabs is not None:
+        out["isocenter_mm"] = {m: {p: float(np.mean(v["error"])) for p, v in isocenter_errors(body, p_, truth, tabs,
+                                                                                           PROTOCOLS).items()}
+                               for m, p_ in (("predict", pred), ("refine", ref))}
+    return out

@@ -1,7 +1,7 @@
 """The keypoint experiments end to end on a tiny rendered SLP tree, chained as in the paper:
 SimSiam pretraining, the depth detector started from it and an RGB detector, then the
 fusion classifier over both. Each `smoke` config runs through its script's `main` and
-writes metrics.jsonl, curves.png and checkpoints; over 200 steps on a fixed tiny dataset
+writes metrics.jsonl, curves.png and checkpoints; over 120 steps on a fixed tiny dataset
 each loss falls."""
 
 import contextlib
@@ -19,14 +19,15 @@ from data_synth import scene as S
 from data_synth.slp import write_slp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment_checks import LONG, check_run, falls, rows, script  # noqa: E402
+from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script  # noqa: E402
 
 
 @pytest.fixture(scope="module")
 def slp_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("slp")
     # two training subjects and one test subject (danaLab 91-102 is the test split)
-    write_slp(root, smpl.load("open"), [1, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False)
+    write_slp(root, smpl.load("open"), [1, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False,
+              empty=True)
     return root
 
 
@@ -60,7 +61,7 @@ def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
 def test_train_keypoints_smoke_writes_its_outputs_and_the_loss_falls(keypoint_runs):
     runs, _ = keypoint_runs
     for modality, wd in runs.items():
-        n = 200 if modality == "depth" else 20
+        n = LONG_STEPS if modality == "depth" else 20
         loss = check_run(wd, n, ("mpjpe_px", "pck03", "mpjpe_px/uncover", "mpjpe_px/cover2"))
         if modality == "depth":
             falls(loss, 0.5)
@@ -71,11 +72,11 @@ def test_train_keypoints_smoke_writes_its_outputs_and_the_loss_falls(keypoint_ru
 def test_simsiam_smoke_and_its_backbone_in_the_depth_detector(ssl_run, keypoint_runs):
     wd = ssl_run
     r = rows(wd)
-    assert [x["step"] for x in r] == list(range(1, 201))
+    assert [x["step"] for x in r] == list(range(1, LONG_STEPS + 1))
     falls(np.array([x["loss"] for x in r]), 0.3)
     assert all(0 <= x["z_std"] <= 1 for x in r)
     assert (wd / "backbone.npz").is_file() and (wd / "curves.png").stat().st_size > 1000
-    assert str(200) in {p.name for p in (wd / "checkpoints" / "last").iterdir()}
+    assert str(LONG_STEPS) in {p.name for p in (wd / "checkpoints" / "last").iterdir()}
     # train_keypoints --set init=<simsiam run> moved the backbone with transfer_params and printed the report
     log = keypoint_runs[1]["depth"]
     assert "init from" in log and "matched" in log and "missing" in log and "params/head" in log
@@ -98,7 +99,7 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     keypoint_runs = keypoint_runs[0]
     mod = script("train_fusion")
     wd = fusion_run
-    loss = check_run(wd, 200, ("mpjpe_px", "rgb_mpjpe_px", "depth_mpjpe_px", "accuracy", "mpjpe_px/cover1"))
+    loss = check_run(wd, LONG_STEPS, ("mpjpe_px", "rgb_mpjpe_px", "depth_mpjpe_px", "accuracy", "mpjpe_px/cover1"))
     falls(loss, 0.3)
     ev = rows(wd)[-1]
     # the fused error lies within the two branches' errors' range... or better (never worse than both)
@@ -251,3 +252,32 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
         img = cv2.imread(str(qs / f"sheet_{c}.png"))
         assert img is not None and img.std() > 5
     assert len(list((qs / "meshes").glob("*.ply"))) == 3
+    # refine and the isocentering in the quickstart's report (the frames have empty-table frames)
+    assert "## Depth refinement" in text and "## CT isocentering" in text
+    clin = m["clinical"]
+    assert set(clin["isocenter_mm"]["refine"]) == {"abdomen", "thorax", "head"}
+    assert all(np.isfinite(v) and v >= 0 for r in clin["isocenter_mm"].values() for v in r.values())
+    assert clin["mesh"]["refine"]["all"]["frames"] == 6
+
+    # patient-jax isocenter: calibrate on the rig's empty-table frame, save it, reuse it
+    empty = slp_root / "danaLab" / "00091" / "depthRaw" / "empty" / "000001.npy"
+    io_ = tmp_path / "iso"
+    base = ["isocenter", "--slp", str(slp_root), "--subject", "91", "--frame", "1", "--weights", str(out)]
+    assert cli.main([*base, "--protocol", "abdomen", "--empty-depth", str(empty), "--save-calibration",
+                     str(tmp_path / "cal.json"), "--out", str(io_)]) == 0
+    r = json.loads((io_ / "isocenter.json").read_text())
+    # (the smoke networks' mesh is far from a body: its abdomen may hold no vertex, which gives 0, not a crash)
+    assert r["refined"] and r["part"] == "abdomen" and r["part_vertices"] >= 0
+    assert 0 <= r["thickness_m"] < 1.0 and r["centre_height_m"] == pytest.approx(r["thickness_m"] / 2)
+    assert r["table_move_m"] == pytest.approx(0.15 - r["centre_height_m"])
+    assert r["refine_loss"]["after"]["total"] <= r["refine_loss"]["before"]["total"]
+    assert cv2.imread(str(io_ / "side_view.png")) is not None and (io_ / "mesh.ply").is_file()
+    assert cli.main([*base, "--protocol", "head", "--calibration", str(tmp_path / "cal.json"), "--no-refine",
+                     "--out", str(io_ / "head")]) == 0
+    assert not json.loads((io_ / "head" / "isocenter.json").read_text())["refined"]
+    # no calibration, or two: exit 2; a missing calibration file: exit 2
+    assert cli.main([*base, "--protocol", "head", "--out", str(io_)]) == 2
+    assert cli.main([*base, "--protocol", "head", "--empty-depth", str(empty), "--calibration",
+                     str(tmp_path / "cal.json"), "--out", str(io_)]) == 2
+    assert cli.main([*base, "--protocol", "head", "--calibration", str(tmp_path / "none.json"), "--out",
+                     str(io_)]) == 2
