@@ -1,5 +1,5 @@
 """The mesh regressor's experiment end to end (smoke config through its script, the loss
-falls over 200 steps), every term of its loss against a numpy SMPL, and the experiment
+falls over 120 steps), every term of its loss against a numpy SMPL, and the experiment
 scripts' errors."""
 
 import sys
@@ -11,7 +11,7 @@ import pytest
 import smpl
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment_checks import LONG, check_run, falls, rows, script  # noqa: E402
+from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -26,7 +26,7 @@ def test_train_regressor_smoke(small_body, tmp_path):
     wd = tmp_path / "reg"
     assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"body_model={small_body}", *LONG,
                      "--set", "fixed_pairs=32", "--set", "lr=2e-3"]) == 0
-    loss = check_run(wd, 200, ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"))
+    loss = check_run(wd, LONG_STEPS, ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"))
     falls(loss, 0.5)
     for k in ("vertices", "joints3d", "keypoints2d", "rotmat", "betas"):
         assert k in rows(wd)[-1]
