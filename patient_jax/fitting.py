@@ -27,6 +27,11 @@ The objective, every term a mean weighted in `RefineConfig`:
   the joint limits, by projection).
 - **betas**: the standard normal prior, the mean of `betas^2`.
 - **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
+- **contact**: the patient lies on the table: its lowest vertex no more than `contact_margin`
+  above the plane (squared, in cm; one-sided, so a table fit that lies too high, the top of
+  a blanket, pulls nothing up). Off by default: on 48 held-out frames it made every figure
+  worse (uncovered absolute MPJPE 78.7 -> 87.8 mm at weight 0.1; the single lowest vertex
+  drags the pose), though it lowered the cover2 abdomen error (46.2 -> 31.6 mm).
 
 The table plane is `predict`'s own mattress fit of the depth frame (`inference.mattress_plane`)
 unless a calibrated `isocenter.TablePlane` is given (`table=`); under a blanket that covers
@@ -52,7 +57,7 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS"]
 
-TERMS = ("depth", "free_space", "keypoints", "pose", "limits", "betas", "table")
+TERMS = ("depth", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -71,6 +76,7 @@ class RefineConfig:
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
     w_betas: float = 0.01
     w_table: float = 0.05
+    w_contact: float = 0.0  # off: measured to hurt (see the module docstring)
     depth_sigma: float = 0.02  # metres (the end of the fit)
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
@@ -78,6 +84,7 @@ class RefineConfig:
     keypoint_sigma: float = 8.0  # px
     pose_sigma: float = 0.5  # radians
     table_margin: float = 0.01  # metres a vertex may sink below the table plane
+    contact_margin: float = 0.005  # metres the lowest vertex may float above it
     fg_height: float = 0.02  # metres above the table that count as the patient's surface
     points: int = 256  # P depth samples of the patient, drawn from a grid over the box
     grid: int = 64  # the grid's side (grid^2 candidate pixels)
@@ -281,7 +288,8 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, anneal=None)
     betas_p = jnp.mean(betas**2)
     h = sub @ data["normal"] + data["offset"]
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
-    return {"depth": depth, "free_space": free, "keypoints": kps, "pose": pose, "betas": betas_p, "table": table,
+    contact = (jnp.maximum(jnp.min(h) - cfg.contact_margin, 0.0) / 0.01) ** 2
+    return {"depth": depth, "free_space": free, "keypoints": kps, "pose": pose, "betas": betas_p, "table": table, "contact": contact,
             "limits": limits}
 
 

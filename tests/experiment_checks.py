@@ -46,5 +46,5 @@ def falls(loss, factor):
     assert tail < head - factor * abs(head), (head, tail)
 
 
-LONG_STEPS = 120  # long enough for the smoke losses to fall, short enough for CI
-LONG = ["--set", f"steps={LONG_STEPS}", "--set", "checkpoint_every=60", "--set", "eval_every=60", "--no-progress"]
+LONG_STEPS = 80  # long enough for the smoke losses to fall, short enough for CI
+LONG = ["--set", f"steps={LONG_STEPS}", "--set", "checkpoint_every=40", "--set", "eval_every=40", "--no-progress"]

@@ -1,7 +1,7 @@
 """The keypoint experiments end to end on a tiny rendered SLP tree, chained as in the paper:
 SimSiam pretraining, the depth detector started from it and an RGB detector, then the
 fusion classifier over both. Each `smoke` config runs through its script's `main` and
-writes metrics.jsonl, curves.png and checkpoints; over 120 steps on a fixed tiny dataset
+writes metrics.jsonl, curves.png and checkpoints; over 80 steps on a fixed tiny dataset
 each loss falls."""
 
 import contextlib

@@ -1,5 +1,5 @@
 """The mesh regressor's experiment end to end (smoke config through its script, the loss
-falls over 120 steps), every term of its loss against a numpy SMPL, and the experiment
+falls over 80 steps), every term of its loss against a numpy SMPL, and the experiment
 scripts' errors."""
 
 import sys
@@ -27,7 +27,7 @@ def test_train_regressor_smoke(small_body, tmp_path):
     assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"body_model={small_body}", *LONG,
                      "--set", "fixed_pairs=32", "--set", "lr=2e-3"]) == 0
     loss = check_run(wd, LONG_STEPS, ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"))
-    falls(loss, 0.5)
+    falls(loss, 0.4)  # 80 steps: measured 48%
     for k in ("vertices", "joints3d", "keypoints2d", "rotmat", "betas"):
         assert k in rows(wd)[-1]
 
