@@ -120,28 +120,13 @@ def refine_all(body, pred, rows, config=None, tables=None, batch: int = 8, progr
         p = Prediction(**{k: np.asarray(getattr(pred, k))[idx] for k in Prediction.__dataclass_fields__})
         x = np.stack([rows[j]["rgbd"] for j in idx])
         K = np.stack([rows[j]["K"] for j in idx])
-        if tables is None:
-            r, aux = refine(body, p, x, K, config)
-        else:
-            r, aux = _refine_tables(body, p, x, K, config, [tables[j] for j in idx])
+        r, aux = refine(body, p, x, K, config, None if tables is None else [tables[j] for j in idx])
         r, aux = jax.device_get((r, aux))
         outs.append(jax.tree.map(lambda a: np.asarray(a)[:m], r))
         bef.append({k: np.asarray(v)[:m] for k, v in aux["before"].items()})
         aft.append({k: np.asarray(v)[:m] for k, v in aux["after"].items()})
     cat = lambda *a: np.concatenate(a)  # noqa: E731
     return jax.tree.map(cat, *outs), jax.tree.map(cat, *bef), jax.tree.map(cat, *aft)
-
-
-def _refine_tables(body, p, x, K, config, tables):
-    """refine with one calibration per frame (the batch's tables stacked)."""
-    from patient_jax import fitting as F
-
-    x, Kj, _ = F._check_input(x, K)
-    pred = {f: jnp.asarray(getattr(p, f), jnp.float32) for f in p.__dataclass_fields__}
-    tab = (jnp.asarray(np.stack([t.normal for t in tables]), jnp.float32),
-           jnp.asarray(np.array([t.offset for t in tables]), jnp.float32))
-    out, aux = F._refine_batch(body, pred, x, Kj, tab, config)
-    return F.Prediction(**out), aux
 
 
 def _stats(err: np.ndarray) -> dict:

@@ -289,8 +289,8 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, anneal=None)
     h = sub @ data["normal"] + data["offset"]
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
     contact = (jnp.maximum(jnp.min(h) - cfg.contact_margin, 0.0) / 0.01) ** 2
-    return {"depth": depth, "free_space": free, "keypoints": kps, "pose": pose, "betas": betas_p, "table": table, "contact": contact,
-            "limits": limits}
+    return {"depth": depth, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits, "betas": betas_p,
+            "table": table, "contact": contact}
 
 
 def _total(terms: dict, cfg: RefineConfig) -> jax.Array:
@@ -322,8 +322,9 @@ def _data(pred: dict, rgbd, K, table, cfg: RefineConfig):
     else:
         normal, offset = table
     pts, valid = _depth_points(depth, K, pred["box"], normal, offset, cfg)
-    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts, "valid": valid, "normal": normal, "offset": offset,
-            "keypoints": pred["keypoints"], "confidence": pred["confidence"], "box": pred["box"]}
+    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts,
+            "valid": valid, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
+            "confidence": pred["confidence"], "box": pred["box"]}
 
 
 def _fit_one(body, pred: dict, rgbd, K, table, cfg: RefineConfig):
@@ -387,8 +388,8 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     `model`: the body model `predict` used (`params.body`; a `PredictParams` is accepted).
     `prediction`: `predict`'s output, one frame or a batch. `rgbd [H, W, 4]` / `[B, H, W, 4]`
     and `intrinsics [3, 3]` / `[B, 3, 3]` as `predict` takes them (default SLP's K). `table`:
-    an `isocenter.TablePlane` (a calibration) for the table term and the depth's table cut;
-    default: the frame's own mattress fit.
+    an `isocenter.TablePlane` (a calibration), or a list of one per frame, for the table
+    term and the depth's table cut; default: each frame's own mattress fit.
 
     Returns `(refined, aux)`: a `Prediction` with pose, betas, transl, vertices, joints3d and
     keypoints3d refitted (the 2D keypoints, score, box are `predict`'s), and `aux` with the
@@ -420,10 +421,14 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     if table is not None:
         from patient_jax.isocenter import TablePlane
 
-        if not isinstance(table, TablePlane):
-            raise ValueError(f"refine: table must be an isocenter.TablePlane, got {type(table).__name__}")
-        tab = (jnp.broadcast_to(jnp.asarray(table.normal, jnp.float32), (B, 3)),
-               jnp.broadcast_to(jnp.asarray(table.offset, jnp.float32), (B,)))
+        tables = list(table) if isinstance(table, (list, tuple)) else [table] * B
+        if not all(isinstance(t, TablePlane) for t in tables):
+            raise ValueError(f"refine: table must be an isocenter.TablePlane or one per frame, got "
+                             f"{type(table).__name__}")
+        if len(tables) != B:
+            raise ValueError(f"refine: {len(tables)} tables for {B} frame(s)")
+        tab = (jnp.asarray(np.stack([np.asarray(t.normal, np.float32) for t in tables])),
+               jnp.asarray(np.array([t.offset for t in tables], np.float32)))
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
     out, aux = _refine_batch(body, pred, x, K, tab, config)
     res = Prediction(**out)

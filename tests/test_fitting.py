@@ -164,6 +164,11 @@ def test_refine_bad_inputs(scene, fitted):
         F.refine(body, bad, rgbd, K)
     with pytest.raises(ValueError, match="TablePlane"):
         F.refine(body, start, rgbd, K, table=(np.zeros(3), 0.0))
+    from patient_jax.isocenter import table_from_extrinsics
+
+    tab = table_from_extrinsics(np.eye(3), np.zeros(3))
+    with pytest.raises(ValueError, match="2 tables for 1 frame"):
+        F.refine(body, start, rgbd, K, table=[tab, tab])
     with pytest.raises(ValueError, match="RefineConfig"):
         F.refine(body, start, rgbd, K, config={"steps": 3})
     with pytest.raises(ValueError, match="w_depth"):
