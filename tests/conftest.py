@@ -5,26 +5,6 @@ import os
 # Tests run on the CPU; keep XLA from grabbing more threads than the machine has.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-# One XLA compilation cache for the whole test session, shared by the xdist workers and the
-# subprocesses the tests start (the multi-process, resume and script tests compile the same
-# programs again): set here, in the controller, before JAX is imported and before the workers
-# start, so that they inherit it; removed at the end of the session. A cache the user set is kept.
-_SESSION_CACHE = None
-if "JAX_COMPILATION_CACHE_DIR" not in os.environ and "PYTEST_XDIST_WORKER" not in os.environ:
-    import tempfile
-
-    _SESSION_CACHE = tempfile.mkdtemp(prefix="patient-jax-test-xla-cache-")
-    os.environ["JAX_COMPILATION_CACHE_DIR"] = _SESSION_CACHE
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
-
-def pytest_unconfigure(config):
-    if _SESSION_CACHE is not None and "PYTEST_XDIST_WORKER" not in os.environ:
-        import shutil
-
-        shutil.rmtree(_SESSION_CACHE, ignore_errors=True)
-
 import numpy as np
 import pytest
 

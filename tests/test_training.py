@@ -46,6 +46,7 @@ def complete(ckpt: Path) -> bool:
     return (ckpt / "_CHECKPOINT_METADATA").exists()
 
 
+@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
 def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
     sets = ("steps=30", "checkpoint_every=5", "sleep_s=0.05")
     ref = run_tiny(tmp_path / "ref", *sets)
@@ -176,6 +177,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
+@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
 def test_two_processes_match_one_device(tmp_path):
     sets = ("steps=6", "checkpoint_every=3")
     port = _free_port()
