@@ -185,6 +185,7 @@ def test_quaternions_with_negative_w_give_angles_in_0_pi(rng):
 
 # ----------------------------------------------------------------------------- the regressor's target
 
+@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
 def test_camera_frame_target_reproduces_the_pairs_keypoints(small_model_with_keypoints):
     model = small_model_with_keypoints
     cfg = ds.PairConfig(heatmaps=False)
