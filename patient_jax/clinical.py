@@ -27,7 +27,7 @@ import numpy as np
 
 import smpl
 
-__all__ = ["true_meshes", "mesh_errors", "isocenter_errors", "summarise", "refine_all", "run_study", "PROTOCOLS",
+__all__ = ["true_meshes", "mesh_errors", "isocenter_errors", "summarise", "refine_all", "run_study", "calibrate_rigs", "PROTOCOLS",
            "PAPER_TABLE5", "RADIOGRAPHERS_MEDIAN"]
 
 PROTOCOLS = ("abdomen", "thorax", "head")
@@ -129,6 +129,22 @@ def refine_all(body, pred, rows, config=None, tables=None, batch: int = 8, progr
     return jax.tree.map(cat, *outs), jax.tree.map(cat, *bef), jax.tree.map(cat, *aft)
 
 
+def calibrate_rigs(root, lab: str, rows) -> dict:
+    """`{subject: TablePlane}`: `table_plane` (RANSAC, keyed by the subject) on each rig's
+    empty-table frame (`{root}/{lab}/{subject:05d}/depthRaw/empty/000001.npy`, written by
+    `write_slp(..., empty=True)`), for the subjects of `rows` that have one."""
+    from patient_jax.frames import read_depth
+    from patient_jax.isocenter import table_plane
+
+    out = {}
+    for s in sorted({r["subject"] for r in rows}):
+        f = Path(root) / lab / f"{s:05d}" / "depthRaw" / "empty" / f"{1:06d}.npy"
+        if f.is_file():
+            r0 = next(r for r in rows if r["subject"] == s)
+            out[s] = table_plane(read_depth(f), r0["K"], key=jax.random.PRNGKey(s))
+    return out
+
+
 def _stats(err: np.ndarray) -> dict:
     return {"mean": float(np.mean(err)), "median": float(np.median(err)), "max": float(np.max(err)),
             "frames": int(len(err))}
@@ -141,9 +157,8 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
     import cv2
 
     from data_synth.slp import write_slp
-    from patient_jax.frames import read_depth
     from patient_jax.inference import load_pretrained
-    from patient_jax.isocenter import measure, save_calibration, side_view, table_from_extrinsics, table_plane
+    from patient_jax.isocenter import measure, save_calibration, side_view, table_from_extrinsics
     from patient_jax.quickstart import _frames, predict_all
 
     t0 = time.perf_counter()
@@ -164,16 +179,14 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
     if not rows:
         raise FileNotFoundError(f"run_study: no frames of {lab} subjects {subjects} under {root}")
     truth = true_meshes(rows, body)
-    # the calibration: one RANSAC fit per rig, on its empty-table frame
-    calib, calib_err = {}, []
-    for s in sorted({r["subject"] for r in rows}):
-        f = root / lab / f"{s:05d}" / "depthRaw" / "empty" / f"{1:06d}.npy"
-        if not f.is_file():
-            raise FileNotFoundError(f"run_study: no empty-table frame {f} (write the data with write_slp(..., "
-                                    f"empty=True))")
+    calib = calibrate_rigs(root, lab, rows)
+    missing = sorted({r["subject"] for r in rows} - set(calib))
+    if missing:
+        raise FileNotFoundError(f"run_study: no empty-table frame for subjects {missing} under {root / lab} (write "
+                                f"the data with write_slp(..., empty=True))")
+    calib_err = []
+    for s, tab in calib.items():
         r0 = next(r for r in rows if r["subject"] == s)
-        tab = table_plane(read_depth(f), r0["K"], key=jax.random.PRNGKey(s))
-        calib[s] = tab
         tt = table_from_extrinsics(r0["depth_R"], r0["depth_t"])
         ang = np.degrees(np.arccos(np.clip(float(np.dot(tab.normal, tt.normal)), -1, 1)))
         # the plane's error where the patient lies: the offset along the normal at the table's centre
@@ -188,8 +201,8 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
     t1 = time.perf_counter()
     ref, before, after = refine_all(body, pred, rows, refine_config, tables, batch, progress)
     t_ref = time.perf_counter() - t1
-    mesh = {"predict": summarise(mesh_errors(pred, truth, body), cover),
-            "refine": summarise(mesh_errors(ref, truth, body), cover)}
+    me_p, me_r = mesh_errors(pred, truth, body), mesh_errors(ref, truth, body)
+    mesh = {"predict": summarise(me_p, cover), "refine": summarise(me_r, cover)}
     iso = {"predict": isocenter_errors(body, pred, truth, tables), "refine": isocenter_errors(body, ref, truth, tables)}
     table5 = {m: {p: {c: _stats(v["error"][cover == i]) for i, c in enumerate(COVERS)} | {"all": _stats(v["error"])}
                   for p, v in iso[m].items()} for m in iso}
@@ -201,7 +214,6 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
             "loss_before": {k: float(np.mean(v)) for k, v in before.items()},
             "loss_after": {k: float(np.mean(v)) for k, v in after.items()}, "data": "synthetic"}
     (out / "metrics.json").write_text(json.dumps({"info": info, "mesh": mesh, "table5": table5}, indent=2))
-    me_p, me_r = mesh_errors(pred, truth, body), mesh_errors(ref, truth, body)
     with open(out / "frames.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["subject", "frame", "cover", *[f"{m}_{k}" for m in ("predict", "refine") for k in me_p],

@@ -299,21 +299,13 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
 def _clinical(params, pred, rows, slp: Path, lab: str, batch: int, progress: bool) -> dict | None:
     """`refine` on every frame, and the isocentering errors where the rigs have empty-table
     frames (`write_slp(..., empty=True)`); None without 3D truth."""
-    import jax
-
-    from patient_jax.clinical import PROTOCOLS, isocenter_errors, mesh_errors, refine_all, summarise, true_meshes
-    from patient_jax.frames import read_depth
-    from patient_jax.isocenter import table_plane
+    from patient_jax.clinical import (PROTOCOLS, calibrate_rigs, isocenter_errors, mesh_errors, refine_all, summarise,
+                                      true_meshes)
 
     if not all("pose" in r for r in rows):
         return None
     body = params.body
-    tables = {}
-    for s in sorted({r["subject"] for r in rows}):
-        f = slp / lab / f"{s:05d}" / "depthRaw" / "empty" / f"{1:06d}.npy"
-        if f.is_file():
-            r0 = next(r for r in rows if r["subject"] == s)
-            tables[s] = table_plane(read_depth(f), r0["K"], key=jax.random.PRNGKey(s))
+    tables = calibrate_rigs(slp, lab, rows)
     tabs = [tables[r["subject"]] for r in rows] if len(tables) == len({r["subject"] for r in rows}) else None
     t0 = time.perf_counter()
     ref, _, _ = refine_all(body, pred, rows, None, tabs, batch, progress)
