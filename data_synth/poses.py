@@ -27,7 +27,7 @@ from smpl.model import SMPL_JOINT_NAMES as NAMES
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["JOINT_LIMITS", "LYING", "ARMS", "LEGS", "euler_to_matrix", "joint_limits", "load_amass",
-           "load_pose_bank", "sample_pose", "on_table"]
+           "load_pose_bank", "sample_pose", "on_table", "lying_pose"]
 
 _J = {n: i for i, n in enumerate(NAMES)}
 
@@ -235,3 +235,20 @@ def _check_bank(poses: np.ndarray, path) -> np.ndarray:
     if not np.all(np.isfinite(poses)):
         raise ValueError(f"{path}: the poses contain NaN or Inf")
     return poses
+
+
+def lying_pose() -> np.ndarray:
+    """A fixed supine pose on a table (Y up) for pictures: body along -Z, face up, arms down by
+    the sides, knees slightly bent, head turned a little. `[24, 3]` axis-angle."""
+    p = np.zeros((24, 3))
+    p[0] = [-np.pi / 2, 0, 0]
+    p[_J["L_Shoulder"]] = [0, 0, -1.2]
+    p[_J["R_Shoulder"]] = [0, 0, 1.2]
+    p[_J["L_Elbow"]] = [0, -0.3, 0]
+    p[_J["R_Elbow"]] = [0, 0.3, 0]
+    p[_J["L_Hip"]] = [-0.25, 0, 0.05]
+    p[_J["R_Hip"]] = [-0.25, 0, -0.05]
+    p[_J["L_Knee"]] = [0.45, 0, 0]
+    p[_J["R_Knee"]] = [0.45, 0, 0]
+    p[_J["Head"]] = [0, 0.35, 0]
+    return p

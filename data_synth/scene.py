@@ -38,7 +38,7 @@ import jax.numpy as jnp
 import numpy as np
 
 import smpl
-from data_synth import render
+from data_synth import render, slp_layout
 from data_synth.poses import sample_pose
 from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix
@@ -46,7 +46,7 @@ from smpl.rotations import axis_angle_to_matrix
 __all__ = ["COVERS", "COVERAGE", "MATERIALS", "LAB_CONFIGS", "SceneConfig", "lab_config", "sample_subject", "sample_scene", "sample_scenes",
            "render_scene", "render_scenes", "empty_table", "scene_geometry", "body_materials", "plane_homography"]
 
-COVERS = ("uncover", "cover1", "cover2")
+COVERS = slp_layout.COVERS  # defined once, with the SLP layout
 COVERAGE = ("half", "three_quarter", "full")
 MATERIALS = ("none", "floor", "wall", "frame", "mattress", "pillow", "cover", "skin", "gown", "pants", "hair",
              "mask")

@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 import smpl
 from data_synth import scene as S
+from data_synth.slp_layout import COVERS, subject_dir
 
 __all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "subject_key", "write_slp", "depth_to_png"]
 
@@ -89,6 +90,105 @@ def subject_key(seed: int, lab: str, subject: int) -> jax.Array:
     return jax.random.fold_in(base, subject)
 
 
+EXTRAS = ("betas", "pose", "transl", "keypoints3d", "kp_rgb", "kp_depth", "occluded", "lying", "coverage", "mask_on",
+          "sink", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R", "rgb_t", "table_pose_depth")
+
+
+def _subject_ids(subjects, first_subject: int) -> list[int]:
+    if isinstance(subjects, (int, np.integer)):
+        if subjects < 1:
+            raise ValueError(f"need subjects >= 1, got {subjects}")
+        return list(range(first_subject, first_subject + int(subjects)))
+    ids = [int(s) for s in subjects]
+    if not ids or min(ids) < 1 or len(set(ids)) != len(ids):
+        raise ValueError(f"subject ids must be distinct integers >= 1, got {ids}")
+    return ids
+
+
+def _subject_scenes(model, cfg, seed: int, lab: str, sid: int, frames: int):
+    """A subject's frames: `(scenes, render key)`, one camera rig for every frame (as SLP)."""
+    k_subj, k_scene, k_render = jax.random.split(subject_key(seed, lab, sid), 3)
+    subj = S.sample_subject(k_subj, model, cfg)
+    fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))
+    scenes = S.sample_scenes(fkeys, model, cfg, subj)
+    for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):  # every frame takes frame 1's cameras
+        scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)
+    return scenes, k_render
+
+
+def _render_covers(sdir: Path, model, cfg, scenes, k_render, frames: int, batch: int, pool, pending, bar) -> list:
+    """Every frame under the three covers into `sdir`'s image folders (written by `pool`);
+    returns the first cover's labels per frame (the pose is the same under every cover)."""
+    labels = []
+    for cover, cname in enumerate(COVERS):
+        for d in ("RGB", "depth", "depthRaw"):
+            (sdir / d / cname).mkdir(parents=True, exist_ok=True)
+        for b0 in range(0, frames, batch):
+            idx = np.arange(b0, min(frames, b0 + batch))
+            sub = jax.tree_util.tree_map(lambda x: x[idx], scenes)
+            if len(idx) < batch:  # pad to a fixed batch: one compile
+                pad = batch - len(idx)
+                sub = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), sub)
+            r = S.render_scenes(jax.random.fold_in(k_render, cover * 100_000 + b0), model, sub,
+                                jnp.full((batch,), cover), cfg)
+            r = jax.tree_util.tree_map(np.asarray, r)
+            for n, fi in enumerate(idx):
+                fno = int(fi) + 1
+                pending.append(pool.submit(cv2.imwrite, str(sdir / "RGB" / cname / f"image_{fno:06d}.png"),
+                                           r["rgb"][n][..., ::-1]))
+                pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
+                                           depth_to_png(r["depth_mm"][n])))
+                np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
+                if cover == 0:
+                    labels.append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
+            bar.update(len(idx))
+    return labels
+
+
+def _write_empty(sdir: Path, model, cfg, scenes, k_render, batch: int) -> None:
+    """The rig's empty-table depth frame (`depthRaw/empty/000001.npy`)."""
+    sub = jax.tree_util.tree_map(lambda x: jnp.repeat(x[:1], batch, 0), S.empty_table(scenes))
+    r = S.render_scenes(jax.random.fold_in(k_render, 999_999), model, sub, jnp.zeros((batch,)), cfg)
+    (sdir / "depthRaw" / "empty").mkdir(parents=True, exist_ok=True)
+    np.save(sdir / "depthRaw" / "empty" / f"{1:06d}.npy", np.asarray(r["depth_mm"][0]))
+
+
+def _write_labels(sdir: Path, cfg, scenes, labels: list) -> None:
+    """`joints_gt_*.mat`, the homographies and `synth.npz` of one subject."""
+    Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
+    kp_rgb = np.stack([x["kp_rgb"] for x in labels])
+    kp_depth = np.stack([x["kp_depth"] for x in labels])
+    occ = np.stack([x["occluded"] for x in labels])
+    vis = (~occ).astype(np.float64)
+    savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": _joints_mat(kp_rgb, vis)})
+    savemat(sdir / "joints_gt_depth.mat", {"joints_gt": _joints_mat(kp_depth, vis)})
+    sc = jax.tree_util.tree_map(np.asarray, scenes)
+    dR, dt, rR, rt = (sc[k][0].astype(np.float64) for k in ("depth_R", "depth_t", "rgb_R", "rgb_t"))
+    np.save(sdir / "align_PTr_RGB.npy", _align(Kr, rR, rt))
+    np.save(sdir / "align_PTr_depth.npy", _align(Kd, dR, dt))
+    table_pose = np.eye(4)
+    table_pose[:3, :3], table_pose[:3, 3] = dR, dt
+    np.savez(sdir / "synth.npz", betas=sc["betas"][0], pose=sc["pose"], transl=sc["transl"],
+             keypoints3d=np.stack([x["keypoints3d"] for x in labels]), kp_rgb=kp_rgb, kp_depth=kp_depth,
+             occluded=occ, lying=sc["lying"], coverage=sc["coverage"], mask_on=sc["mask_on"], sink=sc["sink"],
+             depth_K=Kd, rgb_K=Kr, depth_R=dR, depth_t=dt, rgb_R=rR, rgb_t=rt, table_pose_depth=table_pose)
+
+
+def _write_meta(out: Path, lab: str, ids: list[int], summary: dict) -> None:
+    """`out/synth.json`: the summary, and every subject written under each lab so far."""
+    out.mkdir(parents=True, exist_ok=True)
+    meta = out / "synth.json"
+    written = {lab: ids}
+    if meta.is_file():  # several calls into one root (train and test subjects, both labs)
+        try:
+            old = json.loads(meta.read_text())
+            written = {k: sorted(set(v)) for k, v in old.get("written", {}).items()}
+        except (ValueError, AttributeError, TypeError):
+            written = {}
+        written[lab] = sorted(set(written.get(lab, [])) | set(ids))
+    meta.write_text(json.dumps({**summary, "written": written}, indent=2, default=str))
+
+
 def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, seed: int = 0,
               cfg: S.SceneConfig | None = None, lab: str = "danaLab", first_subject: int = 1,
               batch: int = 3, progress: bool = True, empty: bool = False) -> dict:
@@ -104,100 +204,28 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
     (`depthRaw/empty/000001.npy`, the table calibration's frame). Returns a summary dict; `synth.json` lists every subject written under
     `out/lab` so far."""
     cfg = S.lab_config(lab) if cfg is None else cfg
-    if isinstance(subjects, (int, np.integer)):
-        if subjects < 1:
-            raise ValueError(f"need subjects >= 1, got {subjects}")
-        ids = list(range(first_subject, first_subject + int(subjects)))
-    else:
-        ids = [int(s) for s in subjects]
-        if not ids or min(ids) < 1 or len(set(ids)) != len(ids):
-            raise ValueError(f"subject ids must be distinct integers >= 1, got {ids}")
+    ids = _subject_ids(subjects, first_subject)
     if frames < 1:
         raise ValueError(f"need frames >= 1, got {frames}")
     if batch < 1:
         raise ValueError(f"batch must be >= 1, got {batch}")
-    subjects = len(ids)
     out = Path(out)
-    root = out / lab
-    Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
     pool = ThreadPoolExecutor(max_workers=2)
     pending = []
-    bar = tqdm(total=subjects * frames * 3, desc="synth-slp frames", disable=not progress)
+    bar = tqdm(total=len(ids) * frames * len(COVERS), desc="synth-slp frames", disable=not progress)
     for sid in ids:
-        ks = subject_key(seed, lab, sid)
-        k_subj, k_scene, k_render = jax.random.split(ks, 3)
-        subj = S.sample_subject(k_subj, model, cfg)
-        fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))
-        scenes = S.sample_scenes(fkeys, model, cfg, subj)
-        # one camera rig per subject (as SLP): every frame takes frame 1's cameras
-        for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):
-            scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)
-        sdir = root / f"{sid:05d}"
-        labels = []  # the pose is the same under every cover: keep the labels of the first
-        for cover in range(3):
-            cname = S.COVERS[cover]
-            for d in ("RGB", "depth", "depthRaw"):
-                (sdir / d / cname).mkdir(parents=True, exist_ok=True)
-            for b0 in range(0, frames, batch):
-                idx = np.arange(b0, min(frames, b0 + batch))
-                sub = jax.tree_util.tree_map(lambda x: x[idx], scenes)
-                if len(idx) < batch:  # pad to a fixed batch: one compile
-                    pad = batch - len(idx)
-                    sub = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, jnp.repeat(x[-1:], pad, 0)]), sub)
-                r = S.render_scenes(jax.random.fold_in(k_render, cover * 100_000 + b0), model, sub,
-                                    jnp.full((batch,), cover), cfg)
-                r = jax.tree_util.tree_map(np.asarray, r)
-                for n, fi in enumerate(idx):
-                    fno = int(fi) + 1
-                    pending.append(pool.submit(cv2.imwrite, str(sdir / "RGB" / cname / f"image_{fno:06d}.png"),
-                                               r["rgb"][n][..., ::-1]))
-                    pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
-                                               depth_to_png(r["depth_mm"][n])))
-                    np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
-                    if cover == 0:
-                        labels.append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
-                bar.update(len(idx))
+        scenes, k_render = _subject_scenes(model, cfg, seed, lab, sid, frames)
+        sdir = subject_dir(out, lab, sid)
+        labels = _render_covers(sdir, model, cfg, scenes, k_render, frames, batch, pool, pending, bar)
         if empty:
-            sub = jax.tree_util.tree_map(lambda x: jnp.repeat(x[:1], batch, 0), S.empty_table(scenes))
-            r = S.render_scenes(jax.random.fold_in(k_render, 999_999), model, sub, jnp.zeros((batch,)), cfg)
-            (sdir / "depthRaw" / "empty").mkdir(parents=True, exist_ok=True)
-            np.save(sdir / "depthRaw" / "empty" / f"{1:06d}.npy", np.asarray(r["depth_mm"][0]))
-        first = labels
-        kp_rgb = np.stack([x["kp_rgb"] for x in first])
-        kp_depth = np.stack([x["kp_depth"] for x in first])
-        occ = np.stack([x["occluded"] for x in first])
-        vis = (~occ).astype(np.float64)
-        savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": _joints_mat(kp_rgb, vis)})
-        savemat(sdir / "joints_gt_depth.mat", {"joints_gt": _joints_mat(kp_depth, vis)})
-        sc = jax.tree_util.tree_map(np.asarray, scenes)
-        dR, dt, rR, rt = (sc[k][0].astype(np.float64) for k in ("depth_R", "depth_t", "rgb_R", "rgb_t"))
-        np.save(sdir / "align_PTr_RGB.npy", _align(Kr, rR, rt))
-        np.save(sdir / "align_PTr_depth.npy", _align(Kd, dR, dt))
-        table_pose = np.eye(4)
-        table_pose[:3, :3], table_pose[:3, 3] = dR, dt
-        np.savez(sdir / "synth.npz", betas=sc["betas"][0], pose=sc["pose"], transl=sc["transl"],
-                 keypoints3d=np.stack([x["keypoints3d"] for x in first]), kp_rgb=kp_rgb, kp_depth=kp_depth,
-                 occluded=occ, lying=sc["lying"], coverage=sc["coverage"], mask_on=sc["mask_on"], sink=sc["sink"],
-                 depth_K=Kd, rgb_K=Kr, depth_R=dR, depth_t=dt, rgb_R=rR, rgb_t=rt, table_pose_depth=table_pose)
+            _write_empty(sdir, model, cfg, scenes, k_render, batch)
+        _write_labels(sdir, cfg, scenes, labels)
     for p in pending:
         if not p.result():
             raise OSError("cv2.imwrite failed while writing the SLP images")
     pool.shutdown()
     bar.close()
-    summary = dict(lab=lab, subjects=ids, frames=frames, covers=list(S.COVERS), seed=seed,
-                   model=str(model), config=dataclasses.asdict(cfg),
-                   extras=["betas", "pose", "transl", "keypoints3d", "kp_rgb", "kp_depth", "occluded", "lying",
-                           "coverage", "mask_on", "sink", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R",
-                           "rgb_t", "table_pose_depth"])
-    out.mkdir(parents=True, exist_ok=True)
-    meta = out / "synth.json"
-    written = {lab: ids}
-    if meta.is_file():  # several calls into one root (train and test subjects, both labs)
-        try:
-            old = json.loads(meta.read_text())
-            written = {k: sorted(set(v)) for k, v in old.get("written", {}).items()}
-        except (ValueError, AttributeError, TypeError):
-            written = {}
-        written[lab] = sorted(set(written.get(lab, [])) | set(ids))
-    meta.write_text(json.dumps({**summary, "written": written}, indent=2, default=str))
+    summary = dict(lab=lab, subjects=ids, frames=frames, covers=list(COVERS), seed=seed,
+                   model=str(model), config=dataclasses.asdict(cfg), extras=list(EXTRAS))
+    _write_meta(out, lab, ids, summary)
     return summary

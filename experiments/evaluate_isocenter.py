@@ -23,7 +23,8 @@ import argparse
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from patient_jax.clinical.study import run_study
+from patient_jax.infer.fitting import RefineConfig
 
 
 def main(argv=None) -> int:
@@ -36,8 +37,6 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=None, help="refine's steps (default RefineConfig's)")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    from patient_jax.clinical import run_study
-    from patient_jax.fitting import RefineConfig
 
     cfg = RefineConfig() if a.steps is None else RefineConfig(steps=a.steps)
     try:

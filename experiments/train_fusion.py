@@ -1,126 +1,14 @@
-"""Attentive RGB-D fusion: the RGB and depth detectors frozen, the fusion classifier trained.
+"""Attentive RGB-D fusion: the detectors frozen, the fusion classifier trained.
 
-    python experiments/train_fusion.py --config cpu --workdir out/runs/fusion \
-        --set rgb_run=out/runs/rgb --set depth_run=out/runs/depth
+    python experiments/train_fusion.py --config smoke|cpu|paper --workdir DIR [--set key=value ...]
 
-Both detectors (the best checkpoints of two `train_keypoints.py` runs) are frozen, so their
-last-stage features and heatmaps are computed once for the training and test crops. The
-classifier learns `fusion_labels` (1 where the RGB branch's mean error is lower) with
-`fusion_loss`; the score s weights `s H_rgb + (1 - s) H_depth`. The evaluation reports the
-fused error against each branch's error on the test split, overall and per cover.
+The config (`get_config`) and the task live in `patient_jax.train.tasks.fusion` (its docstring
+says what it trains and evaluates); `python -m patient_jax.train fusion ...` is the same run.
 """
 
-from __future__ import annotations
-
-import dataclasses
 import sys
-from pathlib import Path
 
-import jax
-import jax.numpy as jnp
-import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from patient_jax import models as M  # noqa: E402
-from patient_jax.config import TrainConfig  # noqa: E402
-from patient_jax.evaluation import (batched_apply, keypoint_errors, load_keypoint_run,  # noqa: E402
-                                    summarise_keypoints)
-from patient_jax.experiment import run  # noqa: E402
-from patient_jax.input_pipeline import ArraySource, CropCache, eval_inputs  # noqa: E402
-from patient_jax.training import Task  # noqa: E402
-from patient_jax.xla import jit  # noqa: E402
-
-
-@dataclasses.dataclass(frozen=True)
-class FusionConfig(TrainConfig):
-    rgb_run: str = "out/runs/rgb"
-    depth_run: str = "out/runs/depth"
-    data_root: str = ""  # "": the detectors' data_root
-    dim: int = 128
-    heads: int = 4
-    grid: int = 8
-    hidden: int = 128
-    eval_batch: int = 32
-
-
-def get_config(variant: str = "cpu") -> FusionConfig:
-    if variant == "smoke":
-        return FusionConfig(steps=12, batch_size=4, checkpoint_every=4, eval_every=6, dim=16, heads=2, grid=4,
-                            hidden=16, lr=3e-3, eval_batch=8)
-    if variant in ("cpu", "shipped"):  # shipped: the same recipe on the shipped detectors
-        return FusionConfig(steps=600, batch_size=32, lr=5e-4, weight_decay=0.01, optimizer="adamw",
-                            warmup_steps=30, eval_every=150, checkpoint_every=150, log_every=10)
-    if variant == "paper":
-        return FusionConfig(steps=20_000, batch_size=32, lr=5e-4, weight_decay=0.01, optimizer="adamw",
-                            warmup_steps=500, eval_every=1000, checkpoint_every=1000, log_every=50)
-    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
-
-
-def build_task(cfg: FusionConfig, workdir) -> Task:
-    m_rgb, v_rgb, c_rgb = load_keypoint_run(cfg.rgb_run, "rgb")
-    m_dep, v_dep, c_dep = load_keypoint_run(cfg.depth_run, "depth")
-    if c_rgb["input_size"] != c_dep["input_size"]:
-        raise ValueError(f"the detectors' input sizes differ: rgb {c_rgb['input_size']}, depth {c_dep['input_size']}")
-    root = cfg.data_root or c_dep["data_root"]
-    size = c_dep["input_size"]
-    cache_dir = Path(workdir) / "data_cache"
-    caches = {s: CropCache(root, split=s, lab=c_dep.get("lab", "danaLab"), size=size, cache_dir=cache_dir)
-              for s in ("train", "test")}
-    apply_r = jit(lambda b: m_rgb.apply(v_rgb, b["image"]))
-    apply_d = jit(lambda b: m_dep.apply(v_dep, b["image"]))
-
-    def branch_outputs(split):
-        c = caches[split]
-        r = batched_apply(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(apply_r(b)),
-                          {"image": eval_inputs(c, "rgb")}, cfg.eval_batch)
-        d = batched_apply(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(apply_d(b)),
-                          {"image": eval_inputs(c, "depth")}, cfg.eval_batch)
-        er, ed = keypoint_errors(r["hm"], c.arrays), keypoint_errors(d["hm"], c.arrays)
-        label = np.asarray(M.fusion_labels(er["keypoints"], ed["keypoints"], c.arrays["joints_frame"],
-                                           np.ones(c.arrays["visible"].shape, np.float32)))
-        return {"feat_rgb": r["f"], "feat_depth": d["f"], "hm_rgb": r["hm"], "hm_depth": d["hm"], "label": label}, er, ed
-
-    train, _, _ = branch_outputs("train")
-    test, er_test, ed_test = branch_outputs("test")
-    print(f"fusion: labels: RGB better on {train['label'].mean():.2f} of the training crops, "
-          f"{test['label'].mean():.2f} of the test crops", file=sys.stderr)
-    fusion = M.AttentiveFusion(dim=cfg.dim, heads=cfg.heads, grid=cfg.grid, hidden=cfg.hidden)
-    source = ArraySource(train, cfg.batch_size, cfg.seed)
-
-    def init(key, batch):
-        return fusion.init(key, batch["feat_rgb"], batch["feat_depth"], batch["hm_rgb"], batch["hm_depth"])
-
-    def loss(params, bs, batch, key):
-        _, aux = fusion.apply({"params": params}, batch["feat_rgb"], batch["feat_depth"], batch["hm_rgb"],
-                              batch["hm_depth"])
-        l = M.fusion_loss(aux["logit"], batch["label"])
-        acc = jnp.mean((aux["logit"] > 0) == (batch["label"] > 0.5))
-        return l, {"bce": l, "accuracy": acc}, {}
-
-    apply_f = jit(lambda v, b: (lambda o: {"hm": o[0], "score": o[1]["score"]})(
-        fusion.apply(v, b["feat_rgb"], b["feat_depth"], b["hm_rgb"], b["hm_depth"])))
-    cover = caches["test"].arrays["cover"]
-
-    def evaluate(variables):
-        o = batched_apply(lambda b: apply_f(variables, b), {k: v for k, v in test.items() if k != "label"},
-                          cfg.eval_batch)
-        ef = keypoint_errors(o["hm"], caches["test"].arrays)
-        res = summarise_keypoints(ef, cover)
-        res.update(summarise_keypoints(er_test, cover, "rgb_"))
-        res.update(summarise_keypoints(ed_test, cover, "depth_"))
-        res["accuracy"] = float(np.mean((o["score"] > 0.5) == (test["label"] > 0.5)))
-        res["mean_score"] = float(np.mean(o["score"]))
-        best = np.minimum(er_test["mpjpe_px"], ed_test["mpjpe_px"])
-        res["oracle_mpjpe_px"] = float(np.mean(best))  # picking the better branch per example
-        return res
-
-    return Task(init=init, loss=loss, data=source, evaluate=evaluate, best_metric="mpjpe_px", describe="fusion")
-
-
-def main(argv=None) -> int:
-    return run(get_config, build_task, argv, description="train_fusion: attentive RGB-D fusion")
-
+from patient_jax.train.experiment import main
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(main("fusion"))

@@ -6,7 +6,8 @@ fusion (Zheng et al., MICCAI 2022), reimplemented and extended in JAX/Flax.
     pred = patient_jax.predict(params, rgbd)        # rgbd [H, W, 4]: RGB + depth (m) of the depth frame
 
 The body model lives in the top-level package `smpl`; synthetic data in
-`data_synth`.
+`data_synth`. The sub-packages, in the order their imports point (README, "Layout"):
+app -> clinical -> evaluate -> infer (train beside it) -> models -> data -> geometry.
 """
 
 __version__ = "0.1.0"
@@ -15,14 +16,10 @@ __all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "refine"
 
 
 def __getattr__(name):
-    # lazily: importing the package must not import JAX's backend (jax.distributed.initialize
-    # has to run before anything touches it, see patient_jax.training)
-    if name in ("Prediction", "PredictParams", "load_pretrained", "predict"):
-        from patient_jax import inference
+    # lazily, to keep `import patient_jax` light: it must not import JAX's backend
+    # (jax.distributed.initialize has to run before anything touches it, see patient_jax.train)
+    if name in ("Prediction", "PredictParams", "load_pretrained", "predict", "refine", "RefineConfig"):
+        from patient_jax import infer
 
-        return getattr(inference, name)
-    if name in ("refine", "RefineConfig"):
-        from patient_jax import fitting
-
-        return getattr(fitting, name)
+        return getattr(infer, name)
     raise AttributeError(f"module 'patient_jax' has no attribute {name!r}")

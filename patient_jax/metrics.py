@@ -13,15 +13,26 @@ evaluators). Units are those of the input.
   reflection, isotropic scale, translation) of pred onto target
 - `pve_t_sc(model, pred_betas [..., S], target_betas) -> [...]`: STRAPS' scale-corrected
   per-vertex error of the zero-pose meshes
+
+And the means, after big_vision's evaluators (N examples):
+- `keypoint_errors(keypoints [N, K, 2], target) -> {"mpjpe_px" [N], "pck03" [N]}`
+- `per_cover(values {name: [N, ...]}, cover [N]) -> {"all" | cover: {name: mean, "frames"}}`:
+  the one per-cover summary (`data_synth.slp_layout.COVERS`); `summarise_keypoints` flattens
+  `keypoint_errors`' for the training logs.
 """
 
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
-__all__ = ["mpjpe_2d", "pck", "pckh", "mpjpe_3d", "pa_mpjpe", "procrustes_align", "pve_t_sc"]
+import smpl
+from data_synth.slp_layout import COVERS
+
+__all__ = ["mpjpe_2d", "pck", "pckh", "mpjpe_3d", "pa_mpjpe", "procrustes_align", "pve_t_sc", "keypoint_errors",
+           "per_cover", "summarise_keypoints"]
 
 
 def _pair(pred, target, d, name):
@@ -108,8 +119,6 @@ def pa_mpjpe(pred: ArrayLike, target: ArrayLike) -> jax.Array:
 def pve_t_sc(model, pred_betas: ArrayLike, target_betas: ArrayLike) -> jax.Array:
     """STRAPS' PVE-T-SC `[...]`: both zero-pose meshes centred on their vertex means, the
     prediction scaled to the target's RMS radius, then the mean per-vertex distance."""
-    import smpl
-
     pb, tb = jnp.asarray(pred_betas, jnp.float32), jnp.asarray(target_betas, jnp.float32)
     if pb.shape != tb.shape or pb.ndim < 1:
         raise ValueError(f"pve_t_sc: pred_betas and target_betas must be [..., S] of one shape, got "
@@ -124,3 +133,35 @@ def pve_t_sc(model, pred_betas: ArrayLike, target_betas: ArrayLike) -> jax.Array
     rt = jnp.sqrt(jnp.mean(jnp.sum(vt * vt, -1), -1))
     vp = vp * (rt / jnp.maximum(rp, 1e-12))[..., None, None]
     return jnp.mean(jnp.linalg.norm(vp - vt, axis=-1), -1)
+
+
+# --------------------------------------------------------------------------- means
+
+
+def keypoint_errors(keypoints: ArrayLike, target: ArrayLike) -> dict:
+    """Per example `[N]`, all 14 joints (SLP labels occluded ones too): `mpjpe_px`, and
+    `pck03` (the share of joints within 0.3 torso lengths)."""
+    return {"mpjpe_px": np.asarray(mpjpe_2d(keypoints, target)),
+            "pck03": np.asarray(jnp.mean(pck(keypoints, target, threshold=0.3), -1))}
+
+
+def per_cover(values: dict, cover: ArrayLike, reduce=np.mean) -> dict:
+    """`{name: [N, ...]}` and `cover [N]` (indices into COVERS) -> `{"all": {name: mean,
+    "frames": N}, "<cover>": {...}}` for the covers present; `reduce` the mean (e.g.
+    `np.nanmean`), over every axis."""
+    cover = np.asarray(cover)
+    res = {}
+    for c, sel in (("all", np.ones(len(cover), bool)), *[(n, cover == i) for i, n in enumerate(COVERS)]):
+        if sel.any():
+            res[c] = {k: float(reduce(np.asarray(v)[sel])) for k, v in values.items()}
+            res[c]["frames"] = int(sel.sum())
+    return res
+
+
+def summarise_keypoints(err: dict, cover: ArrayLike, prefix: str = "") -> dict:
+    """`keypoint_errors`' output -> the flat means the training logs: `{prefix}mpjpe_px`,
+    `{prefix}pck03` and `{prefix}mpjpe_px/<cover>`."""
+    groups = per_cover(err, cover)
+    res = {f"{prefix}mpjpe_px": groups["all"]["mpjpe_px"], f"{prefix}pck03": groups["all"]["pck03"]}
+    res.update({f"{prefix}mpjpe_px/{c}": g["mpjpe_px"] for c, g in groups.items() if c != "all"})
+    return res

@@ -1,4 +1,5 @@
-"""Quick mesh pictures with OpenCV (painter's algorithm, Lambertian shading).
+"""Quick pictures with OpenCV: meshes (painter's algorithm, Lambertian shading), keypoints,
+depth images, labels and contact sheets (`tile`).
 
 Shapes: V vertices, F faces. Orthographic views of a body in SMPL's frame
 (Y up, facing +Z): `front` looks along -Z, `side` along -X, `top` down -Y.
@@ -6,6 +7,7 @@ Shapes: V vertices, F faces. Orthographic views of a body in SMPL's frame
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 _VIEWS = {
@@ -22,8 +24,6 @@ def render_mesh(vertices, faces, view: str = "front", size: int = 512, color=(18
 
     bounds: optional (centre [3], half-extent) so several pictures share a scale.
     """
-    import cv2
-
     if view not in _VIEWS:
         raise ValueError(f"view must be one of {sorted(_VIEWS)}, got {view!r}")
     v = np.asarray(vertices, np.float64)
@@ -58,8 +58,6 @@ def render_mesh(vertices, faces, view: str = "front", size: int = 512, color=(18
 
 
 def label(img: np.ndarray, text: str, color=(30, 30, 30)) -> np.ndarray:
-    import cv2
-
     out = img.copy()
     cv2.putText(out, text, (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.55, color, 1, cv2.LINE_AA)
     return out
@@ -69,8 +67,6 @@ def render_mesh_camera(vertices_cam, faces, cam_K, size: int, scale: float = 1.0
                        color=(180, 200, 230)) -> np.ndarray:
     """Perspective render of `vertices_cam [V, 3]` (camera frame, OpenCV axes) through
     `cam_K [3, 3]`, onto a `size x size` image; `scale` maps K's pixels to the image's."""
-    import cv2
-
     v = np.asarray(vertices_cam, np.float64)
     f = np.asarray(faces, np.int64)
     K = np.asarray(cam_K, np.float64)
@@ -100,8 +96,6 @@ LSP_EDGES = ((0, 1), (1, 2), (2, 12), (3, 12), (3, 4), (4, 5), (6, 7), (7, 8), (
 def heatmap_overlay(heatmaps, keypoints2d, visible, size: int) -> np.ndarray:
     """`heatmaps [H, W, K]` (max over K, colour-mapped) with the 2D skeleton of
     `keypoints2d [K, 2]` (heatmap px) drawn over it, resized to `size`."""
-    import cv2
-
     hm = np.asarray(heatmaps, np.float32).max(-1)
     H = hm.shape[0]
     img = cv2.applyColorMap(np.clip(hm * 255, 0, 255).astype(np.uint8), cv2.COLORMAP_INFERNO)
@@ -141,8 +135,6 @@ def draw_keypoints(img: np.ndarray, points: np.ndarray, color=(0, 0, 255), radiu
                    limbs: bool = True) -> np.ndarray:
     """Keypoints `[K, 2]` (px, pixel centres at integers) and the LSP limbs drawn over a copy
     of `img [H, W, 3]` uint8 (BGR)."""
-    import cv2
-
     out = np.ascontiguousarray(img.copy())
     p = np.round(np.asarray(points, np.float64) * 4).astype(np.int64)  # 2 bits of sub-pixel precision
     if limbs:
@@ -152,3 +144,13 @@ def draw_keypoints(img: np.ndarray, points: np.ndarray, color=(0, 0, 255), radiu
     for q in p:
         cv2.circle(out, tuple(map(int, q)), radius * 4, color, -1, cv2.LINE_AA, shift=2)
     return out
+
+
+def tile(tiles: list[np.ndarray], cols: int, fill: int = 255) -> np.ndarray:
+    """Images of one shape `[h, w, 3]` as a grid of `cols` columns, row by row; the last row is
+    padded with `fill`-valued tiles. The one contact-sheet layout of the project."""
+    if not tiles:
+        raise ValueError("tile: no images")
+    cols = max(1, min(cols, len(tiles)))
+    tiles = list(tiles) + [np.full_like(tiles[0], fill)] * (-len(tiles) % cols)
+    return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)

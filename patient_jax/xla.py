@@ -42,12 +42,39 @@ def compiler_options(backend: str | None = None) -> dict[str, Any] | None:
     return dict(CPU_COMPILER_OPTIONS) if backend == "cpu" else None
 
 
+class _Jitted:
+    """`jax.jit(fun, **kwargs)` made at the first call (or attribute access, e.g. `.lower`), so
+    that a module-level `jit(...)` does not start JAX's backend at import time
+    (`jax.distributed.initialize` must come first)."""
+
+    def __init__(self, fun: Callable, kwargs: dict):
+        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self.__wrapped__ = fun
+        self.__name__ = getattr(fun, "__name__", "jitted")
+        self.__doc__ = getattr(fun, "__doc__", None)
+
+    def _get(self):
+        if self._jitted is None:
+            kw = dict(self._kwargs)
+            opts = compiler_options()
+            if opts:
+                kw["compiler_options"] = {**opts, **(kw.get("compiler_options") or {})}
+            self._jitted = jax.jit(self._fun, **kw)
+        return self._jitted
+
+    def __call__(self, *args, **kwargs):
+        return self._get()(*args, **kwargs)
+
+    def __getattr__(self, name):
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(self._get(), name)
+
+
 def jit(fun: Callable, **kwargs) -> Callable:
-    """`jax.jit(fun, **kwargs)` with `compiler_options()` merged under any given ones."""
-    opts = compiler_options()
-    if opts:
-        kwargs["compiler_options"] = {**opts, **(kwargs.get("compiler_options") or {})}
-    return jax.jit(fun, **kwargs)
+    """`jax.jit(fun, **kwargs)` with `compiler_options()` merged under any given ones (made
+    when first called)."""
+    return _Jitted(fun, kwargs)
 
 
 def init_variables(model, rngs, *args, **kwargs) -> dict:

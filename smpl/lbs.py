@@ -20,7 +20,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from smpl.model import BodyModel
-from smpl.rotations import _rodrigues, axis_angle_to_matrix
+from smpl.rotations import rodrigues, axis_angle_to_matrix
 
 __all__ = ["Output", "forward", "joints", "joints_and_keypoints", "keypoint_names", "keypoints", "pose_to_matrices", "rest_joints"]
 
@@ -92,17 +92,17 @@ def rest_joints(model: BodyModel, betas: ArrayLike) -> jax.Array:
 # [3, 3, J, n], joint positions [3, J, n], vertices [n, 3, V] (planar).
 
 
-def _mat3(a: jax.Array, b: jax.Array) -> jax.Array:
+def mat3(a: jax.Array, b: jax.Array) -> jax.Array:
     """[3, 3, n] @ [3, 3, n] written out (no reduce op)."""
     return a[:, 0, None] * b[None, 0] + a[:, 1, None] * b[None, 1] + a[:, 2, None] * b[None, 2]
 
 
-def _mat3_vec(a: jax.Array, v: jax.Array) -> jax.Array:
+def mat3_vec(a: jax.Array, v: jax.Array) -> jax.Array:
     """[3, 3, ...] @ [3, ...] written out."""
     return a[:, 0] * v[0] + a[:, 1] * v[1] + a[:, 2] * v[2]
 
 
-def _chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array):
+def kinematic_chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array):
     """rot [3, 3, J, n] local rotations, j_rest [3, J, n] rest joints ->
     global rotations [3, 3, J, n] and posed joints [3, J, n].
 
@@ -122,7 +122,7 @@ def _chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array):
         g_rot, g_pos = carry
         j, p, r, d = x
         gp = g_rot[p]
-        return (g_rot.at[j].set(_mat3(gp, r)), g_pos.at[j].set(g_pos[p] + _mat3_vec(gp, d))), None
+        return (g_rot.at[j].set(mat3(gp, r)), g_pos.at[j].set(g_pos[p] + mat3_vec(gp, d))), None
 
     xs = (jnp.arange(1, J, dtype=jnp.int32), jnp.asarray(par), jnp.moveaxis(rot[:, :, 1:], 2, 0), rel)
     (g_rot, g_pos), _ = jax.lax.scan(step, (g_rot, g_pos), xs)
@@ -139,7 +139,7 @@ def _local_rotations(pose: jax.Array, num_joints: int, n: int, batch: tuple[int,
     aa = jnp.broadcast_to(pose.astype(dtype).reshape(pose.shape[:-1] + (J, 3)) if kind == "flat"
                           else pose.astype(dtype), batch + (J, 3)).reshape(n, J, 3)
     aa = jnp.transpose(aa, (2, 1, 0))  # [3, J, n]
-    r = _rodrigues(aa[0], aa[1], aa[2])
+    r = rodrigues(aa[0], aa[1], aa[2])
     return jnp.stack(r, axis=0).reshape(3, 3, J, n)
 
 
@@ -251,7 +251,7 @@ def joints(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLik
     `forward(...).joints`, at a small fraction of the cost. Arguments as in
     `forward`."""
     betas, rot, transl, batch, dtype = _prepare(model, betas, pose, transl)
-    _, pos = _chain(model.parents, rot, _rest_joints_t(model, betas))
+    _, pos = kinematic_chain(model.parents, rot, _rest_joints_t(model, betas))
     pos = jnp.transpose(pos, (2, 1, 0))  # [n, J, 3]
     if transl is not None:
         pos = pos + transl[:, None, :]
@@ -295,8 +295,8 @@ def forward(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLi
     j_dirs = jnp.einsum("jv,vcs->cjs", jreg, model.shapedirs[..., :s].astype(dtype))  # [3, J, S']
     j_rest = jnp.transpose(j_tmpl)[..., None] + jnp.einsum("cjs,ns->cjn", j_dirs, betas)
     # 5. kinematic chain; skinning transforms map rest-space points.
-    g_rot, g_pos = _chain(model.parents, rot, j_rest)
-    t_skin = g_pos - _mat3_vec(g_rot, j_rest)  # [3, J, n]
+    g_rot, g_pos = kinematic_chain(model.parents, rot, j_rest)
+    t_skin = g_pos - mat3_vec(g_rot, j_rest)  # [3, J, n]
     a = jnp.concatenate([g_rot.reshape(9, J, n), t_skin], axis=0).transpose(1, 0, 2)  # [J, 12, n]
     # Materialise the skinning loop's inputs, so that XLA does not fold their
     # producers (a strided matmul output, the chain) into it.
@@ -350,8 +350,8 @@ def joints_and_keypoints(model: BodyModel, betas: ArrayLike, pose: ArrayLike,
     betas, rot, transl, batch, dtype = _prepare(model, betas, pose, transl)
     J, n, s = model.num_joints, betas.shape[0], betas.shape[1]
     j_rest = _rest_joints_t(model, betas)
-    g_rot, g_pos = _chain(model.parents, rot, j_rest)  # [3, 3, J, n], [3, J, n]
-    t_skin = g_pos - _mat3_vec(g_rot, j_rest)
+    g_rot, g_pos = kinematic_chain(model.parents, rot, j_rest)  # [3, 3, J, n], [3, J, n]
+    t_skin = g_pos - mat3_vec(g_rot, j_rest)
     vids = np.array(sorted({v for _, _, vw in model.keypoints for v, _ in vw}), np.int64)
     if len(vids):
         vt = model.v_template[vids].astype(dtype)  # [Q, 3]

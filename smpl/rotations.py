@@ -61,7 +61,7 @@ def skew(v: ArrayLike) -> jax.Array:
     return jnp.stack([o, -z, y, z, o, -x, -y, x, o], axis=-1).reshape(v.shape[:-1] + (3, 3))
 
 
-def _rodrigues(x: jax.Array, y: jax.Array, z: jax.Array) -> list[jax.Array]:
+def rodrigues(x: jax.Array, y: jax.Array, z: jax.Array) -> list[jax.Array]:
     """The 9 entries (row-major) of the rotation for axis-angle components x, y, z."""
     t2 = x * x + y * y + z * z
     small = t2 < _SMALL_SQ
@@ -86,7 +86,7 @@ def axis_angle_to_matrix(aa: ArrayLike) -> jax.Array:
     """
     aa = _as_float(aa)
     _check_last(aa, (3,), "axis_angle_to_matrix")
-    r = _rodrigues(aa[..., 0], aa[..., 1], aa[..., 2])
+    r = rodrigues(aa[..., 0], aa[..., 1], aa[..., 2])
     return jnp.stack(r, axis=-1).reshape(aa.shape[:-1] + (3, 3))
 
 

@@ -1,22 +1,36 @@
-"""Helpers of the experiment tests (test_experiments_*.py): load a script as a module,
-read metrics.jsonl, check a run's outputs, check that a loss falls."""
+"""Helpers of the experiment tests (test_experiments_*.py): the library module behind an
+experiment script, read metrics.jsonl, check a run's outputs, check that a loss falls."""
 
-import importlib.util
+import importlib
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 
-EXP = Path(__file__).resolve().parent.parent / "experiments"
+from patient_jax.train import experiment
+
+# experiments/<script>.py -> its training task (patient_jax.train.tasks) or library module
+TASKS = {"pretrain_simsiam": "simsiam", "train_keypoints": "keypoints", "train_fusion": "fusion",
+         "train_regressor": "regressor"}
+LIBRARY = {"evaluate": "patient_jax.evaluate.paper", "reproduce": "patient_jax.app.reproduce"}
+
+
+class _Task:
+    """A training task's module, and `main(argv)`: what `experiments/<script>.py` runs."""
+
+    def __init__(self, name):
+        self._name, self._mod = name, experiment.task_module(name)
+
+    def __getattr__(self, key):
+        return getattr(self._mod, key)
+
+    def main(self, argv=None):
+        return experiment.main(self._name, argv)
 
 
 def script(name):
-    spec = importlib.util.spec_from_file_location(f"exp_{name}", EXP / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod  # dataclasses look their module up
-    spec.loader.exec_module(mod)
-    return mod
+    """What `experiments/<name>.py` calls, by module name (nothing is loaded by path)."""
+    return _Task(TASKS[name]) if name in TASKS else importlib.import_module(LIBRARY[name])
 
 
 def rows(workdir):

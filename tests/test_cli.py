@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from patient_jax.cli import main
+from patient_jax.app.cli import main
 
 
 def test_demo_writes_meshes_and_summary(tmp_path, small_model):
@@ -33,7 +33,7 @@ def test_synth_slp_argument_errors(tmp_path, capsys):
 
 
 def test_synth_slp_subject_ranges():
-    from patient_jax.cli import parse_subjects
+    from data_synth.slp_layout import parse_subjects
 
     assert parse_subjects("3") == [1, 2, 3]
     assert parse_subjects("91-102") == list(range(91, 103))

@@ -20,8 +20,8 @@ import data_synth as ds
 import smpl
 from patient_jax import models as M
 from patient_jax.datasets import crop_example
-from patient_jax.input_pipeline import input_to_heatmap
-from patient_jax.losses import camera_frame_targets, fit_weak_perspective, weak_perspective
+from patient_jax.geometry.camera import input_to_heatmap
+from patient_jax.train.losses import camera_frame_targets, fit_weak_perspective, weak_perspective
 from smpl import rotations as R
 
 # SMPL's kinematic tree, written out (REFERENCE.md), not taken from the code under test
@@ -220,7 +220,7 @@ def test_camera_frame_target_reproduces_the_pairs_keypoints(small_model_with_key
 def test_augmentation_moves_pixels_and_joints_together(rng):
     """A blob drawn at joint 0 ends where the augmented joint 0 says (its left/right twin, joint 5,
     after a flip), for rotations, scales and flips, in RGB (bilinear) and depth (nearest)."""
-    from patient_jax.input_pipeline import AugConfig, augment_keypoints
+    from patient_jax.data.augment import AugConfig, augment_keypoints
 
     S = 96
     g = np.arange(S, dtype=np.float64)

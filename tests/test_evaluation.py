@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from patient_jax.datasets import joint_depths
-from patient_jax.evaluation import JOINT_NAMES, fuse, keypoint_table, oracle_scores, pixels_to_cm
+from data_synth.slp_layout import KEYPOINT_NAMES as JOINT_NAMES
+from patient_jax.evaluate.keypoints import fuse, keypoint_table, oracle_scores, pixels_to_cm
 
 
 def test_joint_depths_median_of_the_valid_window():
@@ -58,7 +59,7 @@ def test_keypoint_table_against_numpy_means():
     assert "cover1" not in t["mpjpe"]  # no cover1 example
     np.testing.assert_allclose(t["pck"]["cover2"], hits[cover == 2].mean())
     assert list(t["pck_joint"]) == list(JOINT_NAMES)
-    np.testing.assert_allclose(t["pck_joint"]["Head"], hits[:, 13].mean())
+    np.testing.assert_allclose(t["pck_joint"]["Head_top"], hits[:, 13].mean())
     # evaluate --visible-only: joints not flagged visible are NaN in errors and hits, and left out
     vis = rng.uniform(size=(9, 14)) > 0.25
     ev, hv = np.where(vis, e, np.nan), np.where(vis, hits, np.nan)
@@ -84,29 +85,21 @@ def test_helpers_reject_bad_input():
         fuse(h, h, np.array([0.5, np.nan, 0.2]))
 
 
-def _evaluate_script():
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from experiment_checks import script
-
-    return script("evaluate")
-
-
 def test_mesh_picture_cameras_against_the_crop_maps():
     """evaluate.py's cameras for the mesh pictures, against the maps written out step by step:
     a depth-camera point through K and the crop convention p = (x - x0) * S / side - 0.5,
     and a pelvis-relative point through the weak perspective s * (X_xy + t) on the pairs'
     h-px crop, back to the frame, then into the depth crop."""
-    ev = _evaluate_script()
+    from patient_jax.evaluate import paper as ev
+    from patient_jax.geometry.camera import crop_K
+
     rs = np.random.default_rng(0)
     K = np.array([[367.8, 0, 208.1], [0, 367.8, 259.7], [0, 0, 1]])
     box, S = np.array([120.0, 80.0, 300.0]), 64
     X = rs.normal(0, 0.3, (20, 3)) + [0, 0, 2.2]
     uv = X[:, :2] / X[:, 2:] * 367.8 + [208.1, 259.7]
     want = (uv - box[:2]) * S / box[2] - 0.5
-    p = X @ ev._crop_K(K, box, S).T
+    p = X @ crop_K(K, box, S).T
     np.testing.assert_allclose(p[:, :2] / p[:, 2:], want, atol=1e-9)
 
     cam, h, pair_box = np.array([0.9, 0.05, -0.1]), 64, np.array([100.0, 60.0, 350.0])
@@ -114,6 +107,6 @@ def test_mesh_picture_cameras_against_the_crop_maps():
     hm = (cam[0] * (Xr[:, :2] + cam[1:]) + 1) / 2 * h - 0.5  # losses.weak_perspective, by hand
     frame = (hm + 0.5) * pair_box[2] / h + pair_box[:2]  # crop_heatmaps' map, inverted
     want = (frame - box[:2]) * S / box[2] - 0.5
-    Kw, t = ev._weak_K(cam, pair_box, h, box, S, focal=1e8)
+    Kw, t = ev.weak_K(cam, pair_box, h, box, S, focal=1e8)
     q = (Xr + t) @ Kw.T
     np.testing.assert_allclose(q[:, :2] / q[:, 2:], want, atol=1e-4)

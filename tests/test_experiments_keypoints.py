@@ -18,8 +18,7 @@ import smpl
 from data_synth import scene as S
 from data_synth.slp import write_slp
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script  # noqa: E402
+from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
 
 
 @pytest.fixture(scope="module")
@@ -164,8 +163,9 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
     `load_pretrained(path)`, predicting a rendered frame; `patient-jax predict` writes its files."""
     import cv2
 
-    from patient_jax import cli, load_pretrained, predict
-    from patient_jax.inference import SLP_DEPTH_K
+    from patient_jax import load_pretrained, predict
+    from patient_jax.app import cli
+    from data_synth.slp_layout import DEPTH_K as SLP_DEPTH_K
 
     kp = keypoint_runs[0]
     from smpl.testing import random_model
@@ -207,7 +207,7 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
     img = cv2.imread(str(od / "overlay.png"))
     assert img is not None and img.shape == (512, 2 * 424, 3) and img.std() > 5
     # the same frame from files: --rgb and --depth (16-bit PNG, mm), --intrinsics as text
-    from patient_jax.frames import slp_rgbd
+    from patient_jax.data.frames import slp_rgbd
 
     rgbd, K, _ = slp_rgbd(slp_root, 91, 1, "cover1")
     cv2.imwrite(str(tmp_path / "rgb.png"), np.round(rgbd[..., 2::-1] * 255).astype(np.uint8))

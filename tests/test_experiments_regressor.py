@@ -10,8 +10,7 @@ import pytest
 
 import smpl
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script  # noqa: E402
+from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
 
 
 @pytest.fixture(scope="module")
@@ -96,7 +95,7 @@ def test_regressor_losses_against_numpy(small_model, small_arrays, rng):
     from scipy.spatial.transform import Rotation
 
     from numpy_smpl import smpl_forward as numpy_forward
-    from patient_jax.losses import regressor_losses, weak_perspective
+    from patient_jax.train.losses import regressor_losses, weak_perspective
 
     B = 3
     rot_p = Rotation.random(B * 24, random_state=1).as_matrix().reshape(B, 24, 3, 3).astype(np.float32)

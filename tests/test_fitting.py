@@ -1,4 +1,4 @@
-"""`patient_jax.fitting.refine`: recovery on a noiseless synthetic frame, its terms, its errors.
+"""`patient_jax.refine` (`infer.fitting`): recovery on a noiseless synthetic frame, its terms, its errors.
 
 The frame is made here: the open body lying supine on a flat mattress under a camera looking
 straight down (half SLP's resolution), its depth rasterized (`data_synth.render`) over the
@@ -15,8 +15,9 @@ from scipy.ndimage import minimum_filter
 import smpl
 from data_synth import render
 from data_synth.poses import euler_to_matrix
-from patient_jax import fitting as F
-from patient_jax.inference import Prediction, keypoint_box
+from patient_jax.infer import fitting as F
+from patient_jax.geometry.camera import keypoint_box
+from patient_jax.infer.types import Prediction
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 H, W = 256, 212

@@ -10,10 +10,13 @@ import jax
 import numpy as np
 import pytest
 
-from patient_jax import inference as I
+from data_synth.slp_layout import DEPTH_K
+from patient_jax import infer as I
+from patient_jax.geometry.camera import crop_frames, keypoint_box
+from patient_jax.infer import pipeline
 
 H, W = 512, 424
-K = I.SLP_DEPTH_K
+K = DEPTH_K
 
 
 def scene(patient=True, tilt=0.0):
@@ -64,13 +67,13 @@ def test_crop_frames_matches_opencv():
     s = S / box[2]
     A = np.array([[s, 0, -box[0] * s - 0.5], [0, s, -box[1] * s - 0.5]])
     want = cv2.warpAffine(img, A, (S, S), flags=cv2.INTER_LINEAR)
-    got = np.asarray(I.crop_frames(img, box, S, 1))
+    got = np.asarray(crop_frames(img, box, S, 1))
     np.testing.assert_allclose(got[1:-1, 1:-1], want[1:-1, 1:-1], atol=2e-3)
     want_d = cv2.warpAffine(depth, A, (S, S), flags=cv2.INTER_NEAREST)
-    got_d = np.asarray(I.crop_frames(depth[..., None], box, S, 0))[..., 0]
+    got_d = np.asarray(crop_frames(depth[..., None], box, S, 0))[..., 0]
     assert np.mean(got_d == want_d) > 0.99
     # outside the frame: zeros
-    far = np.asarray(I.crop_frames(img, np.array([-500.0, -500.0, 100.0]), 8, 1))
+    far = np.asarray(crop_frames(img, np.array([-500.0, -500.0, 100.0]), 8, 1))
     assert np.all(far == 0)
 
 
@@ -80,7 +83,7 @@ def test_keypoint_box_is_the_crops_box():
     kp = np.array([[100.0, 50.0], [180.0, 400.0], [150.0, 200.0]], np.float32)
     want = crop_example({"joints": kp, "visible": np.ones(3), "subject": 1, "frame": 1, "cover": "uncover"},
                         64)["box"]
-    np.testing.assert_allclose(np.asarray(I.keypoint_box(kp, 1.2)), want, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(keypoint_box(kp, 1.2)), want, rtol=1e-6)
 
 
 @pytest.fixture(scope="module")
@@ -142,12 +145,12 @@ def test_predict_rejects_bad_input(tiny):
 def test_predict_batch_agrees_with_single_frames_and_compiles_once(tiny):
     a, b = frame(), frame(patient=False)
     b[..., :3] = 0.3
-    n0 = I.TRACES["predict"]
+    n0 = pipeline.TRACES["predict"]
     one = I.predict(tiny, a)
     I.predict(tiny, a * np.array([1, 1, 1, 1], np.float32))  # a second call of the same shape: no retrace
-    assert I.TRACES["predict"] == n0 + 1
+    assert pipeline.TRACES["predict"] == n0 + 1
     both = I.predict(tiny, np.stack([a, b]), np.stack([K, K]))
-    assert I.TRACES["predict"] == n0 + 2
+    assert pipeline.TRACES["predict"] == n0 + 2
     for name in ("keypoints", "score", "vertices", "transl", "box", "confidence"):
         np.testing.assert_allclose(np.asarray(getattr(both, name))[0], np.asarray(getattr(one, name)), rtol=1e-4,
                                    atol=1e-4, err_msg=name)

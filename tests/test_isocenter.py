@@ -158,7 +158,7 @@ def test_parts_of_the_open_body_lie_in_order_and_isocenter_errors():
     assert mids["pelvis"] > mids["abdomen"] > mids["thorax"] > mids["head"]  # feet -> head is +z -> -z
     r = I.measure(body, v + shift, np.asarray(o.joints) + shift, table, "head")
     assert 0.15 < float(r.thickness) < 0.3  # a head lying on its back
-    from patient_jax.inference import Prediction
+    from patient_jax.infer.types import Prediction
 
     with pytest.raises(ValueError, match="unknown body part"):
         I.measure(body, v, np.asarray(o.joints), table, "knee")

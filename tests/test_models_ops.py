@@ -177,7 +177,7 @@ def test_heatmap_cross_entropy_against_numpy_and_the_softmax_head():
     import jax.numpy as jnp
 
     from patient_jax import models as M
-    from patient_jax.losses import heatmap_cross_entropy
+    from patient_jax.train.losses import heatmap_cross_entropy
 
     rng = np.random.default_rng(1)
     z = rng.normal(size=(2, 5, 6, 3)).astype(np.float32)

@@ -118,7 +118,7 @@ def test_normals_point_outwards(model, mean_body):
 
 def test_posing_keeps_the_mesh_intact(model):
     """No torn or exploded geometry at elbows, knees, shoulders and hips in normal poses."""
-    from patient_jax.cli import lying_pose
+    from data_synth.poses import lying_pose
 
     poses = np.zeros((4, 24, 3))
     poses[0] = lying_pose()
@@ -229,7 +229,7 @@ def test_build_errors(tmp_path):
 def test_body_command_writes_pictures_and_meshes(tmp_path):
     import cv2
 
-    from patient_jax.cli import main
+    from patient_jax.app.cli import main
 
     assert main(["body", "--out", str(tmp_path), "--size", "128"]) == 0
     for name in ("mean_front", "mean_side", "beta0+2_front", "beta2-2_side", "tpose_front", "lying_top"):

@@ -11,7 +11,8 @@ import cv2
 import numpy as np
 import pytest
 
-from patient_jax import inference as I
+from patient_jax import infer as I
+from patient_jax.infer import pipeline
 
 SUBJECTS = [95, 96, 97, 98]
 BATCH = 4  # the uncovered frames: one predict call
@@ -57,10 +58,10 @@ def test_shipped_weights_find_and_pose_uncovered_patients(quick, shipped):
     out, _ = quick
     exs, x, K = _uncovered(out)
     assert len(exs) == BATCH
-    n0 = I.TRACES["predict"]
+    n0 = pipeline.TRACES["predict"]
     p = I.predict(shipped, x, K)
     I.predict(shipped, x, K)
-    assert I.TRACES["predict"] == n0 + 1  # one compile for the shape
+    assert pipeline.TRACES["predict"] == n0 + 1  # one compile for the shape
     gt = np.stack([e["joints"] for e in exs])
     err = np.linalg.norm(np.asarray(p.keypoints) - gt, axis=-1)  # [B, 14] px
     torso = np.linalg.norm(gt[:, 8] - gt[:, 3], axis=-1)  # R_Shoulder - L_Hip

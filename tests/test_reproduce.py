@@ -4,8 +4,7 @@ steps, stops at a failing one, goes on from there when run again, and writes the
 import sys
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from experiment_checks import script  # noqa: E402
+from experiment_checks import script
 
 
 def _sets(step):

@@ -240,7 +240,7 @@ def test_official_smpl_layout_file_and_cli_grid(tmp_path):
 
     import cv2
 
-    from patient_jax.cli import main
+    from patient_jax.app.cli import main
     from smpl.testing import random_model
 
     path = smpl.save_pkl(random_model(seed=5), tmp_path / "SMPL_NEUTRAL.pkl")

@@ -18,11 +18,10 @@ import optax
 import pytest
 
 from patient_jax import training
-from patient_jax.config import TrainConfig, apply_overrides
+from patient_jax.train.config import TrainConfig, apply_overrides
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-import tiny_task  # noqa: E402
+import tiny_task
 
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(HERE.parent)}
 
@@ -257,7 +256,7 @@ def test_set_overrides_and_their_errors():
 
 
 def test_epoch_order_visits_each_example_once_an_epoch_and_shards_agree():
-    from patient_jax.input_pipeline import ArraySource, EpochOrder
+    from patient_jax.data.pipeline import ArraySource, EpochOrder
 
     order = EpochOrder(10, 3, seed=4)  # 3 steps an epoch, one example dropped each epoch
     assert order.position(0) == {"epoch": 0, "example": 0} and order.position(4) == {"epoch": 1, "example": 3}

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from patient_jax import training
-from patient_jax.config import TrainConfig, apply_overrides
+from patient_jax.train.config import TrainConfig, apply_overrides
 
 
 @dataclasses.dataclass(frozen=True)

@@ -4,7 +4,7 @@ measured in the same run.
     python experiments/benchmarks/bench_compile.py [--batch 16] [--out out/bench_compile]
 
 Cases (each compiled fresh, `jit(...).lower(...).compile()` timed, median of --reps):
-1. The SMPL kinematic chain and its gradient (`smpl.lbs._chain`, a `lax.scan` over the
+1. The SMPL kinematic chain and its gradient (`smpl.lbs.kinematic_chain`, a `lax.scan` over the
    joints) against the chain unrolled joint by joint (the form before; defined here).
    Also the run time of the gradient at --batch, the two alternating.
 2. The gradient of `smpl.joints_and_keypoints` (what the regressor's loss differentiates).
@@ -39,8 +39,8 @@ def unrolled_chain(parents, rot, j_rest):
     g_rot, g_pos = [rot[:, :, 0]], [j_rest[:, 0]]
     for j in range(1, len(parents)):
         p = parents[j]
-        g_rot.append(lbs._mat3(g_rot[p], rot[:, :, j]))
-        g_pos.append(g_pos[p] + lbs._mat3_vec(g_rot[p], j_rest[:, j] - j_rest[:, p]))
+        g_rot.append(lbs.mat3(g_rot[p], rot[:, :, j]))
+        g_pos.append(g_pos[p] + lbs.mat3_vec(g_rot[p], j_rest[:, j] - j_rest[:, p]))
     return jnp.stack(g_rot, axis=2), jnp.stack(g_pos, axis=1)
 
 
@@ -85,11 +85,11 @@ def main(argv=None) -> int:
 
     rows = []
     for name, f_new, f_old in (
-            ("chain forward", loss(lbs._chain), loss(unrolled_chain)),
-            ("chain gradient", jax.grad(loss(lbs._chain), (0, 1)), jax.grad(loss(unrolled_chain), (0, 1)))):
+            ("chain forward", loss(lbs.kinematic_chain), loss(unrolled_chain)),
+            ("chain gradient", jax.grad(loss(lbs.kinematic_chain), (0, 1)), jax.grad(loss(unrolled_chain), (0, 1)))):
         new, old = compile_s(f_new, rot, jr, reps=reps), compile_s(f_old, rot, jr, reps=reps)
         rows.append((name, new, old))
-    g_new, g_old = (jax.jit(jax.grad(loss(c), (0, 1))) for c in (lbs._chain, unrolled_chain))
+    g_new, g_old = (jax.jit(jax.grad(loss(c), (0, 1))) for c in (lbs.kinematic_chain, unrolled_chain))
     run_new, run_old = run_ms([g_new, g_old], (rot, jr), reps=30)
     res["chain_gradient_run_ms"] = {"new": run_new, "old": run_old, "ratio": run_new / run_old}
 

@@ -84,7 +84,7 @@ def frames(batch: int):
 def jax_cases(reps: int) -> dict:
     import jax
 
-    from patient_jax import inference as I
+    from patient_jax import infer as I  # after the peers' subprocess is started
 
     out = {}
     shipped = I.load_pretrained() if I.PRETRAINED["synthetic-small"].is_file() else None

@@ -17,27 +17,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import importlib.util
 import json
-import sys
 import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+import jax
 
-import jax  # noqa: E402
-
-from patient_jax import training  # noqa: E402
-
-
-def _script(name):
-    spec = importlib.util.spec_from_file_location(f"exp_{name}", ROOT / "experiments" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
+from patient_jax import training
+from patient_jax.train.experiment import task_module
 
 
 def bench(name, mod, overrides, steps, workdir):
@@ -97,16 +85,16 @@ def main(argv=None):
     print(f"jax {jax.__version__}, {jax.device_count()} {jax.devices()[0].platform} device(s); "
           f"{a.steps} timed steps each", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        plan = {"simsiam": ("pretrain_simsiam", {"data_root": a.data_root}),
-                "keypoints": ("train_keypoints", {"data_root": a.data_root, "modality": "depth"}),
-                "fusion": ("train_fusion", {"rgb_run": a.rgb_run, "depth_run": a.depth_run}),
-                "regressor": ("train_regressor", {})}
+        plan = {"simsiam": {"data_root": a.data_root},
+                "keypoints": {"data_root": a.data_root, "modality": "depth"},
+                "fusion": {"rgb_run": a.rgb_run, "depth_run": a.depth_run},
+                "regressor": {}}
         for name in a.only.split(","):
-            script, over = plan[name]
+            over = plan[name]
             if name == "fusion" and not (Path(a.rgb_run) / "checkpoints").is_dir():
                 print(f"{name:18s} skipped: no trained detectors at {a.rgb_run}, {a.depth_run}")
                 continue
-            results.append(bench(name, _script(script), over, a.steps, Path(tmp) / name))
+            results.append(bench(name, task_module(name), over, a.steps, Path(tmp) / name))
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(results, indent=2))

@@ -21,9 +21,10 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
-__all__ = ["decode_heatmaps", "heatmap_to_image", "gaussian_blur"]
+__all__ = ["decode_heatmaps", "heatmap_to_image", "gaussian_blur", "decode_to_frame", "decode_keypoints"]
 
 
 def _blur_matrix(n: int, sigma: float, dtype) -> jax.Array:
@@ -108,3 +109,18 @@ def heatmap_to_image(coords: ArrayLike, box: ArrayLike, heatmap_size: int | tupl
     hw = (heatmap_size, heatmap_size) if isinstance(heatmap_size, int) else tuple(heatmap_size)
     scale = box[..., None, 2:3] / jnp.asarray([hw[1], hw[0]], coords.dtype)
     return (coords + 0.5) * scale + box[..., None, :2]
+
+
+@jax.jit
+def decode_to_frame(heatmaps: ArrayLike, box: ArrayLike) -> tuple[jax.Array, jax.Array]:
+    """`heatmaps [N, h, h, K]`, crop boxes `box [N, 3]` -> keypoints `[N, K, 2]` (image px, DARK),
+    confidence `[N, K]`."""
+    xy, conf = decode_heatmaps(heatmaps, "dark")
+    return heatmap_to_image(xy, box, heatmaps.shape[1]), conf
+
+
+def decode_keypoints(heatmaps: np.ndarray, box: np.ndarray, batch: int = 256) -> np.ndarray:
+    """`decode_to_frame` over `heatmaps [N, h, h, K]` in chunks of `batch`: keypoints `[N, K, 2]`."""
+    out = [decode_to_frame(jnp.asarray(heatmaps[i:i + batch]), jnp.asarray(box[i:i + batch]))[0]
+           for i in range(0, len(heatmaps), batch)]
+    return np.concatenate([np.asarray(o) for o in out])

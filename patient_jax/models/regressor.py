@@ -33,7 +33,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle, matrix_to_rot6d, rot6d_to_matrix
-from patient_jax.models.resnet import ResNet18
+from patient_jax.models.resnet import ResNet18, ResNetTiny
 
 __all__ = ["MeshRegressor", "MeshRegressorTiny", "weak_perspective_to_translation", "default_init_pose"]
 
@@ -118,15 +118,22 @@ class MeshRegressor(nn.Module):
 def MeshRegressorSmall(**kw) -> MeshRegressor:
     """The shipped weights' regressor: a half-width ResNet-18 trunk (widths 32-256) and 512
     hidden units, 3.4 M parameters against the full one's 13 M."""
-    from patient_jax.models.resnet import ResNet18
-
     dtype = kw.get("dtype", jnp.float32)
     return MeshRegressor(backbone=ResNet18(width=32, dtype=dtype), hidden=kw.pop("hidden", 512), **kw)
 
 
 def MeshRegressorTiny(**kw) -> MeshRegressor:
     """A small regressor for tests (tiny ResNet trunk, 64 hidden units)."""
-    from patient_jax.models.resnet import ResNetTiny
-
     dtype = kw.get("dtype", jnp.float32)
     return MeshRegressor(backbone=ResNetTiny(dtype=dtype), hidden=kw.pop("hidden", 64), **kw)
+
+
+REGRESSOR_ARCHS = {"resnet18": MeshRegressor, "small": MeshRegressorSmall, "tiny": MeshRegressorTiny}
+
+
+def regressor(arch: str = "resnet18", **kw) -> MeshRegressor:
+    """The mesh regressor by its architecture name (`REGRESSOR_ARCHS`: "resnet18", the
+    paper's; "small", the shipped weights'; "tiny", for tests)."""
+    if arch not in REGRESSOR_ARCHS:
+        raise ValueError(f"regressor: arch must be one of {sorted(REGRESSOR_ARCHS)}, got {arch!r}")
+    return REGRESSOR_ARCHS[arch](**kw)

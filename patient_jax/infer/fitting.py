@@ -33,8 +33,8 @@ The objective, every term a mean weighted in `RefineConfig`:
   worse (uncovered absolute MPJPE 78.7 -> 87.8 mm at weight 0.1; the single lowest vertex
   drags the pose), though it lowered the cover2 abdomen error (46.2 -> 31.6 mm).
 
-The table plane is `predict`'s own mattress fit of the depth frame (`inference.mattress_plane`)
-unless a calibrated `isocenter.TablePlane` is given (`table=`); under a blanket that covers
+The table plane is `predict`'s own mattress fit of the depth frame (`geometry.mattress_plane`)
+unless a calibrated `geometry.TablePlane` is given (`table=`); under a blanket that covers
 the mattress the frame's own fit is the blanket's top.
 """
 
@@ -50,8 +50,9 @@ import optax
 from jax.typing import ArrayLike
 
 import smpl
-from patient_jax.inference import (PredictConfig, PredictParams, Prediction, _check_input, mattress_plane,
-                                   plane_in_camera)
+from data_synth.poses import joint_limits
+from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
+from patient_jax.infer.types import PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -127,8 +128,6 @@ def _euler_to_matrix(ang):
 
 
 def _limits():
-    from data_synth.poses import joint_limits
-
     return jnp.asarray(joint_limits()[1:], jnp.float32)  # [23, 3, 2]
 
 
@@ -317,7 +316,7 @@ def _start(pred: dict):
 def _data(pred: dict, rgbd, K, table, cfg: RefineConfig):
     depth = rgbd[..., 3]
     if table is None:
-        coef = mattress_plane(depth, PredictConfig())
+        coef = mattress_plane(depth, PredictConfig().plane_stride)
         normal, offset = plane_in_camera(coef, K, depth.shape)
     else:
         normal, offset = table
@@ -388,7 +387,7 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     `model`: the body model `predict` used (`params.body`; a `PredictParams` is accepted).
     `prediction`: `predict`'s output, one frame or a batch. `rgbd [H, W, 4]` / `[B, H, W, 4]`
     and `intrinsics [3, 3]` / `[B, 3, 3]` as `predict` takes them (default SLP's K). `table`:
-    an `isocenter.TablePlane` (a calibration), or a list of one per frame, for the table
+    a `geometry.TablePlane` (a calibration), or a list of one per frame, for the table
     term and the depth's table cut; default: each frame's own mattress fit.
 
     Returns `(refined, aux)`: a `Prediction` with pose, betas, transl, vertices, joints3d and
@@ -403,7 +402,7 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
         raise ValueError(f"refine: prediction must be predict's Prediction, got {type(prediction).__name__}")
     if not isinstance(config, RefineConfig):
         raise ValueError(f"refine: config must be a RefineConfig, got {type(config).__name__}")
-    x, K, batched = _check_input(rgbd, intrinsics)
+    x, K, batched = check_input(rgbd, intrinsics, "refine")
     pred = {f.name: getattr(prediction, f.name) for f in dataclasses.fields(prediction)}
     if jnp.ndim(pred["keypoints"]) == 2:
         pred = jax.tree.map(lambda a: jnp.asarray(a)[None], pred)
@@ -419,12 +418,10 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
                          f"{body.num_betas}")
     tab = None
     if table is not None:
-        from patient_jax.isocenter import TablePlane
-
         tables = list(table) if isinstance(table, (list, tuple)) else [table] * B
         if not all(isinstance(t, TablePlane) for t in tables):
-            raise ValueError(f"refine: table must be an isocenter.TablePlane or one per frame, got "
-                             f"{type(table).__name__}")
+            raise ValueError(f"refine: table must be a geometry.TablePlane (isocenter.TablePlane) or one per "
+                             f"frame, got {type(table).__name__}")
         if len(tables) != B:
             raise ValueError(f"refine: {len(tables)} tables for {B} frame(s)")
         tab = (jnp.asarray(np.stack([np.asarray(t.normal, np.float32) for t in tables])),

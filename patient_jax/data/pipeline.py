@@ -1,25 +1,20 @@
-"""Training inputs: cached SLP crops, jitted augmentation, network input normalisation,
-and the deterministic data sources the training loop reads (`patient_jax.training.DataSource`).
+"""Training inputs: cached SLP crops and the deterministic data sources the training loop
+reads (`patient_jax.train.loop.DataSource`).
 
 Letters: N examples, B batch, S crop (input) size, h heatmap size (S / 4), K = 14 joints,
 H x W depth frame.
 
-Pixel convention everywhere: pixel centres at integers; a crop box `(x0, y0, side)` in
-image px has its edge at `x0` (image px `x0` maps to crop px `-0.5`) and `side` image px
-map onto the `S` crop px (see `datasets.crop_example` and `models.heatmap_to_image`).
+The crops follow `geometry.camera`'s pixel convention.
 
-- `network_rgb(rgb01)`: `[..., 3]` in [0, 1] -> ImageNet-normalised.
-- `network_depth(depth_m)`: `[..., H, W, 1]` metres (0 = missing) -> height above the
-  crop's median surface in units of 0.25 m (`(median - d) / 0.25`), missing pixels 0.
 - `CropCache`: an `SLPDataset` split decoded, warped into the depth frame and cropped once,
   kept in memory and as an `.npz` in the workdir (no pickle).
-- `augment_keypoints(key, ex, cfg)`: rotation, scale, flip with the left/right swap, and
-  colour jitter for RGB, pure JAX (vmapped by the sources).
 - `EpochOrder`: which examples (and which per-example keys) step `t` takes: a seeded
   permutation per epoch, so that any step can be rebuilt from its number (exact resume).
-- `KeypointSource`: cached crops in that order, augmented, with Gaussian targets.
-  `DepthFrameSource`: two SimSiam views of unlabeled depth frames. `ArraySource`: plain
-  in-memory arrays (the fusion classifier's features).
+- `KeypointSource`: cached crops in that order, augmented (`data.augment`), with Gaussian
+  targets. `DepthFrameSource`: two SimSiam views of unlabeled depth frames. `ArraySource`:
+  plain in-memory arrays (the fusion classifier's features).
+- `pair_config(heatmap_size)`: the mesh regressor's synthetic pairs (`data_synth.PairConfig`), and
+  `held_out_pairs`: a regressor run's evaluation set.
 """
 
 from __future__ import annotations
@@ -28,7 +23,6 @@ import dataclasses
 import hashlib
 import json
 from concurrent.futures import ThreadPoolExecutor
-from functools import partial
 from pathlib import Path
 
 import cv2
@@ -37,21 +31,15 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from data_synth.pairs import FLIP_PAIRS, draw_heatmaps
-from data_synth.rng import Draws
-from patient_jax.datasets import COVERS, SLP_DEPTH_FOCAL, DepthFolder, SLPDataset, crop_example, joint_depths
+from data_synth.pairs import PairConfig, clean_heatmaps, draw_heatmaps, sample_pairs
+from data_synth.slp_layout import COVERS, DEPTH_FOCAL
+from patient_jax.data.augment import AugConfig, augment_depth, augment_keypoints
+from patient_jax.data.inputs import network_depth, network_rgb
+from patient_jax.data.readers import DepthFolder, SLPDataset, crop_example, joint_depths
+from patient_jax.geometry.camera import input_to_heatmap
 
-__all__ = ["IMAGENET_MEAN", "IMAGENET_STD", "network_rgb", "network_depth", "input_to_heatmap", "AugConfig",
-           "augment_keypoints", "CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource",
-           "load_depth_frames", "FLIP_PERM", "missing_data_message"]
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], np.float32)
-DEPTH_UNIT = 0.25  # metres per unit of the depth network input
-
-FLIP_PERM = np.arange(14)
-for _a, _b in FLIP_PAIRS:
-    FLIP_PERM[_a], FLIP_PERM[_b] = _b, _a
+__all__ = ["CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource", "load_depth_frames",
+           "eval_inputs", "missing_data_message", "pair_config", "held_out_pairs"]
 
 
 def missing_data_message(root) -> str:
@@ -61,90 +49,6 @@ def missing_data_message(root) -> str:
             f"or put the real SLP dataset there ({root}/danaLab/00001/..., see README), "
             f"or pass --set data_root=PATH")
 
-
-def network_rgb(rgb01: jax.Array) -> jax.Array:
-    """`[..., 3]` RGB in [0, 1] -> ImageNet-normalised float32."""
-    return (jnp.asarray(rgb01, jnp.float32) - IMAGENET_MEAN) / IMAGENET_STD
-
-
-def network_depth(depth: jax.Array) -> jax.Array:
-    """`[B, H, W, 1]` depth in metres (0 = missing) -> `(median - d) / 0.25` over each image's
-    valid pixels (height above the median surface), 0 where missing."""
-    d = jnp.asarray(depth, jnp.float32)
-    valid = d > 0
-    med = jnp.nanmedian(jnp.where(valid, d, jnp.nan), axis=(1, 2, 3), keepdims=True)
-    med = jnp.where(jnp.isfinite(med), med, 0.0)
-    return jnp.where(valid, (med - d) / DEPTH_UNIT, 0.0)
-
-
-def input_to_heatmap(xy, input_size: int, heatmap_size: int):
-    """Crop (input) px -> heatmap px (both with pixel centres at integers)."""
-    r = heatmap_size / input_size
-    return (xy + 0.5) * r - 0.5
-
-
-# --------------------------------------------------------------------------- augmentation
-
-@dataclasses.dataclass(frozen=True)
-class AugConfig:
-    rotation: float = 30.0  # degrees, uniform +-
-    rotation_prob: float = 0.6
-    scale: float = 0.25  # zoom factor in [1 - s, 1 + s]
-    flip_prob: float = 0.5
-    brightness: float = 0.3  # RGB only: factors in [1 - x, 1 + x]
-    contrast: float = 0.3
-    saturation: float = 0.3
-    enabled: bool = True
-
-
-def _warp(img, m_inv, order):
-    """img [S, S, C] sampled at m_inv @ (x, y, 1) for every output pixel (zeros outside)."""
-    S = img.shape[0]
-    g = jnp.arange(S, dtype=jnp.float32)
-    yy, xx = jnp.meshgrid(g, g, indexing="ij")
-    sx = m_inv[0, 0] * xx + m_inv[0, 1] * yy + m_inv[0, 2]
-    sy = m_inv[1, 0] * xx + m_inv[1, 1] * yy + m_inv[1, 2]
-    f = partial(jax.scipy.ndimage.map_coordinates, coordinates=[sy, sx], order=order, mode="constant", cval=0.0)
-    return jnp.stack([f(img[..., c]) for c in range(img.shape[-1])], -1)
-
-
-def augment_keypoints(key: jax.Array, ex: dict, cfg: AugConfig) -> dict:
-    """One cached crop `{"image" [S, S, C], "joints" [K, 2] (crop px), "visible" [K]}` -> augmented.
-    RGB (C = 3, values in [0, 1]) is resampled bilinearly and colour-jittered; depth (C = 1)
-    by nearest neighbour, so missing pixels stay missing."""
-    img, xy, vis = ex["image"], ex["joints"], ex["visible"]
-    if not cfg.enabled:
-        return ex
-    S = img.shape[0]
-    d = Draws(key, 7)  # one threefry call for every draw (data_synth.rng)
-    ang = jnp.where(d.bernoulli(cfg.rotation_prob), d.uniform((), -cfg.rotation, cfg.rotation), 0.0) * jnp.pi / 180
-    sc = d.uniform((), 1 - cfg.scale, 1 + cfg.scale)
-    flip = d.bernoulli(cfg.flip_prob)
-    c = (S - 1) / 2.0
-    ca, sa = jnp.cos(ang) * sc, jnp.sin(ang) * sc
-    # forward map (crop px -> augmented px): flip, then rotate and scale about the centre
-    fx = jnp.where(flip, -1.0, 1.0)
-    A = jnp.array([[ca * fx, -sa, 0.0], [sa * fx, ca, 0.0], [0.0, 0.0, 1.0]])
-    T = jnp.array([[1.0, 0, c], [0, 1.0, c], [0, 0, 1.0]]) @ A @ jnp.array([[1.0, 0, -c], [0, 1.0, -c], [0, 0, 1.0]])
-    m_inv = jnp.linalg.inv(T)
-    order = 1 if img.shape[-1] == 3 else 0
-    out = _warp(img.astype(jnp.float32), m_inv, order)
-    xy2 = xy @ T[:2, :2].T + T[:2, 2]
-    perm = jnp.asarray(FLIP_PERM)
-    xy2 = jnp.where(flip, xy2[perm], xy2)
-    vis2 = jnp.where(flip, vis[perm], vis)
-    if img.shape[-1] == 3:
-        b = d.uniform((), 1 - cfg.brightness, 1 + cfg.brightness)
-        ct = d.uniform((), 1 - cfg.contrast, 1 + cfg.contrast)
-        st = d.uniform((), 1 - cfg.saturation, 1 + cfg.saturation)
-        grey = jnp.mean(out, -1, keepdims=True)
-        out = grey + (out - grey) * st
-        out = (out - out.mean()) * ct + out.mean()
-        out = jnp.clip(out * b, 0.0, 1.0)
-    return {**ex, "image": out, "joints": xy2, "visible": vis2}
-
-
-# --------------------------------------------------------------------------- SLP crops
 
 class CropCache:
     """The crops of an `SLPDataset` selection, decoded once.
@@ -184,7 +88,7 @@ class CropCache:
             c = crop_example(ex, size, padding)
             rgb = np.clip(np.round(c["rgb"] * 255.0), 0, 255).astype(np.uint8)
             ext = ex.get("extras") or {}
-            focal = float(ext["depth_K"][0, 0]) if "depth_K" in ext else SLP_DEPTH_FOCAL
+            focal = float(ext["depth_K"][0, 0]) if "depth_K" in ext else DEPTH_FOCAL
             return dict(rgb=rgb, depth=c["depth"].astype(np.float32), joints=c["joints"],
                         joints_frame=ex["joints"].astype(np.float32), visible=c["visible"].astype(np.float32),
                         box=c["box"], cover=c["cover"], subject=c["subject"], frame=c["frame"],
@@ -341,8 +245,6 @@ def eval_inputs(cache: CropCache, modality: str) -> np.ndarray:
     return np.concatenate([np.asarray(network_depth(a["depth"][i:i + 256])) for i in range(0, len(a["depth"]), 256)])
 
 
-# --------------------------------------------------------------------------- unlabeled depth
-
 def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed: int = 0, progress: bool = True,
                       split: str = "train") -> np.ndarray:
     """Unlabeled depth frames `[N, H, W]` metres, resized (nearest) to `size = (H, W)`: a
@@ -378,8 +280,6 @@ class DepthFrameSource:
     `[b, S, S, 1]` (network input). Deterministic by step like `KeypointSource`."""
 
     def __init__(self, frames: np.ndarray, batch_size: int, aug_cfg, seed: int = 0):
-        from patient_jax.models.simsiam import augment_depth
-
         self.frames, self.B = frames, batch_size
         self.n = len(frames)
         self.order = EpochOrder(self.n, batch_size, seed, what="depth frames")
@@ -395,3 +295,24 @@ class DepthFrameSource:
 
     def batch(self, step: int, lo: int, hi: int) -> dict:
         return jax.device_get(self._fn(self.order.keys(step, lo, hi), self.frames[self.order.indices(step, lo, hi)]))
+
+
+def pair_config(heatmap_size: int = 64, clean: bool = False) -> PairConfig:
+    """The mesh regressor's synthetic pairs at `heatmap_size` (Gaussians of width 2 and a
+    keypoint jitter of 2 px at 64, scaled). `clean`: heatmaps of the exact keypoints (no
+    jitter, dropout, swaps or outliers; the held-out sets and `augment=false`)."""
+    c = PairConfig(heatmap_size=heatmap_size, input_size=heatmap_size * 4, sigma=2.0 * heatmap_size / 64,
+                   jitter_px=2.0 * heatmap_size / 64)
+    if clean:
+        c = dataclasses.replace(c, jitter_px=0.0, dropout_prob=0.0, swap_prob=0.0, outlier_prob=0.0,
+                                amplitude_range=(1.0, 1.0), sigma_range=(1.0, 1.0))
+    return c
+
+
+def held_out_pairs(body, heatmap_size: int, seed: int, n: int, chunk: int) -> dict:
+    """A regressor run's held-out set: `n` pairs of key `seed` through the training stream's
+    compiled sampler (`chunk` its batch size); `heatmaps` with the training augmentation,
+    `clean_heatmaps` drawn from the exact keypoints (what the clean config samples)."""
+    test = sample_pairs(jax.random.PRNGKey(seed), body, pair_config(heatmap_size), n, chunk=chunk)
+    test["clean_heatmaps"] = np.asarray(clean_heatmaps(test, pair_config(heatmap_size)))
+    return test

@@ -2,6 +2,7 @@
 
     python experiments/<name>.py --config smoke|cpu|paper --workdir DIR [--set key=value ...]
         [--coordinator HOST:PORT --num-processes N --process-id I] [--no-progress]
+    python -m patient_jax.train <task> ...           the same, from an installed package
 
 `run(get_config, build_task, argv)` parses, applies the overrides, initialises
 `jax.distributed` when asked (flags or JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES /
@@ -12,10 +13,19 @@ with status 2 and a message; a non-finite step exits with status 3.
 from __future__ import annotations
 
 import argparse
+import importlib
 import sys
 from typing import Callable
 
-__all__ = ["run", "parser"]
+from patient_jax.train.config import apply_overrides
+from patient_jax.train.distributed import initialize_distributed
+from patient_jax.train.loop import NonFiniteError, train
+
+__all__ = ["run", "parser", "main", "task_module", "TASKS"]
+
+# the paper's four training stages: name -> the module with `get_config`, `build_task` and `DESCRIPTION`
+TASKS = {"simsiam": "patient_jax.train.tasks.simsiam", "keypoints": "patient_jax.train.tasks.keypoints",
+         "fusion": "patient_jax.train.tasks.fusion", "regressor": "patient_jax.train.tasks.regressor"}
 
 
 def parser(description: str) -> argparse.ArgumentParser:
@@ -33,19 +43,30 @@ def parser(description: str) -> argparse.ArgumentParser:
 
 def run(get_config: Callable, build_task: Callable, argv=None, description: str = "") -> int:
     args = parser(description).parse_args(argv)
-    from patient_jax import training
-    from patient_jax.config import apply_overrides
-
     name = description.split(":")[0] or "experiment"
     try:
         cfg = apply_overrides(get_config(args.config), args.set)
-        training.initialize_distributed(args.coordinator, args.num_processes, args.process_id)
+        initialize_distributed(args.coordinator, args.num_processes, args.process_id)
         task = build_task(cfg, args.workdir)
-        training.train(task, cfg, args.workdir, progress=not args.no_progress)
-    except training.NonFiniteError as e:
+        train(task, cfg, args.workdir, progress=not args.no_progress)
+    except NonFiniteError as e:
         print(f"{name}: stopped: {e}", file=sys.stderr)
         return 3
     except (ValueError, FileNotFoundError) as e:
         print(f"{name}: error: {e}", file=sys.stderr)
         return 2
     return 0
+
+
+def task_module(name: str):
+    """A training task's module by name (`TASKS`), loaded by module name (big_vision's way)."""
+    if name not in TASKS:
+        raise ValueError(f"unknown training task {name!r}; choose one of {sorted(TASKS)}")
+    return importlib.import_module(TASKS[name])
+
+
+def main(name: str, argv=None) -> int:
+    """`python experiments/<script>.py ...` and `python -m patient_jax.train <name> ...`: the
+    task's config and task through `run`."""
+    mod = task_module(name)
+    return run(mod.get_config, mod.build_task, argv, description=mod.DESCRIPTION)

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from patient_jax.infer.runs import load_checkpoint
 from patient_jax.models.transfer import flatten_variables
 
 __all__ = ["save_variables", "load_variables", "load_init"]
@@ -59,5 +60,4 @@ def load_init(path) -> dict:
         raise FileNotFoundError(f"init: no such file or run folder: {path}")
     if (path / "backbone.npz").is_file():
         return load_variables(path / "backbone.npz")
-    from patient_jax.training import load_checkpoint
     return load_checkpoint(path, "best")[0]

@@ -1,13 +1,13 @@
 """`patient-jax quickstart`: the whole system on a fresh machine, end to end, on synthetic data.
 
-1. (`train=True` only) the whole pipeline at a tiny scale, with the experiment scripts:
+1. (`train=True` only) the whole pipeline at a tiny scale, with the training tasks:
    synthetic SLP data, SimSiam, both detectors, the fusion score, the mesh regressor, and
    `bundle_runs` of them (`OUT/train/`); its weights are then the ones evaluated.
 2. A fresh held-out synthetic SLP set (`OUT/slp/`: danaLab test-split subjects, a scene
    seed the training data never used, every frame under the three covers).
 3. `predict` on every frame (full frames: no ground-truth box).
 4. `refine` (the depth fit, `patient_jax.fitting`) on every frame, and CT isocentering
-   (`patient_jax.isocenter`) with each rig calibrated on its empty-table frame.
+   (`patient_jax.clinical.isocentering`) with each rig calibrated on its empty-table frame.
 5. The metrics against the scenes' ground truth (`patient_jax.metrics`), per cover: 2D
    MPJPE (px) and PCK@0.3 of the RGB, depth and fused keypoints; the mesh's PA-MPJPE, its
    MPJPE with the pelvis aligned, and its absolute 3D error in the camera frame (how far
@@ -27,12 +27,27 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
+import jax
 import numpy as np
+from tqdm import tqdm
 
-__all__ = ["run_quickstart", "evaluate_predictions", "train_tiny"]
+import smpl
+from data_synth.slp import write_slp
+from data_synth.slp_layout import COVERS, parse_subjects
+from patient_jax.app.frame import overlay
+from patient_jax.clinical.study import PROTOCOLS, calibrate_rigs, isocenter_errors
+from patient_jax.data.frames import load_frames, stack_rows
+from patient_jax.evaluate.frames import evaluate_predictions
+from patient_jax.evaluate.meshes import mesh_errors, true_meshes
+from patient_jax.evaluate.report import write_markdown
+from patient_jax.infer.batching import predict_all, refine_all
+from patient_jax.infer.bundles import load_pretrained
+from patient_jax.infer.runs import bundle_runs
+from patient_jax.metrics import per_cover
+from patient_jax.viz import tile
 
-ROOT = Path(__file__).resolve().parent.parent
-COVERS = ("uncover", "cover1", "cover2")
+__all__ = ["run_quickstart", "train_tiny", "write_quickstart_report"]
 
 
 def _run(cmd: list[str], log: Path, cwd: Path) -> None:
@@ -47,140 +62,49 @@ def _run(cmd: list[str], log: Path, cwd: Path) -> None:
 
 
 def train_tiny(out: Path, progress: bool = True) -> Path:
-    """The whole training pipeline at a tiny scale (the scripts' `smoke` configs, run longer,
-    on 4 training and 2 test subjects): about 6 minutes on 2 cores. Returns the bundle."""
-    from tqdm import tqdm
-
-    found = [d for d in (ROOT, Path.cwd()) if (d / "experiments" / "train_keypoints.py").is_file()]
-    if not found:
-        raise FileNotFoundError(f"quickstart --train needs the repository's experiments/ folder (not in {ROOT} nor "
-                                f"{Path.cwd()}); run it from the root of a clone")
-    ex = found[0] / "experiments"
+    """The whole training pipeline at a tiny scale (the tasks' `smoke` configs, run longer,
+    on 4 training and 2 test subjects), each stage a subprocess of the installed package
+    (`python -m patient_jax.train <task>`): about 6 minutes on 2 cores. Returns the bundle."""
     out = Path(out).absolute()
     slp, runs, logs = out / "slp", out / "runs", out / "logs"
     py = [sys.executable]
     data = ["--set", f"data_root={slp}"]
     kp = ["--set", "loss=softmax", "--set", "steps=150", "--set", "eval_every=75", "--set", "checkpoint_every=75"]
+    task = lambda name, wd: [*py, "-m", "patient_jax.train", name, "--config", "smoke", "--workdir",  # noqa: E731
+                             str(runs / wd), "--no-progress"]
     steps = [
-        ("data", [*py, "-m", "patient_jax.cli", "synth-slp", "--out", str(slp), "--subjects", "1-4,91-92",
+        ("data", [*py, "-m", "patient_jax.app.cli", "synth-slp", "--out", str(slp), "--subjects", "1-4,91-92",
                   "--frames", "3", "--sheet-subjects", "2"]),
-        ("simsiam", [*py, str(ex / "pretrain_simsiam.py"), "--config", "smoke", "--workdir", str(runs / "simsiam"),
-                     "--no-progress", *data, "--set", "steps=40"]),
-        ("depth", [*py, str(ex / "train_keypoints.py"), "--config", "smoke", "--workdir", str(runs / "depth"),
-                   "--no-progress", *data, "--set", "modality=depth", "--set", f"init={runs / 'simsiam'}", *kp]),
-        ("rgb", [*py, str(ex / "train_keypoints.py"), "--config", "smoke", "--workdir", str(runs / "rgb"),
-                 "--no-progress", *data, "--set", "modality=rgb", *kp]),
-        ("fusion", [*py, str(ex / "train_fusion.py"), "--config", "smoke", "--workdir", str(runs / "fusion"),
-                    "--no-progress", "--set", f"rgb_run={runs / 'rgb'}", "--set", f"depth_run={runs / 'depth'}",
-                    "--set", "steps=60"]),
-        ("regressor", [*py, str(ex / "train_regressor.py"), "--config", "smoke", "--workdir",
-                       str(runs / "regressor"), "--no-progress", "--set", "steps=60", "--set", "body_model=open"]),
+        ("simsiam", [*task("simsiam", "simsiam"), *data, "--set", "steps=40"]),
+        ("depth", [*task("keypoints", "depth"), *data, "--set", "modality=depth", "--set", f"init={runs / 'simsiam'}",
+                   *kp]),
+        ("rgb", [*task("keypoints", "rgb"), *data, "--set", "modality=rgb", *kp]),
+        ("fusion", [*task("fusion", "fusion"), "--set", f"rgb_run={runs / 'rgb'}", "--set",
+                    f"depth_run={runs / 'depth'}", "--set", "steps=60"]),
+        ("regressor", [*task("regressor", "regressor"), "--set", "steps=60", "--set", "body_model=open"]),
     ]
     times = {}
     for name, cmd in tqdm(steps, desc="quickstart --train", unit="step", disable=not progress):
         t0 = time.perf_counter()
-        _run(cmd, logs / f"{name}.log", ex.parent)
+        _run(cmd, logs / f"{name}.log", out)
         times[name] = time.perf_counter() - t0
-    from patient_jax.inference import bundle_runs
-
     bundle = bundle_runs(runs / "rgb", runs / "depth", runs / "fusion", runs / "regressor", out / "bundle.npz")
     (out / "timings.json").write_text(json.dumps({"steps_s": times, "commands": {n: " ".join(c) for n, c in steps}},
                                                  indent=2))
     return bundle
 
 
-def _frames(root: Path, lab: str, subjects=None):
-    from patient_jax.datasets import SLPDataset
-    from patient_jax.inference import SLP_DEPTH_K
-
-    ds = SLPDataset(root, split="all", lab=lab, subjects=subjects)
-    rows = []
-    for i in range(len(ds)):
-        e = ds[i]
-        ext = e.get("extras") or {}
-        K = np.asarray(ext.get("depth_K", SLP_DEPTH_K), np.float32)
-        row = {"rgbd": np.concatenate([e["rgb"].astype(np.float32) / 255.0, e["depth"][..., None]], -1),
-               "K": K, "joints": e["joints"], "cover": COVERS.index(e["cover"]), "subject": e["subject"],
-               "frame": e["frame"]}
-        if "keypoints3d" in ext:
-            R, t = ext["depth_R"], ext["depth_t"]
-            row["keypoints3d"] = (ext["keypoints3d"] @ R.T + t).astype(np.float32)
-            row["betas"] = np.asarray(ext["betas"], np.float32)
-            for k in ("pose", "transl", "depth_R", "depth_t"):
-                if k in ext:
-                    row[k] = np.asarray(ext[k], np.float32)
-        rows.append(row)
-    return rows
-
-
-def predict_all(params, rows, batch: int = 8, progress: bool = True) -> dict:
-    """`predict` over `rows` in batches of `batch` (the last one padded: one compile)."""
-    import jax
-    from tqdm import tqdm
-
-    from patient_jax.inference import predict
-
-    outs = []
-    for i in tqdm(range(0, len(rows), batch), desc="predict", unit="batch", disable=not progress):
-        part = rows[i:i + batch]
-        m = len(part)
-        part = part + [part[-1]] * (batch - m)
-        x = np.stack([r["rgbd"] for r in part])
-        K = np.stack([r["K"] for r in part])
-        p = jax.device_get(predict(params, x, K))
-        outs.append(jax.tree.map(lambda a: np.asarray(a)[:m], p))
-    return jax.tree.map(lambda *a: np.concatenate(a), *outs)
-
-
-def evaluate_predictions(pred, rows, body) -> dict:
-    """Per cover ("all", "uncover", ...): 2D MPJPE px and PCK@0.3 % of RGB, D and RGBD; the
-    mesh's PA-MPJPE, pelvis-aligned MPJPE and absolute (camera-frame) MPJPE in mm, and PVE-T-SC
-    (mm) when the rows carry 3D truth; the mean fusion score."""
-    import jax.numpy as jnp
-
-    from patient_jax.metrics import mpjpe_2d, mpjpe_3d, pa_mpjpe, pck, pve_t_sc
-
-    gt = np.stack([r["joints"] for r in rows])
-    cover = np.array([r["cover"] for r in rows])
-    per = {}
-    for name, kp in (("RGB", pred.keypoints_rgb), ("D", pred.keypoints_depth), ("RGBD", pred.keypoints)):
-        per[f"{name} mpjpe_px"] = np.asarray(mpjpe_2d(kp, gt))
-        per[f"{name} pck03_%"] = 100 * np.asarray(jnp.mean(pck(kp, gt, threshold=0.3), -1))
-    if all("keypoints3d" in r for r in rows):
-        kp3 = np.stack([r["keypoints3d"] for r in rows])
-        betas = np.stack([r["betas"] for r in rows])
-        per["PA-MPJPE mm"] = 1000 * np.asarray(pa_mpjpe(pred.keypoints3d, kp3))
-        per["MPJPE mm (hips aligned)"] = 1000 * np.asarray(mpjpe_3d(pred.keypoints3d, kp3))
-        per["placed MPJPE mm (camera frame)"] = 1000 * np.mean(np.linalg.norm(pred.keypoints3d - kp3, axis=-1), -1)
-        S = min(betas.shape[-1], pred.betas.shape[-1])
-        per["PVE-T-SC mm"] = 1000 * np.asarray(pve_t_sc(body, pred.betas[:, :S], betas[:, :S]))
-    per["score"] = np.asarray(pred.score)
-    res = {}
-    for c, sel in (("all", np.ones(len(rows), bool)), *[(n, cover == i) for i, n in enumerate(COVERS)]):
-        if sel.any():
-            res[c] = {k: float(np.mean(v[sel])) for k, v in per.items()}
-            res[c]["frames"] = int(sel.sum())
-    return res
-
-
-def _sheet(rows, pred, faces, idx, cols: int = 4, width: int = 420):
-    import cv2
-    import jax
-
-    from patient_jax.frames import overlay
-
+def _sheet(rows, pred, faces, idx, cols: int = 4, width: int = 420) -> np.ndarray:
+    """A contact sheet of the frames `idx`: each `overlay`, `width` px wide, `cols` a row."""
     tiles = []
     for i in idx:
-        p = jax.tree.map(lambda a: a[i], pred)
-        t = overlay(rows[i]["rgbd"], p, faces, rows[i]["K"])
-        t = cv2.resize(t, (width, int(round(t.shape[0] * width / t.shape[1]))), interpolation=cv2.INTER_AREA)
-        tiles.append(t)
-    while len(tiles) % cols:
-        tiles.append(np.zeros_like(tiles[0]))
-    return np.concatenate([np.concatenate(tiles[r:r + cols], 1) for r in range(0, len(tiles), cols)], 0)
+        t = overlay(rows[i]["rgbd"], jax.tree.map(lambda a: a[i], pred), faces, rows[i]["K"])
+        tiles.append(cv2.resize(t, (width, int(round(t.shape[0] * width / t.shape[1]))), interpolation=cv2.INTER_AREA))
+    return tile(tiles, cols, fill=0)
 
 
-def write_report(out: Path, res: dict, info: dict, clinical: dict | None = None) -> Path:
+def write_quickstart_report(out: Path, res: dict, info: dict, clinical: dict | None = None) -> Path:
+    """`OUT/REPORT.md` of the quickstart."""
     lines = ["# patient-jax quickstart (synthetic data only)", "",
              "**Synthetic SLP-layout scenes rendered by `patient-jax synth-slp`, not patients.** These weights "
              "were trained on synthetic data only, have never been validated on real patients, and are not a "
@@ -224,9 +148,7 @@ def write_report(out: Path, res: dict, info: dict, clinical: dict | None = None)
               "keypoints; depth with the placed mesh, the fused keypoints and the detector's box). Meshes: "
               "`meshes/*.ply` (camera coordinates, metres). Every number: `metrics.json`; every frame: "
               "`predictions.csv`.", ""]
-    path = out / "REPORT.md"
-    path.write_text("\n".join(lines))
-    return path
+    return write_markdown(out / "REPORT.md", lines)
 
 
 def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", frames: int = 2, seed: int = 2026,
@@ -234,18 +156,10 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
                    progress: bool = True, data=None, refine: bool = True) -> Path:
     """The quickstart (module docstring); returns `OUT/REPORT.md`. `data`: an existing
     SLP-layout root to evaluate on instead of rendering (its `subjects`, every frame)."""
-    import cv2
-
-    import smpl
-    from data_synth.slp import write_slp
-    from patient_jax.inference import load_pretrained
-
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if isinstance(subjects, str):
-        from patient_jax.cli import parse_subjects
-
         subjects = parse_subjects(subjects)
     subjects = [int(s) for s in subjects]
     if frames < 1 or batch < 1:
@@ -261,7 +175,7 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
         slp = Path(data)
         if not (slp / lab).is_dir():
             raise FileNotFoundError(f"quickstart --data: no {lab}/ under {slp}")
-    rows = [r for r in _frames(slp, lab, subjects) if r["subject"] in subjects]
+    rows = [r for r in load_frames(slp, lab, subjects) if r["subject"] in subjects]
     if not rows:
         raise FileNotFoundError(f"quickstart: no frames of {lab} subjects {subjects} under {slp}")
     t1 = time.perf_counter()
@@ -284,7 +198,7 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
         w = csv.writer(f)
         w.writerow(["subject", "frame", "cover", "score", "presence", "rgbd_mpjpe_px", "transl_x", "transl_y",
                     "transl_z"])
-        err = np.mean(np.linalg.norm(pred.keypoints - np.stack([r["joints"] for r in rows]), axis=-1), -1)
+        err = np.mean(np.linalg.norm(pred.keypoints - stack_rows(rows, "joints"), axis=-1), -1)
         for i, r in enumerate(rows):
             w.writerow([r["subject"], r["frame"], COVERS[r["cover"]], f"{pred.score[i]:.3f}",
                         f"{pred.presence[i]:.3f}", f"{err[i]:.2f}", *[f"{v:.4f}" for v in pred.transl[i]]])
@@ -293,15 +207,12 @@ def run_quickstart(out, weights: str = "synthetic-small", subjects="91-94", fram
     info = {"weights": str(weights), "subjects": subjects, "frames": frames, "seed": seed, "n": len(rows), "lab": lab,
             "predict_s": t_pred, "wall_s": time.perf_counter() - t0, "data": "synthetic"}
     (out / "metrics.json").write_text(json.dumps({"info": info, "results": res, "clinical": clinical}, indent=2))
-    return write_report(out, res, info, clinical)
+    return write_quickstart_report(out, res, info, clinical)
 
 
 def _clinical(params, pred, rows, slp: Path, lab: str, batch: int, progress: bool) -> dict | None:
     """`refine` on every frame, and the isocentering errors where the rigs have empty-table
     frames (`write_slp(..., empty=True)`); None without 3D truth."""
-    from patient_jax.clinical import (PROTOCOLS, calibrate_rigs, isocenter_errors, mesh_errors, refine_all, summarise,
-                                      true_meshes)
-
     if not all("pose" in r for r in rows):
         return None
     body = params.body
@@ -312,8 +223,8 @@ def _clinical(params, pred, rows, slp: Path, lab: str, batch: int, progress: boo
     t_ref = time.perf_counter() - t0
     truth = true_meshes(rows, body)
     cover = np.array([r["cover"] for r in rows])
-    out = {"refine_s": t_ref, "mesh": {"predict": summarise(mesh_errors(pred, truth, body), cover),
-                                       "refine": summarise(mesh_errors(ref, truth, body), cover)}}
+    out = {"refine_s": t_ref, "mesh": {m: per_cover(mesh_errors(p.keypoints3d, p.betas, truth, body, p.joints3d), cover)
+                                       for m, p in (("predict", pred), ("refine", ref))}}
     if tabs is not None:
         out["isocenter_mm"] = {m: {p: float(np.mean(v["error"])) for p, v in isocenter_errors(body, p_, truth, tabs,
                                                                                            PROTOCOLS).items()}

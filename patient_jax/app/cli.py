@@ -1,0 +1,225 @@
+"""The `patient-jax` command line: each command parses its flags and makes one library call.
+
+    patient-jax demo [--model open] [--out DIR]   the main job on the embedded defaults
+    patient-jax body [--model open] [--out DIR]   pictures and meshes of the body model
+    patient-jax synth-pairs [--n 16] [--out DIR]  a PNG grid of synthetic training pairs
+    patient-jax synth-slp [--subjects 2] [--out DIR]  synthetic RGB-D scenes in the SLP layout
+    patient-jax info [--model open]               summary of a body model file
+    patient-jax predict (--rgb IMG --depth D [--intrinsics K] | --slp ROOT --subject N --frame F --cover C)
+                        [--weights synthetic-small|BUNDLE] --out DIR     keypoints, score and mesh of a frame
+    patient-jax isocenter ... --protocol abdomen (--empty-depth D | --calibration C)   CT isocentering
+    patient-jax bundle --runs DIR | --rgb R --depth D --fusion F --regressor G, --out FILE.npz
+                                                  training runs -> one predict bundle
+    patient-jax quickstart [--out DIR] [--train]  render held-out scenes, predict, evaluate, REPORT.md
+
+Bad input (a missing or corrupt file, a bad value, an output that cannot be written) exits
+with status 2 and one line naming it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from data_synth.slp_layout import COVERS, LABS
+
+__all__ = ["main", "build_parser"]
+
+
+def _writable_dir(path) -> Path:
+    """The output folder, created now, so that an unwritable one fails before any work."""
+    p = Path(path)
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _writable_file(path) -> Path:
+    p = Path(path)
+    _writable_dir(p.parent)
+    if p.is_dir():
+        raise IsADirectoryError(21, "is a folder, not a file", str(p))
+    return p
+
+
+# each command imports its library call when it runs: --help and argparse errors load no model code
+def cmd_demo(a) -> int:
+    from patient_jax.app.demo import run_demo  # at the call: only the command run loads its modules
+    run_demo(a.model, _writable_dir(a.out), a.n, a.meshes, a.pairs, a.scenes, a.seed)
+    return 0
+
+
+def cmd_body(a) -> int:
+    from patient_jax.app.demo import body_pictures  # at the call: only the command run loads its modules
+    body_pictures(a.model, _writable_dir(a.out), a.size)
+    return 0
+
+
+def cmd_synth_pairs(a) -> int:
+    from patient_jax.app.demo import pair_grid  # at the call: only the command run loads its modules
+    pair_grid(a.model, _writable_dir(a.out), a.n, a.size, a.seed)
+    return 0
+
+
+def cmd_synth_slp(a) -> int:
+    from patient_jax.app.demo import synth_slp  # at the call: only the command run loads its modules
+    synth_slp(a.model, _writable_dir(a.out), a.subjects, a.frames, a.lab, a.seed, a.sheet_subjects)
+    return 0
+
+
+def cmd_info(a) -> int:
+    from patient_jax.app.demo import model_info  # at the call: only the command run loads its modules
+    print(model_info(a.model))
+    return 0
+
+
+def _frame(a) -> dict:
+    return {"rgb": a.rgb, "depth": a.depth, "intrinsics": a.intrinsics, "slp": a.slp, "subject": a.subject,
+            "frame": a.frame, "cover": a.cover, "lab": a.lab}
+
+
+def cmd_predict(a) -> int:
+    from patient_jax.app.frame import predict_frame  # at the call: only the command run loads its modules
+    predict_frame(_frame(a), a.weights, _writable_dir(a.out))
+    return 0
+
+
+def cmd_isocenter(a) -> int:
+    from patient_jax.app.frame import isocenter_frame  # at the call: only the command run loads its modules
+    save = _writable_file(a.save_calibration) if a.save_calibration else None
+    isocenter_frame(_frame(a), a.weights, a.protocol, _writable_dir(a.out), a.empty_depth, a.calibration, save,
+                    a.isocenter_height, not a.no_refine, a.refine_steps)
+    return 0
+
+
+def cmd_bundle(a) -> int:
+    from patient_jax.infer.runs import bundle_folder  # at the call: only the command run loads its modules
+    path, p = bundle_folder(_writable_file(a.out), a.runs, a.rgb, a.depth, a.fusion, a.regressor, a.dtype, a.passes)
+    print(f"bundle: {path} ({path.stat().st_size / 1e6:.1f} MB, {a.dtype}); config {p.config}")
+    return 0
+
+
+def cmd_quickstart(a) -> int:
+    from patient_jax.app.quickstart import run_quickstart  # at the call: only the command run loads its modules
+    report = run_quickstart(_writable_dir(a.out), weights=a.weights, subjects=a.subjects, frames=a.frames,
+                            seed=a.seed, train=a.train, batch=a.batch, lab=a.lab, data=a.data,
+                            refine=not a.no_refine)
+    print(f"quickstart: the report is {report}")
+    return 0
+
+
+def _frame_flags(pr) -> None:
+    pr.add_argument("--rgb", help="RGB image registered to the depth frame")
+    pr.add_argument("--depth", help="depth map: .npy (metres or mm) or 16-bit .png (mm)")
+    pr.add_argument("--intrinsics", help="the depth camera's K: .npy or a text file of 9 numbers (default SLP's)")
+    pr.add_argument("--slp", help="an SLP-layout root (real SLP or patient-jax synth-slp)")
+    pr.add_argument("--subject", type=int)
+    pr.add_argument("--frame", type=int, help="1-based frame number")
+    pr.add_argument("--cover", default="uncover", choices=COVERS)
+    pr.add_argument("--lab", default="danaLab", choices=LABS)
+    pr.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="patient-jax", description="3D patient modeling in JAX")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    d = sub.add_parser("demo", help="the main job on the embedded defaults")
+    d.add_argument("--model", default="open",
+                   help="body model: 'open' (shipped), an SMPL .pkl/.npz file, or 'random'")
+    d.add_argument("--out", default="out/demo", help="output folder")
+    d.add_argument("--n", type=int, default=256, help="number of bodies to pose")
+    d.add_argument("--meshes", type=int, default=4, help="number of meshes to write")
+    d.add_argument("--pairs", type=int, default=16, help="synthetic training pairs to draw (0: none)")
+    d.add_argument("--scenes", type=int, default=2, help="subjects of synthetic SLP scenes, 2 frames each (0: none)")
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(fn=cmd_demo)
+
+    b = sub.add_parser("body", help="renders and meshes of the body model")
+    b.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    b.add_argument("--out", default="out/body", help="output folder")
+    b.add_argument("--size", type=int, default=512, help="picture size in pixels")
+    b.set_defaults(fn=cmd_body)
+
+    sp = sub.add_parser("synth-pairs", help="a PNG grid of synthetic mesh-regressor training pairs")
+    sp.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    sp.add_argument("--n", type=int, default=16, help="number of pairs")
+    sp.add_argument("--out", default="out/synth_pairs", help="output folder")
+    sp.add_argument("--size", type=int, default=192, help="tile size in pixels")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.set_defaults(fn=cmd_synth_pairs)
+
+    sl = sub.add_parser("synth-slp", help="synthetic RGB-D patient scenes in the SLP layout")
+    sl.add_argument("--model", default="open", help="'open', or an SMPL .pkl/.npz file")
+    sl.add_argument("--subjects", default="2",
+                    help="a count N (subjects 1..N) or ids/ranges, e.g. 91-102 (SLP's danaLab test split)")
+    sl.add_argument("--frames", type=int, default=3, help="frames (poses) per subject, each in 3 covers")
+    sl.add_argument("--out", default="out/slp", help="output folder (the SLP root)")
+    sl.add_argument("--lab", default="danaLab", choices=LABS)
+    sl.add_argument("--seed", type=int, default=0)
+    sl.add_argument("--sheet-subjects", type=int, default=4, help="rows of the contact sheet")
+    sl.set_defaults(fn=cmd_synth_slp)
+
+    i = sub.add_parser("info", help="summary of a body model file")
+    i.add_argument("--model", default="open")
+    i.set_defaults(fn=cmd_info)
+
+    pr = sub.add_parser("predict", help="keypoints, fusion score and mesh of one RGB-D frame")
+    _frame_flags(pr)
+    pr.add_argument("--out", default="out/predict", help="output folder")
+    pr.set_defaults(fn=cmd_predict)
+
+    io = sub.add_parser("isocenter", help="CT isocentering: a body part's thickness and the table move")
+    _frame_flags(io)
+    io.add_argument("--protocol", required=True, choices=("abdomen", "thorax", "head", "pelvis"))
+    io.add_argument("--empty-depth", help="an empty-table depth frame (.npy or 16-bit .png) to calibrate from")
+    io.add_argument("--calibration", help="a saved calibration (.json, --save-calibration writes one)")
+    io.add_argument("--save-calibration", help="write the --empty-depth calibration to this .json")
+    io.add_argument("--isocenter-height", type=float, default=0.15,
+                    help="the isocentre's height above the table's current surface, metres")
+    io.add_argument("--no-refine", action="store_true", help="measure predict's mesh without the depth refinement")
+    io.add_argument("--refine-steps", type=int, help="refine's Adam steps (default RefineConfig's)")
+    io.add_argument("--out", default="out/isocenter_frame", help="output folder")
+    io.set_defaults(fn=cmd_isocenter)
+
+    bu = sub.add_parser("bundle", help="training runs -> one predict bundle (.npz)")
+    bu.add_argument("--runs", help="a folder with rgb/, depth/, fusion/ and regressor/ runs")
+    for k in ("rgb", "depth", "fusion", "regressor"):
+        bu.add_argument(f"--{k}", help=f"the {k} run folder (overrides --runs)")
+    bu.add_argument("--out", required=True, help="the bundle file to write (.npz)")
+    bu.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="weight storage")
+    bu.add_argument("--passes", type=int, default=2, choices=(1, 2), help="detector passes in predict")
+    bu.set_defaults(fn=cmd_bundle)
+
+    q = sub.add_parser("quickstart", help="render held-out scenes, predict, evaluate, write REPORT.md")
+    q.add_argument("--out", default="out/quickstart", help="output folder")
+    q.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    q.add_argument("--subjects", default="91-94", help="held-out danaLab subject ids to render (91-102: the test split)")
+    q.add_argument("--frames", type=int, default=2, help="poses per subject, each under the 3 covers")
+    q.add_argument("--seed", type=int, default=2026, help="scene seed (the training data used seed 0)")
+    q.add_argument("--batch", type=int, default=8, help="frames per predict call")
+    q.add_argument("--lab", default="danaLab", choices=LABS, help="simLab: the shifted domain")
+    q.add_argument("--data", help="evaluate on this SLP-layout root's --subjects instead of rendering")
+    q.add_argument("--train", action="store_true",
+                   help="first train the whole pipeline at a tiny scale (about 10 min) and use its weights")
+    q.add_argument("--no-refine", action="store_true", help="skip the depth refinement and the isocentering")
+    q.set_defaults(fn=cmd_quickstart)
+
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"patient-jax {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # an output that cannot be written, a file that cannot be read
+        where = f": {e.filename}" if e.filename else ""
+        print(f"patient-jax {args.cmd}: error: {e.strerror or e}{where}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,262 @@
+"""Every experiment behind RESULTS.md, from nothing, in order; run it again to go on.
+
+    python experiments/reproduce.py --out out/repro            # about 3 h on a 2-core CPU (from a clone's root)
+    python experiments/reproduce.py --out out/repro --list     # the plan, and what is done
+
+The steps (all on synthetic data, rendered here):
+1. data: `patient-jax synth-slp` renders the danaLab test split (subjects 91-102, 6
+   frames), the training subjects 1-30 (12 frames, in three chunks) and the shifted domain
+   (simLab, 7 subjects, 6 frames), every frame under the three covers;
+2. the training issue's `cpu` runs: SimSiam, the depth detector from its backbone, the RGB
+   detector, the fusion score, the mesh regressor;
+3. the ablations, sized for the 3 hours:
+   - `regressor_noaug`: the regressor trained on clean heatmaps (`augment=false`);
+   - Table 3: SimSiam on 120, 360 and 1,080 unlabeled training depth frames (150 steps
+     each, the same for every amount), then the depth detector fine-tuned from each
+     backbone, and from scratch, on the same scarce labels (10% of the training crops,
+     108, for 250 steps);
+4. `evaluate.py` on the runs and both labs' test splits;
+5. `REPORT.md`: the machine, the commit, each step's command and wall time, and the tables.
+
+A step that finished is skipped (a marker in `OUT/steps/`). A training step that was cut off
+resumes from its last checkpoint (the training loop's own resume); a data chunk that was
+cut off is rendered again. Each step logs to `OUT/logs/<step>.log`. `--only` runs the named
+steps (and redoes them when `--force` is given).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+from tqdm import tqdm
+
+ROOT = Path.cwd()  # the steps run here (a clone's root when `git` can tell the commit)
+
+SSL_FRAMES = (120, 360, 1080)  # Table 3's unlabeled amounts (0 = from scratch is the fourth row)
+SSL_STEPS = 150
+SCARCE_FRACTION = 0.1  # of the 1,080 training crops: 108 labelled crops for every fine-tune
+SCARCE_STEPS = 250
+
+
+@dataclasses.dataclass(frozen=True)
+class Step:
+    name: str
+    argv: tuple  # after `python`
+    what: str
+    minutes: float  # the expected wall time on the 2-core CPU (for --list)
+
+
+def _helpers(out: Path):
+    slp, runs = str(out / "slp"), out / "runs"
+    cli = ("-m", "patient_jax.app.cli", "synth-slp", "--out", slp)
+    data = f"data_root={slp}"
+
+    def train(task, wd, *sets, on_slp=True, config="cpu"):
+        """`python -m patient_jax.train <task>` (the same run as `experiments/<script>.py`)."""
+        sets = (data, *sets) if on_slp else sets
+        return ("-m", "patient_jax.train", task, "--config", config, "--workdir", str(runs / wd), "--no-progress",
+                *[a for s in sets for a in ("--set", s)])
+
+    return slp, runs, cli, train
+
+
+def _data_steps(cli) -> list[Step]:
+    return [
+        Step("data_test", (*cli, "--subjects", "91-102", "--frames", "6"), "danaLab test split: 216 frames", 3),
+        *[Step(f"data_train_{i}", (*cli, "--subjects", f"{lo}-{lo + 9}", "--frames", "12"),
+               f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)]]
+
+
+def plan_shipped(out: Path) -> list[Step]:
+    """The shipped weights (`patient_jax/pretrained/synthetic-small.npz`): the `shipped`
+    configs of the detectors, the fusion score and the small regressor on the same training
+    data, then `patient-jax bundle` of the four runs (copied into the package by hand)."""
+    slp, runs, cli, train = _helpers(out)
+    sh = runs / "shipped"
+    return [
+        *_data_steps(cli),
+        Step("shipped_rgb", train("keypoints", "shipped/rgb", "modality=rgb", config="shipped"),
+             "shipped RGB detector (W18-small, 96 x 96, cross-entropy)", 25),
+        Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", config="shipped"),
+             "shipped depth detector (from scratch)", 25),
+        Step("shipped_fusion", train("fusion", "shipped/fusion", f"rgb_run={sh / 'rgb'}",
+                                     f"depth_run={sh / 'depth'}", config="shipped"), "shipped fusion score", 8),
+        Step("shipped_regressor", train("regressor", "shipped/regressor", on_slp=False, config="shipped"),
+             "shipped mesh regressor (half-width ResNet-18)", 12),
+        Step("shipped_bundle", ("-m", "patient_jax.app.cli", "bundle", "--runs", str(sh), "--out",
+                                str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
+    ]
+
+
+def plan(out: Path) -> list[Step]:
+    slp, runs, cli, train = _helpers(out)
+    steps = [
+        *_data_steps(cli),
+        Step("data_simlab", (*cli, "--lab", "simLab", "--subjects", "7", "--frames", "6"),
+             "the shifted domain (simLab): 126 frames", 2),
+        Step("simsiam", train("simsiam", "simsiam"), "SimSiam on every training depth frame", 14),
+        Step("depth", train("keypoints", "depth", "modality=depth", f"init={runs / 'simsiam'}"),
+             "depth detector from the SimSiam backbone", 29),
+        Step("rgb", train("keypoints", "rgb", "modality=rgb"), "RGB detector", 28),
+        Step("fusion", train("fusion", "fusion", f"rgb_run={runs / 'rgb'}", f"depth_run={runs / 'depth'}"),
+             "the fusion score (both detectors frozen)", 5),
+        Step("regressor", train("regressor", "regressor", on_slp=False), "mesh regressor on synthetic pairs",
+             17),
+        Step("regressor_noaug", train("regressor", "regressor_noaug", "augment=false", on_slp=False),
+             "ablation: the regressor on clean heatmaps", 17),
+    ]
+    for n in SSL_FRAMES:
+        steps.append(Step(f"ssl_{n}", train("simsiam", f"table3/ssl_{n}", f"num_frames={n}",
+                                            f"steps={SSL_STEPS}"),
+                          f"Table 3: SimSiam on {n} unlabeled frames, {SSL_STEPS} steps", 7))
+    for n in (0, *SSL_FRAMES):
+        init = () if n == 0 else (f"init={runs / 'table3' / f'ssl_{n}'}",)
+        steps.append(Step(f"scarce_{n}", train("keypoints", f"table3/scarce_{n}", "modality=depth",
+                                               f"label_fraction={SCARCE_FRACTION}", f"steps={SCARCE_STEPS}",
+                                               "eval_every=125", "checkpoint_every=125", *init),
+                          f"Table 3: depth detector on scarce labels, "
+                          + ("from scratch" if n == 0 else f"from ssl_{n}"), 8))
+    steps.append(Step("evaluate", ("-m", "patient_jax.evaluate.paper", "--runs", str(runs), "--data", slp, "--out",
+                                   str(out / "eval")),
+                      "evaluate.py: every table and picture", 4))
+    return steps
+
+
+def _commit() -> str:
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True,
+                             check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return sha + ("+dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _marker(out: Path, step: Step) -> Path:
+    return out / "steps" / f"{step.name}.json"
+
+
+def run_step(out: Path, step: Step) -> dict:
+    log = out / "logs" / f"{step.name}.log"
+    log.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [sys.executable, *step.argv]
+    commit = _commit()  # the code the step starts with
+    t0 = time.perf_counter()
+    with open(log, "a") as f:
+        f.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} {' '.join(cmd)}\n")
+        f.flush()
+        rc = subprocess.run(cmd, cwd=ROOT, stdout=f, stderr=subprocess.STDOUT,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"}).returncode
+    wall = time.perf_counter() - t0
+    if rc:
+        tail = log.read_text().splitlines()[-25:]
+        raise RuntimeError(f"step {step.name} failed (exit {rc}) after {wall:.0f} s; the end of {log}:\n"
+                           + "\n".join(tail))
+    rec = {"step": step.name, "what": step.what, "command": "python " + " ".join(step.argv), "wall_s": wall,
+           "commit": commit, "finished": time.strftime("%Y-%m-%d %H:%M:%S")}
+    m = _marker(out, step)
+    m.parent.mkdir(parents=True, exist_ok=True)
+    m.write_text(json.dumps(rec, indent=2))
+    return rec
+
+
+def machine() -> dict:
+    return {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "jax": jax.__version__, "backend": jax.default_backend(), "processor": platform.processor()}
+
+
+def _md_file(path: Path) -> str:
+    if not path.is_file():
+        return f"({path.name} not written)\n"
+    text = path.read_text().splitlines()
+    return "\n".join(("#" + line) if line.startswith("#") else line for line in text) + "\n"
+
+
+PLANS = {"paper": "plan", "shipped": "plan_shipped"}  # by name: looked up when run (tests replace them)
+REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md"}
+TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": ()}
+
+
+def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
+                 tables=("table1_2a", "table4", "table2b", "regressor", "table3")) -> Path:
+    """`OUT/REPORT.md` and `OUT/timings.json`: the machine, each step's command, commit and
+    wall time, then evaluate.py's tables as it wrote them."""
+    recs = [json.loads(_marker(out, s).read_text()) for s in steps if _marker(out, s).is_file()]
+    total = sum(r["wall_s"] for r in recs)
+    info = machine()
+    (out / name.replace("REPORT", "timings").replace(".md", ".json")).write_text(json.dumps({"machine": info, "steps": recs, "total_s": total}, indent=2))
+    lines = ["# patient-jax: the reproduced experiments (synthetic data only)", "",
+             "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
+             "synthetic pairs, not on real SLP or patients.**", "",
+             f"Made by `python experiments/reproduce.py --out {out}"
+             + ("" if name == "REPORT.md" else " --plan shipped") + "`.", "",
+             f"Machine: {info['platform']}, {info['cpus']} CPUs, Python {info['python']}, jax {info['jax']} "
+             f"({info['backend']}).", "",
+             "| step | what | wall time | commit | command |", "|---|---|---|---|---|"]
+    for r in recs:
+        lines.append(f"| {r['step']} | {r['what']} | {r['wall_s'] / 60:.1f} min | {r['commit']} | "
+                     f"`{r['command'].replace(str(ROOT) + '/', '')}` |")
+    lines += [f"| all | | {total / 60:.1f} min | | |", ""]
+    ev = out / "eval"
+    for table in tables:
+        lines.append(_md_file(ev / f"{table}.md"))
+    path = out / name
+    path.write_text("\n".join(lines))
+    return path
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="out/repro", help="where the data, runs, evaluation and report go")
+    p.add_argument("--plan", choices=sorted(PLANS), default="paper",
+                   help="paper: every experiment behind RESULTS.md; shipped: the weights inside the package")
+    p.add_argument("--list", action="store_true", help="print the plan and what is done, run nothing")
+    p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
+    p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
+    a = p.parse_args(argv)
+    out = Path(a.out).absolute()
+    steps = globals()[PLANS[a.plan]](out)
+    names = [s.name for s in steps]
+    if a.only:
+        bad = [n for n in a.only if n not in names]
+        if bad:
+            print(f"reproduce: unknown steps {bad}; the steps are {names}", file=sys.stderr)
+            return 2
+    if a.force and not a.only:
+        print("reproduce: --force needs --only (it redoes the named steps)", file=sys.stderr)
+        return 2
+    if a.list:
+        for s in steps:
+            state = "done" if _marker(out, s).is_file() else "to do"
+            print(f"{s.name:18s} {state:6s} ~{s.minutes:4.0f} min  {s.what}")
+        print(f"expected in all: ~{sum(s.minutes for s in steps):.0f} min")
+        return 0
+    todo = [s for s in steps if (a.only is None or s.name in a.only)
+            and (not _marker(out, s).is_file() or (a.force and a.only))]
+    print(f"reproduce: {len(steps) - len(todo)} of {len(steps)} steps done; {len(todo)} to run into {out}")
+    bar = tqdm(todo, desc="reproduce", unit="step")
+    for s in bar:
+        bar.set_postfix_str(s.name)
+        try:
+            rec = run_step(out, s)
+        except RuntimeError as e:
+            print(f"reproduce: {e}", file=sys.stderr)
+            return 1
+        tqdm.write(f"{s.name}: done in {rec['wall_s'] / 60:.1f} min")
+    report = write_report(out, steps, REPORTS[a.plan], TABLES[a.plan])
+    print(f"reproduce: -> {report}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

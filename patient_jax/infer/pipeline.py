@@ -1,0 +1,217 @@
+"""`predict(params, rgbd)`: keypoints, the fusion score and a metric SMPL mesh from one RGB-D frame.
+
+Letters: B batch, H x W the depth frame (SLP: 512 x 424), K = 14 keypoints (SLP / LSP
+order), J = 24 SMPL joints, V mesh vertices, S input crop side, h heatmap side.
+
+    params = patient_jax.load_pretrained()                 # the shipped synthetic-small weights
+    pred = patient_jax.predict(params, rgbd)               # rgbd [H, W, 4] or [B, H, W, 4]
+    pred.keypoints, pred.score, pred.vertices              # [B, 14, 2] px, [B], [B, V, 3] metres
+
+The whole of `predict` after the input checks is one jitted function of
+`(params, rgbd, intrinsics)`: one compile per input shape (and per config, which is
+static inside `params`). Its steps:
+1. **Finding the patient** (no box is given): the mattress plane is fitted to the depth
+   frame (`geometry.mattress_plane`: inverse depth linear in pixels, refitted on what is not
+   above it), and the patient is what stands more than `fg_height` above it; the box is the
+   square around the foreground's robust extent. A frame with (almost) no foreground gives a
+   box at the frame centre and a `presence` near 0, which scales the keypoint confidence.
+2. **Both detectors** on that crop (RGB bilinear, depth nearest, normalised as in
+   training, `data.inputs`), the attentive fusion score `s = P(RGB more reliable)`, the
+   fused heatmaps `s * hm_rgb + (1 - s) * hm_depth`, DARK decoding. With `passes = 2`, a
+   second pass on the crop the training data used (1.2 x the keypoints' box, centred)
+   refines them.
+3. **The mesh regressor** on clean Gaussian heatmaps of the fused keypoints (the
+   synthetic pairs' crop), SMPL in the depth camera's axes.
+4. **Placing the mesh** (`transl`, smplx semantics: `vertices = forward(body, betas, pose,
+   transl)`): the depth under the visible torso keypoints (shoulders, hips) gives the body's
+   surface there; the mesh's own surface above each of those joints is matched to it along
+   the camera ray. Without usable depth there, the regressor's weak-perspective scale gives
+   the distance.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax.typing import ArrayLike
+
+import smpl
+from data_synth.pairs import draw_heatmaps
+from patient_jax import models as M
+from patient_jax.data.inputs import network_depth, network_rgb
+from patient_jax.geometry.camera import crop_frames, keypoint_box
+from patient_jax.geometry.table import mattress_plane
+from patient_jax.infer.networks import networks
+from patient_jax.infer.types import TORSO, PredictConfig, PredictParams, Prediction, check_input
+from patient_jax.xla import jit
+
+__all__ = ["predict", "find_patient", "place_mesh", "TRACES"]
+
+
+def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """`depth [H, W]` metres (0 = missing) -> `(box [3], presence [], height [H, W])`.
+
+    The mattress plane (`mattress_plane`): on a grid of every `plane_stride`-th pixel, inverse
+    depth is fitted linearly in the pixel coordinates (a plane in the camera's frame), first on
+    the pixels within 0.55 m of the nearest surface (the patient, the bed; not the floor 0.75 m
+    below the mattress), then six times on those not more than 2 cm above, nor 30 cm below,
+    the last fit: the patient always lies above the plane, so the fit sinks onto the mattress.
+    `height` is the plane's depth minus the frame's (metres above it, 0 where missing); the
+    foreground (height > `fg_height`) gives the box: the 1st-99th percentile extent in x
+    and y, `fg_box_scale` x its longer side, centred."""
+    d = jnp.asarray(depth, jnp.float32)
+    H, W = d.shape
+    coef = mattress_plane(d, cfg.plane_stride)
+    Y, X = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
+    zp = 1.0 / jnp.maximum(coef[0] * X / W + coef[1] * Y / H + coef[2], 1e-3)
+    height = jnp.where(d > 0, zp - d, 0.0)
+    fg = (height > cfg.fg_height) & (height < 1.0)
+    n = jnp.sum(fg)
+    presence = jnp.clip(n / (cfg.fg_min_fraction * H * W), 0.0, 1.0)
+
+    def extent(coord):
+        c = jnp.sort(jnp.where(fg, coord, jnp.inf).reshape(-1))
+        lo = c[jnp.clip(n // 100, 0, H * W - 1)]
+        hi = c[jnp.clip(n - 1 - n // 100, 0, H * W - 1)]
+        return lo, hi
+
+    x_lo, x_hi = extent(X)
+    y_lo, y_hi = extent(Y)
+    ok = n >= 16
+    cx = jnp.where(ok, (x_lo + x_hi) / 2, (W - 1) / 2)
+    cy = jnp.where(ok, (y_lo + y_hi) / 2, (H - 1) / 2)
+    side = jnp.where(ok, cfg.fg_box_scale * jnp.maximum(x_hi - x_lo, y_hi - y_lo) + 1.0, float(max(H, W)))
+    side = jnp.maximum(side, 32.0)
+    # box corner in the crops' convention: centre c = x0 + side / 2 - 0.5
+    box = jnp.stack([cx + 0.5 - side / 2, cy + 0.5 - side / 2, side])
+    return box, presence, height
+
+
+def _window_depth(depth, xy, r):
+    """The median of the valid depth in a (2r+1)^2 window at each `xy [N, 2]`; 0 where none."""
+    H, W = depth.shape
+    off = jnp.arange(-r, r + 1)
+    ix = jnp.clip(jnp.round(xy[:, 0]).astype(jnp.int32)[:, None, None] + off[None, None, :], 0, W - 1)
+    iy = jnp.clip(jnp.round(xy[:, 1]).astype(jnp.int32)[:, None, None] + off[None, :, None], 0, H - 1)
+    inside = ((xy[:, 0] >= 0) & (xy[:, 0] <= W - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= H - 1))
+    vals = depth[iy, ix].reshape(xy.shape[0], -1)
+    vals = jnp.where(vals > 0, vals, jnp.nan)
+    med = jnp.nanmedian(vals, axis=-1)
+    return jnp.where(inside & jnp.isfinite(med), med, 0.0)
+
+
+def _detect(params: PredictParams, nets, rgb01, depth, box):
+    cfg = params.config
+    S = cfg.input_size
+    net_rgb, net_depth, fusion, _ = nets
+    c_rgb = crop_frames(rgb01, box, S, 1)
+    c_dep = crop_frames(depth[..., None], box, S, 0)
+    hm_r, aux_r = net_rgb.apply(params.rgb, network_rgb(c_rgb)[None])
+    hm_d, aux_d = net_depth.apply(params.depth, network_depth(c_dep[None]))
+    fused, aux_f = fusion.apply(params.fusion, aux_r["features"], aux_d["features"], hm_r, hm_d)
+    h = hm_r.shape[1]
+
+    def decode(hm):
+        xy, _ = M.decode_heatmaps(hm[0], "dark")
+        return M.heatmap_to_image(xy, box, h)
+
+    # confidence: the heatmap's share of its mass in the 3 x 3 px around its peak
+    p = fused[0] / jnp.maximum(jnp.sum(fused[0], axis=(0, 1), keepdims=True), 1e-9)
+    win = jax.lax.reduce_window(p, 0.0, jax.lax.add, (3, 3, 1), (1, 1, 1), "SAME")
+    conf = jnp.max(win, axis=(0, 1))
+    return {"keypoints": decode(fused), "rgb": decode(hm_r), "depth": decode(hm_d), "score": aux_f["score"][0],
+            "confidence": conf}
+
+
+def _regressor_input(kp, cfg: PredictConfig):
+    h = cfg.regressor_heatmap_size
+    box = keypoint_box(kp, cfg.regressor_padding)
+    k2 = (kp - box[None, :2]) * (h / box[2]) - 0.5
+    inside = jnp.all((k2 >= -0.5) & (k2 < h - 0.5), -1).astype(jnp.float32)
+    return draw_heatmaps(k2, inside, h, cfg.regressor_sigma), box
+
+
+def place_mesh(cfg: PredictConfig, kp, depth, K, verts, kp3d, cam, reg_box) -> jax.Array:
+    """`transl [3]` that places the root-relative mesh (`verts [V, 3]`, `kp3d [K, 3]`, camera axes)
+    in the camera's frame: `kp [K, 2]` the fused keypoints (px), `depth [H, W]` metres, `K [3, 3]`,
+    `cam [3]` the regressor's weak-perspective camera on its crop `reg_box [3]` (step 4 above)."""
+    Kinv = jnp.linalg.inv(K)
+    t_idx = jnp.asarray(TORSO)
+    uv = kp[t_idx]
+    dz = _window_depth(depth, uv, cfg.depth_window // 2)  # [4] the surface under each torso keypoint
+    rays = (Kinv @ jnp.concatenate([uv, jnp.ones((len(TORSO), 1))], -1).T).T  # [4, 3], z = 1
+    J = kp3d[t_idx]  # [4, 3]
+    # the mesh's own surface over each torso joint: its nearest vertex (smallest z) within 6 cm in x, y
+    dxy = jnp.linalg.norm(verts[None, :, :2] - J[:, None, :2], axis=-1)  # [4, V]
+    near = dxy < 0.06
+    surf = jnp.min(jnp.where(near, verts[None, :, 2], jnp.inf), axis=-1)
+    offset = jnp.where(jnp.isfinite(surf), surf - J[:, 2], 0.0)  # <= 0: the surface is nearer than the joint
+    ok = dz > 0
+    # the joints' z fixed by the depth; x, y by their rays at that depth
+    zj = dz - offset
+    t_k = rays * zj[:, None] - J
+    w = ok.astype(jnp.float32)
+    t_depth = jnp.sum(t_k * w[:, None], 0) / jnp.maximum(jnp.sum(w), 1.0)
+    # without depth: the weak-perspective scale (s maps the pairs' crop to [-1, 1])
+    f = K[0, 0]
+    tz = 2.0 * f / (jnp.maximum(cam[0], 1e-3) * reg_box[2])
+    c = jnp.mean(uv, 0)
+    t_weak = (Kinv @ jnp.array([c[0], c[1], 1.0])) * (tz + jnp.mean(J[:, 2])) - jnp.mean(J, 0)
+    return jnp.where(jnp.sum(w) > 0, t_depth, t_weak)
+
+
+def _predict_one(params: PredictParams, rgbd, K):
+    cfg = params.config
+    nets = networks(cfg)
+    rgb01, depth = rgbd[..., :3], rgbd[..., 3]
+    box0, presence, _ = find_patient(depth, cfg)
+
+    def one_pass(_, carry):  # a loop, so that the detectors are compiled once for both passes
+        box, _, _ = carry
+        det = _detect(params, nets, rgb01, depth, box)
+        return keypoint_box(det["keypoints"], cfg.crop_padding), det, box
+
+    det0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: _detect(params, nets, rgb01, depth, box0)))
+    _, det, box = jax.lax.fori_loop(0, cfg.passes, one_pass, (box0, det0, box0))
+    kp = det["keypoints"]
+    hm, reg_box = _regressor_input(kp, cfg)
+    out, _ = nets[3].apply(params.regressor, hm[None])
+    body = params.body
+    o = smpl.forward(body, out["betas"], out["rotmat"])
+    root = o.joints[0, 0]
+    verts, joints = o.vertices[0] - root, o.joints[0] - root
+    kp3d = smpl.keypoints(body, o)[0] - root
+    t = place_mesh(cfg, kp, depth, K, verts, kp3d, out["cam"][0], reg_box)
+    # smplx semantics: forward(body, betas, pose, transl) puts the root joint at root + transl
+    return {"keypoints": kp, "confidence": det["confidence"] * presence, "keypoints_rgb": det["rgb"],
+            "keypoints_depth": det["depth"], "score": det["score"], "box": box, "presence": presence,
+            "pose": out["pose"][0].reshape(-1, 3), "betas": out["betas"][0], "transl": t - root,
+            "vertices": verts + t, "joints3d": joints + t, "keypoints3d": kp3d + t}
+
+
+TRACES = {"predict": 0}  # how often the jitted predict was traced (a test counts recompiles)
+
+
+def _predict_impl(params: PredictParams, rgbd: jax.Array, K: jax.Array) -> Prediction:
+    TRACES["predict"] += 1
+    return Prediction(**jax.vmap(_predict_one, in_axes=(None, 0, 0))(params, rgbd, K))
+
+
+# the project's CPU compiler options (patient_jax.xla): faster to compile and to run
+_predict_batch = jit(_predict_impl)
+
+
+def predict(params: PredictParams, rgbd: ArrayLike, intrinsics: ArrayLike | None = None) -> Prediction:
+    """Keypoints, the fusion score and a metric mesh from RGB-D frames.
+
+    `rgbd [H, W, 4]` or `[B, H, W, 4]`: channels 0-2 RGB registered to the depth frame
+    (floats in [0, 1], or 0-255 values, which are scaled), channel 3 depth in metres
+    (0 = missing); what `SLPDataset` gives, stacked. `intrinsics [3, 3]` or `[B, 3, 3]`:
+    the depth camera's K (default SLP's, `data_synth.slp_layout.DEPTH_K`). Returns a `Prediction` with a
+    leading batch axis (kept for batched input, dropped for one frame)."""
+    if not isinstance(params, PredictParams):
+        raise ValueError(f"predict: params must be a PredictParams (load_pretrained / load_bundle), got "
+                         f"{type(params).__name__}")
+    x, K, batched = check_input(rgbd, intrinsics)
+    out = _predict_batch(params, x, K)
+    return out if batched else jax.tree.map(lambda a: a[0], out)

@@ -1,0 +1,164 @@
+"""Training runs as weights: a run folder's checkpoint read back without its training code.
+
+A run folder is what `patient_jax.train` writes (`config.json`, `checkpoints/{last,best}`).
+Reading one needs no model: the variables come back as numpy trees, and the networks are
+rebuilt from the run's config (`models.hrnet`, `models.regressor`).
+
+- `load_checkpoint(workdir, which)`, `read_run(run_dir, what, script)`: variables and config.
+- `load_keypoint_run`, `load_fusion_run`, `load_regressor`: a run's network, ready to apply.
+- `bundle_runs(rgb, depth, fusion, regressor, out)`: four runs -> one predict bundle.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+import warnings
+from pathlib import Path
+
+import jax
+import numpy as np
+
+import smpl
+from patient_jax import models as M
+from patient_jax.data.pipeline import pair_config
+from patient_jax.infer.bundles import load_bundle, save_bundle
+from patient_jax.infer.types import PredictConfig, PredictParams
+from patient_jax.xla import jit
+
+__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "bundle_runs",
+           "bundle_folder", "warn"]
+
+
+def warn(msg: str):
+    """A `RuntimeWarning` that also reaches stderr (the runs' logs)."""
+    warnings.warn(msg, RuntimeWarning, stacklevel=3)
+    print(f"warning: {msg}", file=sys.stderr)
+
+
+def load_checkpoint(workdir, which: str = "best") -> tuple[dict, dict]:
+    """`(variables, meta)` of a run's checkpoint, read as plain numpy trees (no model needed).
+    `which`: "best" (falls back to "last" when the run had no evaluator) or "last"."""
+    import orbax.checkpoint as ocp  # heavy: loaded when a checkpoint is read
+
+    workdir = Path(workdir)
+    if which not in ("best", "last"):
+        raise ValueError(f"which must be 'best' or 'last', got {which!r}")
+    order = ["best", "last"] if which == "best" else ["last"]
+    for name in order:
+        root = workdir / "checkpoints" / name
+        if not root.is_dir():
+            continue
+        mngr = ocp.CheckpointManager(root.absolute(), options=ocp.CheckpointManagerOptions(create=False))
+        for step in sorted(mngr.all_steps(), reverse=True):
+            try:
+                r = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                               meta=ocp.args.JsonRestore()))
+            except Exception as e:  # noqa: BLE001
+                warn(f"skipping unreadable checkpoint {root / str(step)}: {type(e).__name__}: {e}")
+                continue
+            st = r["state"]
+            v = {"params": jax.tree.map(np.asarray, st["params"])}
+            if st.get("batch_stats"):
+                v["batch_stats"] = jax.tree.map(np.asarray, st["batch_stats"])
+            return v, r["meta"]
+    raise FileNotFoundError(f"no checkpoint under {workdir / 'checkpoints'} (train a run there first)")
+
+
+def read_run(run_dir, what: str, script: str, hint: str = "", which: str = "last") -> tuple[dict, dict]:
+    """A training run's `(config dict, variables of its last checkpoint)`; a clear
+    FileNotFoundError ("no <what> run at ..."), naming `experiments/<script> [hint]` to make
+    one, when `run_dir` holds no run. The last, not the best: the keypoint runs pick their
+    best checkpoint on the test split, so evaluating it would select on the test set."""
+    p = Path(run_dir)
+    if not (p / "config.json").is_file():
+        raise FileNotFoundError(f"no {what} run at {p} (config.json missing); train one with "
+                                f"experiments/{script} {hint}--workdir {p}")
+    rc = json.loads((p / "config.json").read_text())
+    variables, _ = load_checkpoint(p, which)
+    return rc, variables
+
+
+def load_keypoint_run(run_dir, modality: str):
+    """A `train_keypoints.py` run's detector: `(model, variables, config dict)` from its last
+    checkpoint; a clear error when the folder holds no run or another modality's."""
+    rc, variables = read_run(run_dir, "keypoint", "train_keypoints.py", f"--set modality={modality} ")
+    if rc.get("modality") != modality:
+        raise ValueError(f"{run_dir} is a {rc.get('modality')!r} detector, expected {modality!r}")
+    head = "softmax" if rc.get("loss") == "softmax" else "linear"
+    return M.hrnet(rc["arch"], num_joints=14, head=head), variables, rc
+
+
+def load_fusion_run(run_dir):
+    """A `train_fusion.py` run's classifier: `(model, variables, config dict)`."""
+    rc, variables = read_run(run_dir, "fusion", "train_fusion.py")
+    return M.AttentiveFusion(dim=rc["dim"], heads=rc["heads"], grid=rc["grid"], hidden=rc["hidden"]), variables, rc
+
+
+@functools.lru_cache(maxsize=4)
+def load_regressor(run_dir: Path):
+    """A `train_regressor.py` run: `(config dict, body model, clean pair config, predict)`,
+    where `predict({"heatmaps": [B, h, h, 14]})` gives the mesh's `keypoints3d [B, 14, 3]`,
+    `vertices [B, V, 3]` and `joints [B, 24, 3]` (pelvis-relative, the crop camera's axes),
+    `betas [B, S]` and the weak-perspective `cam [B, 3]`."""
+    rc, variables = read_run(run_dir, "regressor", "train_regressor.py")
+    body, net = smpl.load(rc.get("body_model", "open")), M.regressor(rc.get("arch", "resnet18"))
+
+    @jit
+    def predict(b):
+        out, _ = net.apply(variables, b["heatmaps"])
+        o = smpl.forward(body, out["betas"], out["rotmat"])
+        root = o.joints[:, :1]
+        return {"keypoints3d": smpl.keypoints(body, o), "vertices": o.vertices - root, "joints": o.joints - root,
+                "betas": out["betas"], "cam": out["cam"]}
+
+    return rc, body, pair_config(int(rc.get("heatmap_size", 64)), clean=True), predict
+
+
+def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str = "float16",
+                passes: int = 2) -> Path:
+    """The last checkpoints of `train_keypoints.py` (RGB and depth), `train_fusion.py` and
+    `train_regressor.py` runs -> one bundle at `out` (`load_pretrained(out)` reads it)."""
+    rc_r, v_r = read_run(rgb_run, "keypoint", "train_keypoints.py", "--set modality=rgb ")
+    rc_d, v_d = read_run(depth_run, "keypoint", "train_keypoints.py", "--set modality=depth ")
+    rc_f, v_f = read_run(fusion_run, "fusion", "train_fusion.py")
+    rc_g, v_g = read_run(regressor_run, "regressor", "train_regressor.py")
+    for rc, mod, run in ((rc_r, "rgb", rgb_run), (rc_d, "depth", depth_run)):
+        if rc.get("modality") != mod:
+            raise ValueError(f"{run} is a {rc.get('modality')!r} detector, expected {mod!r}")
+    if rc_r["input_size"] != rc_d["input_size"]:
+        raise ValueError(f"the detectors' input sizes differ: rgb {rc_r['input_size']}, depth {rc_d['input_size']}")
+    heads = {rc.get("loss", "mse") for rc in (rc_r, rc_d)}
+    if len(heads) > 1:
+        raise ValueError(f"the detectors were trained with different losses {sorted(heads)}; bundle a matching pair")
+    h = int(rc_g.get("heatmap_size", 64))
+    cfg = PredictConfig(input_size=int(rc_r["input_size"]), rgb_arch=rc_r["arch"], depth_arch=rc_d["arch"],
+                        head="softmax" if heads == {"softmax"} else "linear", fusion_dim=int(rc_f["dim"]),
+                        fusion_heads=int(rc_f["heads"]), fusion_grid=int(rc_f["grid"]),
+                        fusion_hidden=int(rc_f["hidden"]), regressor_arch=rc_g.get("arch", "resnet18"),
+                        regressor_heatmap_size=h,
+                        regressor_sigma=pair_config(h).sigma,  # the width the regressor trained on
+                        body_model=rc_g.get("body_model", "open"), passes=passes)
+    body = smpl.load(cfg.body_model)
+    v_f = {k: v for k, v in v_f.items() if k == "params"} if "params" in v_f else v_f
+    params = PredictParams(rgb=v_r, depth=v_d, fusion=v_f, regressor=v_g, body=body, config=cfg)
+    meta = {"runs": {k: str(Path(r).resolve()) for k, r in
+                     (("rgb", rgb_run), ("depth", depth_run), ("fusion", fusion_run), ("regressor", regressor_run))}}
+    save_bundle(params, out, dtype, meta)
+    load_bundle(out, body)  # the written file checks out against the config's networks
+    return Path(out)
+
+
+def bundle_folder(out, runs=None, rgb=None, depth=None, fusion=None, regressor=None, dtype: str = "float16",
+                  passes: int = 2) -> tuple[Path, PredictParams]:
+    """`patient-jax bundle`: the four runs (each given, else `runs/<name>`) -> a bundle at `out`;
+    returns its path and what `load_bundle` reads back from it."""
+    given = {"rgb": rgb, "depth": depth, "fusion": fusion, "regressor": regressor}
+    paths = {k: v or (str(Path(runs) / k) if runs else None) for k, v in given.items()}
+    missing = [k for k, v in paths.items() if not v]
+    if missing:
+        raise ValueError(f"bundle: no run given for {missing}; pass --runs DIR (with rgb/, depth/, fusion/, "
+                         f"regressor/) or --{' --'.join(missing)}")
+    path = bundle_runs(paths["rgb"], paths["depth"], paths["fusion"], paths["regressor"], out, dtype, passes)
+    return path, load_bundle(path)

@@ -1,0 +1,142 @@
+"""The keypoint task: an HRNet detector (RGB or depth) on SLP-layout crops.
+
+    python experiments/train_keypoints.py --config cpu --workdir out/runs/depth --set modality=depth
+    python experiments/train_keypoints.py --config cpu --workdir out/runs/depth_ssl \
+        --set modality=depth --set init=out/runs/simsiam        # from a SimSiam backbone
+
+Gaussian targets (sigma 2 on the 64 x 64 grid for 256 input, scaled), MSE over all 14 joints
+(`use_visible=true` weights by the label flag), rotation / scale / flip / colour-jitter
+augmentation, 2D MPJPE (depth-frame px) and PCK@0.3 on the test split every `eval_every`
+steps; the best checkpoint by MPJPE is kept.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from pathlib import Path
+
+from data_synth.slp_layout import COVERS
+from patient_jax import models as M
+from patient_jax.data.augment import AugConfig
+from patient_jax.data.pipeline import CropCache, KeypointSource, eval_inputs
+from patient_jax.infer.batching import batched_apply
+from patient_jax.metrics import keypoint_errors, summarise_keypoints
+from patient_jax.train.config import TrainConfig
+from patient_jax.train.losses import heatmap_cross_entropy, heatmap_mse
+from patient_jax.train.loop import Task
+from patient_jax.train.weights import load_init
+from patient_jax.xla import jit
+
+__all__ = ["KeypointConfig", "get_config", "build_model", "build_task", "DESCRIPTION"]
+
+DESCRIPTION = "train_keypoints: HRNet heatmaps on SLP-layout crops"
+
+
+@dataclasses.dataclass(frozen=True)
+class KeypointConfig(TrainConfig):
+    modality: str = "depth"  # "rgb" or "depth"
+    arch: str = "w18_small"  # models.HRNET_ARCHS
+    input_size: int = 256
+    data_root: str = "out/slp"
+    lab: str = "danaLab"
+    covers: tuple = COVERS
+    test_covers: tuple = COVERS
+    label_fraction: float = 1.0
+    use_visible: bool = False  # weight the loss by the label's flag row
+    sigma: float = 0.0  # heatmap px; 0: 2 * (heatmap size / 64)
+    # "mse": heatmap MSE (HRNet's recipe); "softmax": spatial cross-entropy on logits (the
+    # HRNet head="softmax"), which learns in hundreds of steps where the MSE first predicts zero
+    loss: str = "mse"
+    init: str = ""  # a SimSiam run folder or backbone .npz for the backbone
+    rotation: float = 30.0
+    scale: float = 0.25
+    flip_prob: float = 0.5
+    color_jitter: float = 0.3
+    augment: bool = True
+    eval_batch: int = 32
+
+    def __post_init__(self):
+        super().__post_init__()
+        if self.modality not in ("rgb", "depth"):
+            raise ValueError(f"KeypointConfig: modality must be 'rgb' or 'depth', got {self.modality!r}")
+        if self.arch not in M.HRNET_ARCHS:
+            raise ValueError(f"KeypointConfig: arch must be one of {sorted(M.HRNET_ARCHS)}, got {self.arch!r}")
+        if self.loss not in ("mse", "softmax"):
+            raise ValueError(f"KeypointConfig: loss must be 'mse' or 'softmax', got {self.loss!r}")
+        if self.input_size % 32:
+            raise ValueError(f"KeypointConfig: input_size must be a multiple of 32, got {self.input_size}")
+
+
+def get_config(variant: str = "cpu") -> KeypointConfig:
+    if variant == "smoke":
+        # augmentation off: it has its own tests, and its compile would dominate the smoke run
+        return KeypointConfig(arch="micro", input_size=32, sigma=1.0, steps=12, batch_size=4, checkpoint_every=4,
+                              eval_every=6, augment=False,
+                              lr=2e-3, warmup_steps=2, eval_batch=8)
+    if variant == "cpu":
+        # HRNet-W18-small at 64 x 64 (16 x 16 heatmaps, sigma 1): about 55 examples/s on 2 cores
+        return KeypointConfig(arch="w18_small", input_size=64, sigma=1.0, steps=1000, batch_size=32, lr=2e-3,
+                              warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10, min_lr_ratio=0.02)
+    if variant == "shipped":
+        # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
+        # heatmaps), spatial cross-entropy; about 23 examples/s on 2 cores
+        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=900, batch_size=32,
+                              lr=2e-3, warmup_steps=50, eval_every=300, checkpoint_every=150, log_every=10,
+                              min_lr_ratio=0.02)
+    if variant == "paper":
+        # HRNet-W32 at 256 x 256; Adam 1e-3, about 210 epochs of SLP's 12,150 training frames
+        return KeypointConfig(arch="w32", input_size=256, steps=80_000, batch_size=32, lr=1e-3, warmup_steps=1000,
+                              eval_every=2000, checkpoint_every=2000, log_every=50, min_lr_ratio=0.01, eval_batch=64)
+    raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
+
+
+def build_model(cfg) -> M.HRNet:
+    return M.hrnet(cfg.arch, num_joints=14, head="softmax" if cfg.loss == "softmax" else "linear")
+
+
+def build_task(cfg: KeypointConfig, workdir) -> Task:
+    cache_dir = Path(workdir) / "data_cache"
+    train = CropCache(cfg.data_root, split="train", lab=cfg.lab, covers=cfg.covers, size=cfg.input_size,
+                      cache_dir=cache_dir)
+    test = CropCache(cfg.data_root, split="test", lab=cfg.lab, covers=cfg.test_covers, size=cfg.input_size,
+                     cache_dir=cache_dir)
+    aug = AugConfig(rotation=cfg.rotation, scale=cfg.scale, flip_prob=cfg.flip_prob, brightness=cfg.color_jitter,
+                    contrast=cfg.color_jitter, saturation=cfg.color_jitter, enabled=cfg.augment)
+    source = KeypointSource(train, cfg.modality, cfg.batch_size, seed=cfg.seed, sigma=cfg.sigma or None, aug=aug,
+                            label_fraction=cfg.label_fraction, use_visible=cfg.use_visible)
+    model = build_model(cfg)
+    test_x = eval_inputs(test, cfg.modality)
+
+    def init(key, batch):
+        return model.init(key, batch["image"][:1])
+
+    def loss(params, bs, batch, key):
+        (hm, aux), upd = model.apply({"params": params, "batch_stats": bs}, batch["image"], train=True,
+                                mutable=["batch_stats"])
+        mse = heatmap_mse(hm, batch["heatmaps"], batch["weights"])
+        if cfg.loss == "softmax":
+            ce = heatmap_cross_entropy(aux["logits"], batch["heatmaps"], batch["weights"])
+            return ce, {"heatmap_mse": mse, "heatmap_ce": ce}, upd["batch_stats"]
+        return mse, {"heatmap_mse": mse}, upd["batch_stats"]
+
+    apply = jit(lambda v, b: {"heatmaps": model.apply(v, b["image"])[0]})
+
+    def evaluate(variables):
+        hm = batched_apply(lambda b: apply(variables, b), {"image": test_x}, cfg.eval_batch)["heatmaps"]
+        xy = M.decode_keypoints(hm, test.arrays["box"])
+        return summarise_keypoints(keypoint_errors(xy, test.arrays["joints_frame"]), test.arrays["cover"])
+
+    init_from = None
+    if cfg.init:
+        def init_from(variables):
+            src = load_init(cfg.init)
+            prefix = "backbone" if "backbone" in src.get("params", {}) else ""
+            new, report = M.transfer_params(src, variables, prefix, "")
+            print(f"init from {cfg.init}:\n{report}", file=sys.stderr)
+            if not report.matched:
+                raise ValueError(f"init: nothing in {cfg.init} matches this {cfg.arch} model:\n{report}")
+            return new
+    return Task(init=init, loss=loss, data=source, evaluate=evaluate, best_metric="mpjpe_px", best_mode="min",
+                init_from=init_from, describe=f"keypoints-{cfg.modality}")
+
