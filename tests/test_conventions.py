@@ -185,7 +185,20 @@ def test_quaternions_with_negative_w_give_angles_in_0_pi(rng):
 
 # ----------------------------------------------------------------------------- the regressor's target
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+def test_camera_frame_root_target_against_einsum_on_random_rotations():
+    """The fast check of `camera_frame_targets`: random rotations (scipy), the root against a
+    numpy einsum, its axis-angle against scipy's, the other joints untouched."""
+    rot = Rotation.random(5 * 24, random_state=3).as_matrix().reshape(5, 24, 3, 3).astype(np.float32)
+    cam_r = Rotation.random(5, random_state=4).as_matrix().astype(np.float32)
+    tgt = jax.device_get(camera_frame_targets({"rotmat": rot, "cam_R": cam_r}))
+    want = np.einsum("bij,bjk->bik", cam_r, rot[:, 0])
+    np.testing.assert_allclose(tgt["rotmat"][:, 0], want, atol=1e-5)
+    np.testing.assert_array_equal(tgt["rotmat"][:, 1:], rot[:, 1:])
+    got = Rotation.from_rotvec(np.asarray(tgt["pose"][:, 0], np.float64)).as_matrix()
+    np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_camera_frame_target_reproduces_the_pairs_keypoints(small_model_with_keypoints):
     model = small_model_with_keypoints
     cfg = ds.PairConfig(heatmaps=False)

@@ -20,7 +20,7 @@ def small_body(tmp_path_factory):
     return str(smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path_factory.mktemp("body") / "b.npz"))
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_train_regressor_smoke(small_body, tmp_path):
     mod = script("train_regressor")
     wd = tmp_path / "reg"

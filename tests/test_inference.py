@@ -213,3 +213,42 @@ def test_bundle_round_trip_and_errors(tiny, tmp_path):
         I.load_bundle(tmp_path / "cfg.npz", tiny.body)
     with pytest.raises(FileNotFoundError, match="synthetic-small"):
         I.load_pretrained("no-such-weights")
+
+
+def test_depth_input_is_the_height_above_the_crops_median_surface():
+    """The depth network's input on a hand-made frame: a floor 2 m away with a box raised 0.3 m
+    on a third of it and a hole; the box is +1.2 (0.3 m in units of 0.25 m, nearer is higher),
+    the floor (the median) 0, the hole 0."""
+    from patient_jax.data.inputs import network_depth
+
+    d = np.full((1, 12, 12, 1), 2.0, np.float32)
+    d[0, 2:6, 2:11] = 1.7
+    d[0, 9, 9] = 0.0
+    got = np.asarray(network_depth(d))[0, ..., 0]
+    want = np.zeros((12, 12), np.float32)
+    want[2:6, 2:11] = (2.0 - 1.7) / 0.25
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_the_mesh_is_placed_along_the_rays_by_the_depth_under_the_torso():
+    """`place_mesh` on a hand-made mesh over a flat depth map 2 m away: the torso joints lie
+    0.1 m behind the mesh's surface above them, so the joints are at 2.1 m along their rays and
+    the translation is the one the keypoints were projected with."""
+    from patient_jax.infer.pipeline import place_mesh
+    from patient_jax.infer.types import TORSO
+
+    K = np.array([[300.0, 0, 100.0], [0, 300.0, 80.0], [0, 0, 1]], np.float32)
+    t_true = np.array([0.12, -0.05, 2.1], np.float32)
+    kp3d = np.zeros((14, 3), np.float32)
+    kp3d[list(TORSO)] = [[-0.1, 0.3, 0.0], [0.1, 0.3, 0.0], [-0.2, -0.2, 0.0], [0.2, -0.2, 0.0]]
+    surface = kp3d[list(TORSO)] + [0, 0, -0.1]  # the body's surface above each joint, towards the camera
+    behind = kp3d[list(TORSO)] + [0.03, 0.0, 0.05]  # within 6 cm in x, y but farther: not the surface
+    far = np.array([[1.0, 1.0, -0.5]], np.float32)  # nearer the camera, but not over a joint
+    verts = np.concatenate([surface, behind, far]).astype(np.float32)
+    P = kp3d + t_true
+    kp = (P[:, :2] / P[:, 2:]) * 300.0 + [100.0, 80.0]
+    depth = np.full((160, 200), 2.0, np.float32)
+    t = place_mesh(I.PredictConfig(), jax.numpy.asarray(kp), jax.numpy.asarray(depth), jax.numpy.asarray(K),
+                   jax.numpy.asarray(verts), jax.numpy.asarray(kp3d), jax.numpy.array([1.0, 0, 0]),
+                   jax.numpy.array([0.0, 0.0, 100.0]))
+    np.testing.assert_allclose(np.asarray(t), t_true, atol=1e-4)

@@ -75,7 +75,7 @@ def random_variables(model, *args, seed=0):
     return jax.tree.map(lambda s: rs.normal(size=s.shape).astype(s.dtype), shapes)
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_simple_baseline_fits_a_batch():
     k1, k2 = jax.random.split(jax.random.key(0))
     x = jax.random.uniform(k1, (4, 64, 64, 1))

@@ -53,7 +53,7 @@ def _uncovered(out):
     return exs, x, K
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_shipped_weights_find_and_pose_uncovered_patients(quick, shipped):
     out, _ = quick
     exs, x, K = _uncovered(out)

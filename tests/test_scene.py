@@ -129,7 +129,7 @@ def slp_root(model, tmp_path_factory):
     return root
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_rendered_cover_is_in_front_of_the_body(model):
     sc = S.sample_scene(jax.random.PRNGKey(8), model, CFG)
     scenes = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), sc)

@@ -211,7 +211,7 @@ def test_config_and_argument_errors(model):
         ds.PairStream(model, pose_bank=np.zeros((3, 10)))
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_stream_sharded_over_two_devices():
     code = textwrap.dedent("""
         import os

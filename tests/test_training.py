@@ -17,12 +17,11 @@ import numpy as np
 import optax
 import pytest
 
+import tiny_task
 from patient_jax import training
 from patient_jax.train.config import TrainConfig, apply_overrides
 
 HERE = Path(__file__).resolve().parent
-import tiny_task
-
 ENV = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": str(HERE.parent)}
 
 
@@ -45,7 +44,7 @@ def complete(ckpt: Path) -> bool:
     return (ckpt / "_CHECKPOINT_METADATA").exists()
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_sigkill_then_resume_matches_an_uninterrupted_run(tmp_path):
     sets = ("steps=30", "checkpoint_every=5", "sleep_s=0.05")
     ref = run_tiny(tmp_path / "ref", *sets)
@@ -176,7 +175,7 @@ def _free_port():
         return s.getsockname()[1]
 
 
-@pytest.mark.slow  # not in the default run (CI): `python -m pytest -q -m slow`
+@pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_two_processes_match_one_device(tmp_path):
     sets = ("steps=6", "checkpoint_every=3")
     port = _free_port()
@@ -281,3 +280,65 @@ def test_epoch_order_visits_each_example_once_an_epoch_and_shards_agree():
     np.testing.assert_array_equal(got["b"], 2 * got["a"])
     with pytest.raises(ValueError, match="one common first dimension"):
         ArraySource({"a": np.arange(10), "b": np.arange(9)}, 3)
+
+
+def _recording_task(cfg, poison_grad_at=-1):
+    """The tiny task, its loss also returning the key it was given (two uint32 words); at step
+    `poison_grad_at` (a batch flag) a term of value 0 whose gradient is infinite."""
+    task = tiny_task.make_task(cfg)
+    inner, source = task.loss, task.data
+
+    @jax.custom_vjp
+    def zero_with_inf_grad(x):
+        return 0.0 * x
+
+    zero_with_inf_grad.defvjp(lambda x: (0.0 * x, None), lambda _, g: (jnp.where(g != 0, jnp.inf, 0.0),))
+
+    def loss(params, bs, batch, key):
+        total, terms, new_bs = inner(params, bs, batch, key)
+        w = jax.tree.leaves(params)[0]
+        bad = batch["poison"][0] * zero_with_inf_grad(jnp.sum(w))
+        words = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+        return total + bad, {**terms, "key0": words[0], "key1": words[1]}, new_bs
+
+    class Source:
+        position = source.position
+
+        def batch(self, step, lo, hi):
+            b = source.batch(step, lo, hi)
+            return {**b, "poison": np.full(hi - lo, float(step == poison_grad_at), np.float32)}
+
+    return dataclasses.replace(task, loss=loss, data=Source(), evaluate=None)
+
+
+def test_step_keys_and_logged_lr_against_values_derived_by_hand(tmp_path):
+    cfg = tiny_task.TinyConfig(steps=6, warmup_steps=2, lr=0.01, min_lr_ratio=0.1, log_every=1, checkpoint_every=0,
+                               seed=5)
+    training.train(_recording_task(cfg), cfg, tmp_path / "run", progress=False)
+    rows = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 7))
+    # the key of step t: fold_in(the state's rng, t), the rng the second half of split(PRNGKey(seed))
+    # (split with the classic threefry, as the initial state is made)
+    with jax.threefry_partitionable(False):
+        rng = jax.random.split(jax.random.PRNGKey(cfg.seed))[1]
+    for t, r in enumerate(rows):
+        want = np.asarray(jax.random.fold_in(rng, t))
+        assert [r["key0"], r["key1"]] == want.tolist(), t
+    assert len({(r["key0"], r["key1"]) for r in rows}) == len(rows)  # a new key every step
+    # the logged lr is the one of the update at that step: linear warm-up over 2, then a cosine to 0.1 lr
+    for t, r in enumerate(rows):
+        if t < 2:
+            want = 0.01 * t / 2
+        else:
+            want = 0.01 * (0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * (t - 2) / (6 - 2))))
+        assert r["lr"] == pytest.approx(want, rel=1e-5, abs=1e-9), t
+
+
+def test_nan_guard_catches_a_finite_loss_with_a_non_finite_gradient(tmp_path):
+    cfg = tiny_task.TinyConfig(steps=5, checkpoint_every=0, log_every=1)
+    with pytest.raises(training.NonFiniteError, match=r"step 2: non-finite grad_norm") as e:
+        training.train(_recording_task(cfg, poison_grad_at=2), cfg, tmp_path / "run", progress=False)
+    assert "loss=nan" not in str(e.value)  # the loss itself was finite
+    # the state saved is the last good one: two updates, not three
+    _, meta = training.load_checkpoint(tmp_path / "run", "last")
+    assert meta["step"] == 2
