@@ -81,8 +81,9 @@ def rasterize(vertices: ArrayLike, faces: ArrayLike, K: ArrayLike, size: tuple[i
                       H, W, bool(cull_back), int(tile), int(max_tiles), float(near))
 
 
-@partial(jax.jit, static_argnums=(4, 5, 6, 7, 8, 9))
-def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
+def _screen_triangles(v, faces, K, face_mask, H, W, cull_back, near) -> dict:
+    """The faces in pixels: `uv [F, 3, 2]`, `inv_z [F, 3]`, the signed `area [F]`, the pixel
+    bounding boxes `lo`, `hi [F, 2]` (clipped to the image) and which faces to draw `ok [F]`."""
     dt = v.dtype
     z = v[:, 2]
     zs = jnp.maximum(z, near)
@@ -102,10 +103,19 @@ def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
     ok = face_mask & (jnp.min(tri_z, axis=1) > near) & (jnp.abs(area) > 1e-12) & jnp.all(hi >= lo, axis=1)
     if cull_back:
         ok = ok & facing
-    inv_z = 1.0 / jnp.maximum(tri_z, near)
-    # every face's bounding box is cut into tile x tile pixel blocks; the blocks of all
-    # faces are laid out one after another (cumulative counts) in a static budget
-    span = jnp.where(ok[:, None], hi - lo + 1, 0.0)
+    return dict(uv=tri_uv, inv_z=1.0 / jnp.maximum(tri_z, near), area=area, lo=lo, hi=hi, ok=ok)
+
+
+def _zbuffer(t: dict, H, W, tile, max_tiles, dt):
+    """The nearest face at every pixel `[H, W]` (-1: none), the blocks that did not fit the
+    budget (`overflow`) and all the blocks (`total`).
+
+    Every face's bounding box is cut into tile x tile pixel blocks; the blocks of all faces are
+    laid out one after another (cumulative counts) in a static budget of `max_tiles`; one
+    scatter-min of packed keys (quantized depth, high 15 bits | face index, low 17 bits)
+    resolves the visibility."""
+    lo, hi, area = t["lo"], t["hi"], t["area"]
+    span = jnp.where(t["ok"][:, None], hi - lo + 1, 0.0)
     ntx = jnp.ceil(span[:, 0] / tile).astype(jnp.int32)
     nty = jnp.ceil(span[:, 1] / tile).astype(jnp.int32)
     counts = ntx * nty
@@ -114,7 +124,7 @@ def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
     overflow = jnp.maximum(total - max_tiles, 0).astype(jnp.int32)
     tid = jnp.arange(max_tiles, dtype=jnp.int32)
     start = csum - counts
-    nf = faces.shape[0]
+    nf = area.shape[0]
     first = jnp.where((counts > 0) & (start < max_tiles), start, max_tiles)
     marks = jnp.zeros((max_tiles,), jnp.int32).at[first].max(jnp.arange(nf, dtype=jnp.int32), mode="drop")
     sel = jax.lax.cummax(marks)  # the face each block belongs to
@@ -124,7 +134,7 @@ def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
     d = jnp.arange(tile, dtype=dt)
     px = (lo[sel, 0] + tile * tx)[:, None, None] + d[None, None, :]  # [T, 1, t]
     py = (lo[sel, 1] + tile * ty)[:, None, None] + d[None, :, None]  # [T, t, 1]
-    a = tri_uv[sel]
+    a = t["uv"][sel]
     # edge functions (screen-space barycentrics times the signed area)
     w0 = (a[:, 1, 0, None, None] - px) * (a[:, 2, 1, None, None] - py) - \
          (a[:, 1, 1, None, None] - py) * (a[:, 2, 0, None, None] - px)
@@ -134,23 +144,26 @@ def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
     l0, l1 = w0 / ar, w1 / ar
     l2 = 1.0 - l0 - l1
     tol = -1e-5
-    iz = inv_z[sel]
+    iz = t["inv_z"][sel]
     rz = l0 * iz[:, 0, None, None] + l1 * iz[:, 1, None, None] + l2 * iz[:, 2, None, None]
     dq = jnp.floor(1.0 / jnp.maximum(rz, _EPS) / _DEPTH_STEP)
     inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol) & (px <= hi[sel, 0][:, None, None]) & \
              (py <= hi[sel, 1][:, None, None]) & live[:, None, None] & (dq < 2 ** 15)
     idx = jnp.where(inside, py.astype(jnp.int32) * W + px.astype(jnp.int32), H * W)
-    # one scatter-min of packed keys: quantized depth (high 15 bits) | face index (low 17 bits)
     key = (jnp.clip(dq, 0, 2 ** 15 - 1).astype(jnp.uint32) << 17) | sel.astype(jnp.uint32)[:, None, None]
     zbuf = jnp.full((H * W + 1,), jnp.uint32(0xFFFFFFFF), jnp.uint32)
     zbuf = zbuf.at[idx.reshape(-1)].min(key.reshape(-1), mode="drop")
     packed = zbuf[: H * W]
     fbuf = jnp.where(packed == jnp.uint32(0xFFFFFFFF), -1, (packed & jnp.uint32(2 ** 17 - 1)).astype(jnp.int32))
-    face = fbuf.reshape(H, W)
+    return fbuf.reshape(H, W), overflow, total
+
+
+def _resolve(t: dict, face, H, W, dt):
+    """The exact per-pixel depth and perspective-correct barycentrics from the winning `face`."""
     mask = face >= 0
-    # exact per-pixel depth and perspective-correct barycentrics from the winning face
     f = jnp.maximum(face, 0)
-    fdat = jnp.concatenate([tri_uv.reshape(-1, 6), inv_z, jnp.where(jnp.abs(area) > 1e-12, area, 1.0)[:, None]], 1)
+    fdat = jnp.concatenate([t["uv"].reshape(-1, 6), t["inv_z"],
+                            jnp.where(jnp.abs(t["area"]) > 1e-12, t["area"], 1.0)[:, None]], 1)
     g = fdat[f]  # one gather: [H, W, 10]
     a = g[..., :6].reshape(H, W, 3, 2)
     jj, ii = jnp.meshgrid(jnp.arange(W, dtype=dt), jnp.arange(H, dtype=dt))
@@ -161,8 +174,15 @@ def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
     l = jnp.concatenate([l, 1.0 - l.sum(-1, keepdims=True)], -1)
     pz = l * g[..., 6:9]
     rz = jnp.maximum(pz.sum(-1), _EPS)
-    depth = jnp.where(mask, 1.0 / rz, 0.0)
-    bary = jnp.where(mask[..., None], pz / rz[..., None], 0.0)
+    return jnp.where(mask, 1.0 / rz, 0.0), jnp.where(mask[..., None], pz / rz[..., None], 0.0), mask
+
+
+@partial(jax.jit, static_argnums=(4, 5, 6, 7, 8, 9))
+def _rasterize(v, faces, K, face_mask, H, W, cull_back, tile, max_tiles, near):
+    """`rasterize` (its docstring): the faces in pixels, the z-buffer, the exact depth."""
+    t = _screen_triangles(v, faces, K, face_mask, H, W, cull_back, near)
+    face, overflow, total = _zbuffer(t, H, W, tile, max_tiles, v.dtype)
+    depth, bary, mask = _resolve(t, face, H, W, v.dtype)
     return dict(depth=depth, face=face, bary=bary, mask=mask, overflow=overflow, blocks=total)
 
 

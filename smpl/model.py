@@ -50,6 +50,79 @@ _KP_KEYS = ("kp_names", "kp_joint_weights", "kp_vertex_ids", "kp_vertex_weights"
 _READ_KEYS = _REQUIRED_KEYS + ("posedirs",) + _KP_KEYS
 
 
+def _numeric(source: str, name: str, x, ndim: int) -> np.ndarray:
+    """A dense numeric array of `ndim` dims, finite where floating; a ValueError naming it."""
+    x = _to_dense(x)
+    if x.dtype == object or not np.issubdtype(x.dtype, np.number):
+        raise ValueError(f"{source}: {name!r} is not a numeric array (dtype {x.dtype})")
+    if x.ndim != ndim:
+        raise ValueError(f"{source}: {name!r} has shape {x.shape}, expected {ndim} dims")
+    if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
+        raise ValueError(f"{source}: {name!r} contains NaN or Inf")
+    return x
+
+
+def _check_mesh(source: str, v_template, shapedirs, j_regressor, lbs_weights, faces):
+    """The mesh arrays checked against each other (V vertices, J joints, S betas): returns
+    `v_template [V, 3]`, `shapedirs [V, 3, S]`, `j_regressor [J, V]`, `lbs_weights [V, J]`,
+    `faces [F, 3]` int64."""
+    v_template = _numeric(source, "v_template", v_template, 2)
+    V = v_template.shape[0]
+    if v_template.shape[1] != 3:
+        raise ValueError(f"{source}: 'v_template' has shape {v_template.shape}, expected (V, 3)")
+    shapedirs = _numeric(source, "shapedirs", shapedirs, 3)
+    if shapedirs.shape[:2] != (V, 3):
+        raise ValueError(f"{source}: 'shapedirs' has shape {shapedirs.shape}, expected ({V}, 3, S)")
+    j_regressor = _numeric(source, "J_regressor", j_regressor, 2)
+    J = j_regressor.shape[0]
+    if j_regressor.shape[1] != V:
+        raise ValueError(f"{source}: 'J_regressor' has shape {j_regressor.shape}, expected (J, {V})")
+    lbs_weights = _numeric(source, "weights", lbs_weights, 2)
+    if lbs_weights.shape != (V, J):
+        raise ValueError(f"{source}: 'weights' has shape {lbs_weights.shape}, expected ({V}, {J})")
+    faces = _numeric(source, "f", faces, 2)
+    if faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
+        raise ValueError(f"{source}: 'f' must be integer triangles (F, 3), got {faces.dtype} {faces.shape}")
+    faces = faces.astype(np.int64)
+    if faces.size and (faces.min() < 0 or faces.max() >= V):
+        raise ValueError(f"{source}: 'f' indexes vertices outside 0..{V - 1}")
+    return v_template, shapedirs, j_regressor, lbs_weights, faces
+
+
+def _check_parents(source: str, parents, J: int) -> tuple[int, ...]:
+    """J parent indices, the root's -1 (or the files' 2**32 - 1), every parent before its child."""
+    parents = tuple(int(p) for p in np.asarray(parents).reshape(-1))
+    if len(parents) != J:
+        raise ValueError(f"{source}: {len(parents)} parents for {J} joints (J_regressor rows)")
+    parents = tuple(-1 if (i == 0 and p in (-1, _ROOT_PARENT_U32)) else p for i, p in enumerate(parents))
+    if parents[0] != -1 or any(not 0 <= p < i for i, p in enumerate(parents) if i > 0):
+        raise ValueError(
+            f"{source}: kinematic tree must have the root first (parent -1) and every "
+            f"parent before its child; got parents {parents}")
+    return parents
+
+
+def _check_posedirs(source: str, posedirs, V: int, J: int):
+    """The files' `posedirs [V, 3, 9 (J - 1)]` as `[9 (J - 1), 3, V]`, or None (absent or all zeros)."""
+    if posedirs is None:
+        return None
+    P = 9 * (J - 1)
+    posedirs = _numeric(source, "posedirs", posedirs, 3)
+    if posedirs.shape != (V, 3, P):
+        raise ValueError(f"{source}: 'posedirs' has shape {posedirs.shape}, expected ({V}, 3, {P})")
+    return np.transpose(posedirs, (2, 1, 0)) if np.any(posedirs) else None
+
+
+def _joint_names(source: str, joint_names, J: int) -> tuple[str, ...]:
+    """J joint names; SMPL's by default when J == 24."""
+    if joint_names is None:
+        joint_names = SMPL_JOINT_NAMES if J == len(SMPL_JOINT_NAMES) else tuple(f"joint_{i}" for i in range(J))
+    joint_names = tuple(str(n) for n in joint_names)
+    if len(joint_names) != J:
+        raise ValueError(f"{source}: {len(joint_names)} joint names for {J} joints")
+    return joint_names
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class BodyModel:
     """An SMPL-layout linear-blend-skinned body model.
@@ -124,61 +197,12 @@ class BodyModel:
           source: named in error messages (a file path, usually).
         """
         dtype = jnp.dtype(dtype or jnp.result_type(float))
-
-        def arr(name, x, ndim):
-            x = _to_dense(x)
-            if x.dtype == object or not np.issubdtype(x.dtype, np.number):
-                raise ValueError(f"{source}: {name!r} is not a numeric array (dtype {x.dtype})")
-            if x.ndim != ndim:
-                raise ValueError(f"{source}: {name!r} has shape {x.shape}, expected {ndim} dims")
-            if np.issubdtype(x.dtype, np.floating) and not np.all(np.isfinite(x)):
-                raise ValueError(f"{source}: {name!r} contains NaN or Inf")
-            return x
-
-        v_template = arr("v_template", v_template, 2)
-        V = v_template.shape[0]
-        if v_template.shape[1] != 3:
-            raise ValueError(f"{source}: 'v_template' has shape {v_template.shape}, expected (V, 3)")
-        shapedirs = arr("shapedirs", shapedirs, 3)
-        if shapedirs.shape[:2] != (V, 3):
-            raise ValueError(f"{source}: 'shapedirs' has shape {shapedirs.shape}, expected ({V}, 3, S)")
-        j_regressor = arr("J_regressor", j_regressor, 2)
-        J = j_regressor.shape[0]
-        if j_regressor.shape[1] != V:
-            raise ValueError(f"{source}: 'J_regressor' has shape {j_regressor.shape}, expected (J, {V})")
-        lbs_weights = arr("weights", lbs_weights, 2)
-        if lbs_weights.shape != (V, J):
-            raise ValueError(f"{source}: 'weights' has shape {lbs_weights.shape}, expected ({V}, {J})")
-        faces = arr("f", faces, 2)
-        if faces.shape[1] != 3 or not np.issubdtype(faces.dtype, np.integer):
-            raise ValueError(f"{source}: 'f' must be integer triangles (F, 3), got {faces.dtype} {faces.shape}")
-        faces = faces.astype(np.int64)
-        if faces.size and (faces.min() < 0 or faces.max() >= V):
-            raise ValueError(f"{source}: 'f' indexes vertices outside 0..{V - 1}")
-
-        parents = tuple(int(p) for p in np.asarray(parents).reshape(-1))
-        if len(parents) != J:
-            raise ValueError(f"{source}: {len(parents)} parents for {J} joints (J_regressor rows)")
-        parents = tuple(-1 if (i == 0 and p in (-1, _ROOT_PARENT_U32)) else p for i, p in enumerate(parents))
-        if parents[0] != -1 or any(not 0 <= p < i for i, p in enumerate(parents) if i > 0):
-            raise ValueError(
-                f"{source}: kinematic tree must have the root first (parent -1) and every "
-                f"parent before its child; got parents {parents}")
-
-        P = 9 * (J - 1)
-        if posedirs is not None:
-            posedirs = arr("posedirs", posedirs, 3)
-            if posedirs.shape != (V, 3, P):
-                raise ValueError(
-                    f"{source}: 'posedirs' has shape {posedirs.shape}, expected ({V}, 3, {P})")
-            posedirs = np.transpose(posedirs, (2, 1, 0)) if np.any(posedirs) else None
-
-        if joint_names is None:
-            joint_names = SMPL_JOINT_NAMES if J == len(SMPL_JOINT_NAMES) else tuple(f"joint_{i}" for i in range(J))
-        joint_names = tuple(str(n) for n in joint_names)
-        if len(joint_names) != J:
-            raise ValueError(f"{source}: {len(joint_names)} joint names for {J} joints")
-
+        v_template, shapedirs, j_regressor, lbs_weights, faces = _check_mesh(
+            source, v_template, shapedirs, j_regressor, lbs_weights, faces)
+        V, J = lbs_weights.shape
+        parents = _check_parents(source, parents, J)
+        posedirs = _check_posedirs(source, posedirs, V, J)
+        joint_names = _joint_names(source, joint_names, J)
         if keypoints is None:
             keypoints = default_keypoints(V, joint_names)
         keypoints = _check_keypoints(keypoints, V, J, source)

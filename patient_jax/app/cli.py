@@ -120,10 +120,8 @@ def _frame_flags(pr) -> None:
     pr.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="patient-jax", description="3D patient modeling in JAX")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
+def _add_body_and_synthetic(sub) -> None:
+    """demo, body, synth-pairs, synth-slp, info: the body model and the synthetic data."""
     d = sub.add_parser("demo", help="the main job on the embedded defaults")
     d.add_argument("--model", default="open",
                    help="body model: 'open' (shipped), an SMPL .pkl/.npz file, or 'random'")
@@ -164,6 +162,10 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--model", default="open")
     i.set_defaults(fn=cmd_info)
 
+
+
+def _add_frame_commands(sub) -> None:
+    """predict and isocenter: one RGB-D frame."""
     pr = sub.add_parser("predict", help="keypoints, fusion score and mesh of one RGB-D frame")
     _frame_flags(pr)
     pr.add_argument("--out", default="out/predict", help="output folder")
@@ -191,6 +193,10 @@ def build_parser() -> argparse.ArgumentParser:
     bu.add_argument("--passes", type=int, default=2, choices=(1, 2), help="detector passes in predict")
     bu.set_defaults(fn=cmd_bundle)
 
+
+
+def _add_pipeline(sub) -> None:
+    """bundle and quickstart: trained runs and the whole system."""
     q = sub.add_parser("quickstart", help="render held-out scenes, predict, evaluate, write REPORT.md")
     q.add_argument("--out", default="out/quickstart", help="output folder")
     q.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
@@ -205,6 +211,14 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-refine", action="store_true", help="skip the depth refinement and the isocentering")
     q.set_defaults(fn=cmd_quickstart)
 
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="patient-jax", description="3D patient modeling in JAX")
+    sub = p.add_subparsers(dest="cmd", required=True)
+    _add_body_and_synthetic(sub)
+    _add_frame_commands(sub)
+    _add_pipeline(sub)
     return p
 
 
@@ -219,6 +233,9 @@ def main(argv: list[str] | None = None) -> int:
         where = f": {e.filename}" if e.filename else ""
         print(f"patient-jax {args.cmd}: error: {e.strerror or e}{where}", file=sys.stderr)
         return 2
+    except RuntimeError as e:  # a stage of quickstart --train failed: its message holds the log's end
+        print(f"patient-jax {args.cmd}: failed: {e}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":
