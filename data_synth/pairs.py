@@ -32,6 +32,7 @@ import numpy as np
 import smpl
 from data_synth.poses import on_table, sample_pose
 from data_synth.rng import Draws
+from data_synth.slp_layout import DEPTH_FOCAL
 from smpl.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 __all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "clean_heatmaps", "draw_heatmaps", "project", "sample_pair",
@@ -55,7 +56,7 @@ class PairConfig:
     bank_ratio: float = 0.5
     lying_probs: tuple = (0.6, 0.15, 0.15, 0.1)  # supine, left, right lateral, prone
     # camera (default intrinsics: SLP's depth camera, 424 x 512 images)
-    focal: tuple = (367.8, 367.8)
+    focal: tuple = (DEPTH_FOCAL, DEPTH_FOCAL)  # SLP's depth camera
     principal: tuple = (208.1, 259.7)
     image_size: tuple = (424, 512)  # (width, height)
     cam_height: tuple = (1.6, 2.6)  # metres above the table

@@ -63,9 +63,9 @@ class SceneConfig:
     """Everything a scene is made of (SLP-like defaults)."""
 
     # cameras: (fx, fy), (cx, cy), (width, height)
-    depth_focal: tuple = (367.8, 367.8)
-    depth_principal: tuple = (208.1, 259.7)
-    depth_size: tuple = (424, 512)
+    depth_focal: tuple = (slp_layout.DEPTH_FOCAL, slp_layout.DEPTH_FOCAL)  # SLP's depth camera
+    depth_principal: tuple = slp_layout.DEPTH_PRINCIPAL
+    depth_size: tuple = slp_layout.DEPTH_SIZE
     rgb_focal: tuple = (700.0, 700.0)
     rgb_principal: tuple = (287.5, 511.5)
     rgb_size: tuple = (576, 1024)

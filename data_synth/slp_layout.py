@@ -5,7 +5,7 @@ Letters: M frames, K = 14 keypoints.
 
 - `COVERS`: the cover conditions, in SLP's order (`cover` indices everywhere).
 - `KEYPOINT_NAMES`: the 14 keypoints in SLP / LSP order (`smpl.SLP_KEYPOINT_NAMES`).
-- `DEPTH_K`, `DEPTH_FOCAL`, `DEPTH_SIZE`: SLP's depth camera (REFERENCE.md).
+- `DEPTH_K`, `DEPTH_FOCAL`, `DEPTH_PRINCIPAL`, `DEPTH_SIZE`: SLP's depth camera (REFERENCE.md).
 - `SPLITS`: the subjects of each lab's splits.
 - `parse_subjects("1-30,91-102")`: subject ids from a command line's spec.
 - `subject_dir`, `empty_depth_path`: where a subject's files and its empty-table frame are.
@@ -22,7 +22,7 @@ import numpy as np
 
 from smpl.model import SLP_KEYPOINT_NAMES
 
-__all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_SIZE", "SPLITS", "LABS", "parse_subjects",
+__all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPAL", "DEPTH_SIZE", "SPLITS", "LABS", "parse_subjects",
            "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
 
 COVERS = ("uncover", "cover1", "cover2")
@@ -30,7 +30,9 @@ KEYPOINT_NAMES = SLP_KEYPOINT_NAMES
 LABS = ("danaLab", "simLab")
 # SLP's depth camera: f = 367.8 px, principal point (208.1, 259.7); frames 424 x 512 (W x H)
 DEPTH_FOCAL = 367.8
-DEPTH_K = np.array([[DEPTH_FOCAL, 0.0, 208.1], [0.0, DEPTH_FOCAL, 259.7], [0.0, 0.0, 1.0]], np.float32)
+DEPTH_PRINCIPAL = (208.1, 259.7)
+DEPTH_K = np.array([[DEPTH_FOCAL, 0.0, DEPTH_PRINCIPAL[0]], [0.0, DEPTH_FOCAL, DEPTH_PRINCIPAL[1]], [0.0, 0.0, 1.0]],
+                   np.float32)
 DEPTH_SIZE = (424, 512)  # (W, H)
 SPLITS = {("danaLab", "train"): range(1, 91), ("danaLab", "test"): range(91, 103), ("simLab", "test"): range(1, 8)}
 # synth.npz entries that are per subject, not per frame

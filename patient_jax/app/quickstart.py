@@ -6,7 +6,7 @@
 2. A fresh held-out synthetic SLP set (`OUT/slp/`: danaLab test-split subjects, a scene
    seed the training data never used, every frame under the three covers).
 3. `predict` on every frame (full frames: no ground-truth box).
-4. `refine` (the depth fit, `patient_jax.fitting`) on every frame, and CT isocentering
+4. `refine` (the depth fit, `patient_jax.infer.fitting`) on every frame, and CT isocentering
    (`patient_jax.clinical.isocentering`) with each rig calibrated on its empty-table frame.
 5. The metrics against the scenes' ground truth (`patient_jax.metrics`), per cover: 2D
    MPJPE (px) and PCK@0.3 of the RGB, depth and fused keypoints; the mesh's PA-MPJPE, its

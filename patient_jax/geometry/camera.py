@@ -44,7 +44,7 @@ def crop_K(K: np.ndarray, box: np.ndarray, size: int) -> np.ndarray:
 
 def keypoint_box(keypoints: jax.Array, padding: float) -> jax.Array:
     """`[..., K, 2]` -> the crops' box `[..., 3]` = (x0, y0, side): `padding` x the longest side
-    of the keypoints' box, centred (`datasets.crop_example`)."""
+    of the keypoints' box, centred (`data.readers.crop_example`)."""
     lo, hi = keypoints.min(-2), keypoints.max(-2)
     side = jnp.maximum(padding * jnp.max(hi - lo, -1), 16.0)
     c = (lo + hi) / 2
