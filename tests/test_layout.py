@@ -183,12 +183,12 @@ def analyse(files: dict[str, Path]) -> dict:
 
 @pytest.fixture(scope="module")
 def tree():
-    t0 = time.perf_counter()
+    t0 = time.process_time()  # this process's CPU time: a busy machine does not count
     files = source_files()
     files.update({module_name(p): p for d in ("experiments", "tests") for p in sorted((ROOT / d).rglob("*.py"))
                   if p.name != "test_layout.py"})
     res = analyse(files)
-    res["seconds"] = time.perf_counter() - t0
+    res["seconds"] = time.process_time() - t0
     return res
 
 
@@ -219,6 +219,21 @@ def test_the_check_is_fast(tree):
 def test_the_stages_are_the_folders(tree):
     stages = {stage(m) for m in tree["graph"] if m.startswith("patient_jax")}
     assert stages == {"root", "leaf", "alias", *ALLOWED}
+
+
+def test_no_submodule_is_named_after_a_name_its_package_re_exports():
+    # `patient_jax.predict` is the function; a submodule of that name would shadow it (or it the module)
+    clashes = []
+    for init in sorted((ROOT / "patient_jax").rglob("__init__.py")):
+        tree = ast.parse(init.read_text())
+        exported = set()
+        for node in tree.body:
+            if isinstance(node, ast.Assign) and any(getattr(t, "id", "") == "__all__" for t in node.targets):
+                exported |= {e.value for e in node.value.elts}
+        subs = {p.stem for p in init.parent.glob("*.py")} | {p.name for p in init.parent.iterdir()
+                                                               if (p / "__init__.py").is_file()}
+        clashes += [f"{module_name(init)}.{n}" for n in sorted(exported & subs)]
+    assert clashes == []
 
 
 def test_the_checks_catch_what_they_are_for():

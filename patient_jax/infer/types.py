@@ -17,8 +17,8 @@ import numpy as np
 
 import smpl
 from data_synth.slp_layout import DEPTH_K
-from patient_jax.models.hrnet import HRNET_ARCHS
-from patient_jax.models.regressor import REGRESSOR_ARCHS
+from patient_jax.models.pose_hrnet import HRNET_ARCHS
+from patient_jax.models.mesh_regressor import REGRESSOR_ARCHS
 
 __all__ = ["PredictConfig", "PredictParams", "Prediction", "check_input", "TORSO"]
 

@@ -11,9 +11,9 @@ compiler settings the benchmarks use.
 from patient_jax.models.decoding import decode_heatmaps, decode_keypoints, decode_to_frame, gaussian_blur, heatmap_to_image
 from patient_jax.models.fusion import (Attention, AttentiveFusion, AttentiveFusionTiny, RGBDKeypointNet,
                                        fusion_labels, fusion_loss)
-from patient_jax.models.hrnet import HRNET_ARCHS, HRNet, HRNetTiny, HRNetW18, HRNetW18Small, HRNetW32, HRNetW48, hrnet
+from patient_jax.models.pose_hrnet import HRNET_ARCHS, HRNet, HRNetTiny, HRNetW18, HRNetW18Small, HRNetW32, HRNetW48, hrnet
 from patient_jax.models.layers import BatchNorm, Conv, conv2d
-from patient_jax.models.regressor import (REGRESSOR_ARCHS, MeshRegressor, MeshRegressorSmall, MeshRegressorTiny,
+from patient_jax.models.mesh_regressor import (REGRESSOR_ARCHS, MeshRegressor, MeshRegressorSmall, MeshRegressorTiny,
                                           default_init_pose, regressor, weak_perspective_to_translation)
 from patient_jax.models.resnet import PoseResNet, ResNet, ResNet18, ResNet34, ResNet50, ResNetTiny
 from patient_jax.data.augment import DepthAugConfig, augment_depth, augment_depth_batch  # SimSiam's views
