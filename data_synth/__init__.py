@@ -7,7 +7,9 @@
   `PairStream`, `clean_heatmaps`.
 - `data_synth.render`: a z-buffer triangle rasterizer in JAX.
 - `data_synth.scene`: SLP-like RGB-D patient scenes (mattress, pillow, covers,
-  sensor model); `data_synth.slp`: the SLP-layout writer.
+  sensor model); `data_synth.slp`: the SLP-layout writer; `data_synth.slp_layout`: the
+  layout's conventions (covers, keypoint names, the depth camera, splits, paths), which
+  `patient_jax.data.readers` reads by.
 """
 
 from data_synth import poses, render, scene
