@@ -226,12 +226,12 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.fn(args)
-    except (FileNotFoundError, ValueError) as e:
+    except ValueError as e:
         print(f"patient-jax {args.cmd}: error: {e}", file=sys.stderr)
         return 2
-    except OSError as e:  # an output that cannot be written, a file that cannot be read
-        where = f": {e.filename}" if e.filename else ""
-        print(f"patient-jax {args.cmd}: error: {e.strerror or e}{where}", file=sys.stderr)
+    except OSError as e:  # a missing input, an output that cannot be written, a file that cannot be read
+        msg = f"{e.strerror}: {e.filename}" if e.strerror and e.filename else str(e)
+        print(f"patient-jax {args.cmd}: error: {msg}", file=sys.stderr)
         return 2
     except RuntimeError as e:  # a stage of quickstart --train failed: its message holds the log's end
         print(f"patient-jax {args.cmd}: failed: {e}", file=sys.stderr)
