@@ -230,6 +230,25 @@ def test_camera_frame_target_reproduces_the_pairs_keypoints(small_model_with_key
 
 # ----------------------------------------------------------------------------- augmentation
 
+def test_a_flip_alone_is_fliplr_and_x_to_s_minus_1_minus_x(rng):
+    """The augmentation's centre of flip, pinned: a flip and nothing else is `np.fliplr` of the
+    image (RGB bilinear and depth nearest alike, exactly) and `x' = S - 1 - x`, `y' = y` for the
+    joints, with the left/right twins swapped."""
+    from patient_jax.data.augment import FLIP_PERM, AugConfig, augment_keypoints
+
+    S = 32
+    cfg = AugConfig(rotation_prob=0.0, scale=0.0, flip_prob=1.0, brightness=0.0, contrast=0.0, saturation=0.0)
+    xy = rng.uniform(0, S - 1, size=(14, 2)).astype(np.float32)
+    for C in (3, 1):
+        img = rng.uniform(0.05, 0.95, size=(S, S, C)).astype(np.float32)
+        out = augment_keypoints(jax.random.PRNGKey(0), {"image": jnp.asarray(img), "joints": jnp.asarray(xy),
+                                                        "visible": jnp.arange(14.0)}, cfg)
+        np.testing.assert_allclose(np.asarray(out["image"]), np.fliplr(img), atol=1e-5)
+        want = np.stack([S - 1 - xy[:, 0], xy[:, 1]], -1)[FLIP_PERM]
+        np.testing.assert_allclose(np.asarray(out["joints"]), want, atol=1e-4)
+        np.testing.assert_array_equal(np.asarray(out["visible"]), np.arange(14.0)[FLIP_PERM])
+
+
 def test_augmentation_moves_pixels_and_joints_together(rng):
     """A blob drawn at joint 0 ends where the augmented joint 0 says (its left/right twin, joint 5,
     after a flip), for rotations, scales and flips, in RGB (bilinear) and depth (nearest)."""

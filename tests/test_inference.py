@@ -48,6 +48,19 @@ def test_find_patient_on_a_hand_made_frame(tilt):
     assert abs(side - (1.1 * 300 + 1)) < 10
 
 
+def test_find_patient_box_centre_on_an_exactly_known_foreground():
+    """`find_patient`'s box centre, pinned to 1e-3 px: a flat mattress 2 m away and a block
+    0.2 m above it over columns 150-260 and rows 90-381 (inclusive; symmetric, so its 1st-99th
+    percentile extent is centred on (205, 235.5)); the box's centre in the crops' convention is
+    `x0 + side / 2 - 0.5`."""
+    d = np.full((H, W), 2.0, np.float32)
+    d[90:382, 150:261] = 1.8
+    box, presence, _ = (np.asarray(a) for a in I.find_patient(d, I.PredictConfig()))
+    x0, y0, side = box
+    assert presence == 1.0
+    assert abs(x0 + side / 2 - 0.5 - 205.0) < 1e-3 and abs(y0 + side / 2 - 0.5 - 235.5) < 1e-3
+
+
 def test_find_patient_on_an_empty_table():
     cfg = I.PredictConfig()
     box, presence, height = (np.asarray(a) for a in I.find_patient(scene(patient=False), cfg))
