@@ -22,8 +22,8 @@ import numpy as np
 
 from smpl.model import SLP_KEYPOINT_NAMES
 
-__all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPAL", "DEPTH_SIZE", "SPLITS", "LABS", "parse_subjects",
-           "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
+__all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPAL", "DEPTH_SIZE", "SPLITS", "LABS",
+           "parse_subjects", "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
 
 COVERS = ("uncover", "cover1", "cover2")
 KEYPOINT_NAMES = SLP_KEYPOINT_NAMES

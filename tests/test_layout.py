@@ -18,8 +18,8 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("patient_jax", "smpl", "data_synth")
 LEAVES = {"xla", "viz", "metrics"}
-ALIASES = {"patient_jax.isocenter", "patient_jax.datasets", "patient_jax.training", "patient_jax.cli", "patient_jax.fitting",
-           "patient_jax.__main__"}
+ALIASES = {"patient_jax.isocenter", "patient_jax.datasets", "patient_jax.training", "patient_jax.cli",
+           "patient_jax.fitting", "patient_jax.__main__"}
 # stage -> the stages it may import (besides itself, the leaves, smpl and data_synth)
 ALLOWED = {
     "geometry": set(),

@@ -200,7 +200,8 @@ def _add_pipeline(sub) -> None:
     q = sub.add_parser("quickstart", help="render held-out scenes, predict, evaluate, write REPORT.md")
     q.add_argument("--out", default="out/quickstart", help="output folder")
     q.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
-    q.add_argument("--subjects", default="91-94", help="held-out danaLab subject ids to render (91-102: the test split)")
+    q.add_argument("--subjects", default="91-94",
+                   help="held-out danaLab subject ids to render (91-102: the test split)")
     q.add_argument("--frames", type=int, default=2, help="poses per subject, each under the 3 covers")
     q.add_argument("--seed", type=int, default=2026, help="scene seed (the training data used seed 0)")
     q.add_argument("--batch", type=int, default=8, help="frames per predict call")

@@ -194,7 +194,8 @@ def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
     recs = [json.loads(_marker(out, s).read_text()) for s in steps if _marker(out, s).is_file()]
     total = sum(r["wall_s"] for r in recs)
     info = machine()
-    (out / name.replace("REPORT", "timings").replace(".md", ".json")).write_text(json.dumps({"machine": info, "steps": recs, "total_s": total}, indent=2))
+    timings = out / name.replace("REPORT", "timings").replace(".md", ".json")
+    timings.write_text(json.dumps({"machine": info, "steps": recs, "total_s": total}, indent=2))
     lines = ["# patient-jax: the reproduced experiments (synthetic data only)", "",
              "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
              "synthetic pairs, not on real SLP or patients.**", "",
