@@ -144,22 +144,22 @@ def test_nan_guard_stops_names_the_step_and_saves_the_last_good_state(tmp_path):
 
 _TWO_DEVICES = r"""
 import json, sys, jax
-sys.path.insert(0, sys.argv[1])
-import tiny_task
+import tiny_task  # tests/ is on the subprocess's PYTHONPATH
 from patient_jax import training
 assert jax.device_count() == 2, jax.devices()
 out = {}
 for n in (1, 2):
     cfg = tiny_task.TinyConfig(steps=6, checkpoint_every=3)
-    training.train(tiny_task.make_task(cfg), cfg, f"{sys.argv[2]}/d{n}",
+    training.train(tiny_task.make_task(cfg), cfg, f"{sys.argv[1]}/d{n}",
                    mesh=training.make_mesh(jax.devices()[:n]), progress=False)
 print(json.dumps("ok"))
 """
 
 
 def test_two_devices_match_one_device(tmp_path):
-    env = {**ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=2"}
-    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(HERE), str(tmp_path)], env=env,
+    env = {**ENV, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "PYTHONPATH": f"{HERE}{os.pathsep}{ENV['PYTHONPATH']}"}
+    r = subprocess.run([sys.executable, "-c", _TWO_DEVICES, str(tmp_path)], env=env,
                        capture_output=True, text=True, timeout=240)
     assert r.returncode == 0, r.stderr
     a, b = losses(tmp_path / "d1"), losses(tmp_path / "d2")
