@@ -6,7 +6,8 @@ Letters: M frames, K = 14 keypoints.
 - `COVERS`: the cover conditions, in SLP's order (`cover` indices everywhere).
 - `KEYPOINT_NAMES`: the 14 keypoints in SLP / LSP order (`smpl.SLP_KEYPOINT_NAMES`).
 - `DEPTH_K`, `DEPTH_FOCAL`, `DEPTH_PRINCIPAL`, `DEPTH_SIZE`: SLP's depth camera (REFERENCE.md).
-- `SPLITS`: the subjects of each lab's splits.
+- `SPLITS`: the subjects of each lab's splits (danaLab: train 1-80, val 81-90, test 91-102),
+  and `split_subjects(lab, split)`.
 - `parse_subjects("1-30,91-102")`: subject ids from a command line's spec.
 - `subject_dir`, `empty_depth_path`: where a subject's files and its empty-table frame are.
 - `frame_truth(synth, frame)`: one frame's ground truth from a subject's `synth.npz`, in the
@@ -23,7 +24,7 @@ import numpy as np
 from smpl.model import SLP_KEYPOINT_NAMES
 
 __all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPAL", "DEPTH_SIZE", "SPLITS", "LABS",
-           "parse_subjects", "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
+           "split_subjects", "parse_subjects", "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
 
 COVERS = ("uncover", "cover1", "cover2")
 KEYPOINT_NAMES = SLP_KEYPOINT_NAMES
@@ -34,9 +35,20 @@ DEPTH_PRINCIPAL = (208.1, 259.7)
 DEPTH_K = np.array([[DEPTH_FOCAL, 0.0, DEPTH_PRINCIPAL[0]], [0.0, DEPTH_FOCAL, DEPTH_PRINCIPAL[1]], [0.0, 0.0, 1.0]],
                    np.float32)
 DEPTH_SIZE = (424, 512)  # (W, H)
-SPLITS = {("danaLab", "train"): range(1, 91), ("danaLab", "test"): range(91, 103), ("simLab", "test"): range(1, 8)}
+# danaLab 1-80 train, 81-90 validation (every choice: checkpoints, thresholds, weights, early stops),
+# 91-102 test (the final figures only); simLab is test only
+SPLITS = {("danaLab", "train"): range(1, 81), ("danaLab", "val"): range(81, 91), ("danaLab", "test"): range(91, 103),
+          ("simLab", "test"): range(1, 8)}
 # synth.npz entries that are per subject, not per frame
 PER_SUBJECT_EXTRAS = ("betas", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R", "rgb_t", "table_pose_depth")
+
+
+def split_subjects(lab: str, split: str) -> range:
+    """The subject ids of `lab`'s `split` ("train", "val", "test"); a ValueError naming the splits."""
+    if (lab, split) not in SPLITS:
+        raise ValueError(f"split must be one of {sorted(s for lb, s in SPLITS if lb == lab)} (or 'all') for {lab}, "
+                         f"got {split!r}")
+    return SPLITS[(lab, split)]
 
 
 def parse_subjects(spec: str) -> list[int]:

@@ -24,8 +24,9 @@ from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
 @pytest.fixture(scope="module")
 def slp_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("slp")
-    # two training subjects and one test subject (danaLab 91-102 is the test split)
-    write_slp(root, smpl.load("open"), [1, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False,
+    # a training subject, two validation subjects (the detectors' evaluation; the fusion score's
+    # labels and its evaluation) and a test subject (danaLab 1-80, 81-90, 91-102)
+    write_slp(root, smpl.load("open"), [1, 81, 82, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False,
               empty=True)
     return root
 

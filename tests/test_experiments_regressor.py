@@ -2,6 +2,7 @@
 falls over 80 steps), every term of its loss against a numpy SMPL, and the experiment
 scripts' errors."""
 
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -163,3 +164,30 @@ def test_errors_are_clear(tmp_path, capsys):
         mod = script(name)
         for v in ("smoke", "cpu", "paper"):
             assert mod.get_config(v).steps >= 1
+
+
+def test_no_config_trains_or_chooses_on_the_test_split(capsys):
+    """The splits are disjoint, and no task config names a test-split subject as training or
+    validation data (every variant); a config that tries is refused, by the command line too."""
+    from data_synth.slp_layout import SPLITS, split_subjects
+
+    test = set(split_subjects("danaLab", "test"))
+    train, val = set(split_subjects("danaLab", "train")), set(split_subjects("danaLab", "val"))
+    assert not (train & val) and not (train & test) and not (val & test) and val == set(range(81, 91))
+    assert set(SPLITS) >= {("danaLab", "train"), ("danaLab", "val"), ("danaLab", "test")}
+    kp, fu = script("train_keypoints"), script("train_fusion")
+    for v in ("smoke", "cpu", "shipped", "paper"):
+        k = kp.get_config(v)
+        for split in (k.train_split, k.eval_split):
+            assert not set(split_subjects("danaLab", split)) & test, (v, split)
+        f = fu.get_config(v)
+        assert set(f.train_subjects) <= val and set(f.eval_subjects) <= val, v
+        assert not set(f.train_subjects) & set(f.eval_subjects), v
+    with pytest.raises(ValueError, match="test split is for the final figures"):
+        dataclasses.replace(kp.get_config("smoke"), eval_split="test")
+    with pytest.raises(ValueError, match="test split is for the final figures"):
+        dataclasses.replace(fu.get_config("smoke"), eval_subjects=(95,))
+    with pytest.raises(ValueError, match="share"):
+        dataclasses.replace(fu.get_config("smoke"), train_subjects=(81, 82), eval_subjects=(82,))
+    assert kp.main(["--config", "smoke", "--workdir", "/tmp/never", "--set", "eval_split=test"]) == 2
+    assert "test split" in capsys.readouterr().err

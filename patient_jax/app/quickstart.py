@@ -63,7 +63,7 @@ def _run(cmd: list[str], log: Path, cwd: Path) -> None:
 
 def train_tiny(out: Path, progress: bool = True) -> Path:
     """The whole training pipeline at a tiny scale (the tasks' `smoke` configs, run longer,
-    on 4 training and 2 test subjects), each stage a subprocess of the installed package
+    on 4 training, 2 validation and 2 test subjects), each stage a subprocess of the installed package
     (`python -m patient_jax.train <task>`): about 6 minutes on 2 cores. Returns the bundle."""
     out = Path(out).absolute()
     slp, runs, logs = out / "slp", out / "runs", out / "logs"
@@ -73,7 +73,7 @@ def train_tiny(out: Path, progress: bool = True) -> Path:
     task = lambda name, wd: [*py, "-m", "patient_jax.train", name, "--config", "smoke", "--workdir",  # noqa: E731
                              str(runs / wd), "--no-progress"]
     steps = [
-        ("data", [*py, "-m", "patient_jax.app.cli", "synth-slp", "--out", str(slp), "--subjects", "1-4,91-92",
+        ("data", [*py, "-m", "patient_jax.app.cli", "synth-slp", "--out", str(slp), "--subjects", "1-4,81-82,91-92",
                   "--frames", "3", "--sheet-subjects", "2"]),
         ("simsiam", [*task("simsiam", "simsiam"), *data, "--set", "steps=40"]),
         ("depth", [*task("keypoints", "depth"), *data, "--set", "modality=depth", "--set", f"init={runs / 'simsiam'}",

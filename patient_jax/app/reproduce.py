@@ -5,7 +5,8 @@
 
 The steps (all on synthetic data, rendered here):
 1. data: `patient-jax synth-slp` renders the danaLab test split (subjects 91-102, 6
-   frames), the training subjects 1-30 (12 frames, in three chunks) and the shifted domain
+   frames), the validation split (81-90, 6 frames: the detectors' checkpoints and the fusion
+   score's labels), the training subjects 1-30 (12 frames, in three chunks) and the shifted domain
    (simLab, 7 subjects, 6 frames), every frame under the three covers;
 2. the training issue's `cpu` runs: SimSiam, the depth detector from its backbone, the RGB
    detector, the fusion score, the mesh regressor;
@@ -72,6 +73,8 @@ def _helpers(out: Path):
 def _data_steps(cli) -> list[Step]:
     return [
         Step("data_test", (*cli, "--subjects", "91-102", "--frames", "6"), "danaLab test split: 216 frames", 3),
+        Step("data_val", (*cli, "--subjects", "81-90", "--frames", "6"),
+             "danaLab validation split (every choice made in training): 180 frames", 3),
         *[Step(f"data_train_{i}", (*cli, "--subjects", f"{lo}-{lo + 9}", "--frames", "12"),
                f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)]]
 

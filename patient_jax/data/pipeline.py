@@ -45,7 +45,8 @@ __all__ = ["CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFra
 def missing_data_message(root) -> str:
     return (f"no SLP-layout data at {root}. Render a synthetic tree with\n"
             f"  patient-jax synth-slp --subjects 1-30 --frames 12 --out {root}\n"
-            f"  patient-jax synth-slp --subjects 91-102 --frames 6 --out {root}\n"
+            f"  patient-jax synth-slp --subjects 81-90 --frames 6 --out {root}    # the validation split\n"
+            f"  patient-jax synth-slp --subjects 91-102 --frames 6 --out {root}   # the test split\n"
             f"or put the real SLP dataset there ({root}/danaLab/00001/..., see README), "
             f"or pass --set data_root=PATH")
 

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 from scipy.io import loadmat
 
-from data_synth.slp_layout import COVERS, DEPTH_SIZE, LABS, PER_SUBJECT_EXTRAS, SPLITS, subject_dir
+from data_synth.slp_layout import COVERS, DEPTH_SIZE, LABS, PER_SUBJECT_EXTRAS, split_subjects, subject_dir
 from patient_jax.geometry.camera import apply_homography, box_affine
 
 __all__ = ["SLPDataset", "DepthFolder", "crop_example", "joint_depths", "load_npy"]
@@ -65,7 +65,8 @@ class SLPDataset:
 
     Args:
       root: the folder that holds `danaLab/` and/or `simLab/`.
-      split: "train" (danaLab 1-90), "test" (danaLab 91-102, or simLab) or "all".
+      split: "train" (danaLab 1-80), "val" (danaLab 81-90), "test" (danaLab 91-102, or simLab)
+        or "all" (`data_synth.slp_layout.SPLITS`).
       covers: cover conditions to include.
       modalities: any of ("rgb", "depth").
       lab: "danaLab" or "simLab".
@@ -107,9 +108,7 @@ class SLPDataset:
         elif split == "all":
             wanted = present
         else:
-            if (lab, split) not in SPLITS:
-                raise ValueError(f"split must be 'train', 'test' or 'all' (simLab: 'test'), got {split!r} for {lab}")
-            wanted = [s for s in present if s in SPLITS[(lab, split)]]
+            wanted = [s for s in present if s in split_subjects(lab, split)]
         self.lab, self.covers, self.modalities = lab, tuple(covers), tuple(modalities)
         self.labdir = labdir
         self._subj = {}

@@ -69,8 +69,8 @@ def load_checkpoint(workdir, which: str = "best") -> tuple[dict, dict]:
 def read_run(run_dir, what: str, script: str, hint: str = "", which: str = "last") -> tuple[dict, dict]:
     """A training run's `(config dict, variables of its last checkpoint)`; a clear
     FileNotFoundError ("no <what> run at ..."), naming `experiments/<script> [hint]` to make
-    one, when `run_dir` holds no run. The last, not the best: the keypoint runs pick their
-    best checkpoint on the test split, so evaluating it would select on the test set."""
+    one, when `run_dir` holds no run. `which`: "last" (the default) or "best" (the keypoint and
+    fusion runs pick it on the validation split)."""
     p = Path(run_dir)
     if not (p / "config.json").is_file():
         raise FileNotFoundError(f"no {what} run at {p} (config.json missing); train one with "

@@ -1,8 +1,8 @@
 """Variables as flat `.npz` files (no pickle): keys `"collection/module/.../leaf"`.
 
 `save_variables(path, variables)` / `load_variables(path)`; `load_init(path)` reads either
-such a file or a run folder of the training scripts (its best, else last, checkpoint; or
-its exported `backbone.npz`).
+such a file or a run folder of the training scripts (its exported `backbone.npz`, else its
+best checkpoint, chosen on the validation split, else its last).
 """
 
 from __future__ import annotations

@@ -3,11 +3,13 @@
     python experiments/train_fusion.py --config cpu --workdir out/runs/fusion \
         --set rgb_run=out/runs/rgb --set depth_run=out/runs/depth
 
-Both detectors (the best checkpoints of two `train_keypoints.py` runs) are frozen, so their
-last-stage features and heatmaps are computed once for the training and test crops. The
-classifier learns `fusion_labels` (1 where the RGB branch's mean error is lower) with
-`fusion_loss`; the score s weights `s H_rgb + (1 - s) H_depth`. The evaluation reports the
-fused error against each branch's error on the test split, overall and per cover.
+Both detectors (the last checkpoints of two `train_keypoints.py` runs) are frozen, so their
+last-stage features and heatmaps are computed once. The classifier learns `fusion_labels`
+(1 where the RGB branch's mean error is lower) with `fusion_loss`; the score s weights
+`s H_rgb + (1 - s) H_depth`. Its labels come from crops neither detector was trained on: the
+validation split's `train_subjects` (danaLab 81-85); the evaluation (and the best checkpoint)
+is on the other validation subjects, `eval_subjects` (86-90): the fused error against each
+branch's, overall and per cover. The test split is never read here.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 import jax.numpy as jnp
 import numpy as np
 
+from data_synth.slp_layout import split_subjects
 from patient_jax import models as M
 from patient_jax.data.pipeline import ArraySource, CropCache, eval_inputs
 from patient_jax.infer.batching import batched_apply
@@ -43,12 +46,28 @@ class FusionConfig(TrainConfig):
     grid: int = 8
     hidden: int = 128
     eval_batch: int = 32
+    # validation-split subjects (neither detector trained on them): the labels, and the evaluation
+    train_subjects: tuple = tuple(range(81, 86))
+    eval_subjects: tuple = tuple(range(86, 91))
+
+    def __post_init__(self):
+        super().__post_init__()
+        val = set(split_subjects("danaLab", "val"))
+        for name in ("train_subjects", "eval_subjects"):
+            ids = [int(s) for s in getattr(self, name)]
+            if not ids or not set(ids) <= val:
+                raise ValueError(f"FusionConfig: {name} must be danaLab validation subjects ({min(val)}-{max(val)}: "
+                                 f"the detectors never trained on them; the test split is for the final figures), "
+                                 f"got {ids}")
+        if set(self.train_subjects) & set(self.eval_subjects):
+            raise ValueError(f"FusionConfig: train_subjects and eval_subjects share "
+                             f"{sorted(set(self.train_subjects) & set(self.eval_subjects))}")
 
 
 def get_config(variant: str = "cpu") -> FusionConfig:
     if variant == "smoke":
         return FusionConfig(steps=12, batch_size=4, checkpoint_every=4, eval_every=6, dim=16, heads=2, grid=4,
-                            hidden=16, lr=3e-3, eval_batch=8)
+                            hidden=16, lr=3e-3, eval_batch=8, train_subjects=(81,), eval_subjects=(82,))
     if variant in ("cpu", "shipped"):  # shipped: the same recipe on the shipped detectors
         return FusionConfig(steps=600, batch_size=32, lr=5e-4, weight_decay=0.01, optimizer="adamw",
                             warmup_steps=30, eval_every=150, checkpoint_every=150, log_every=10)
@@ -73,8 +92,9 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
     root = cfg.data_root or c_dep["data_root"]
     size = c_dep["input_size"]
     cache_dir = Path(workdir) / "data_cache"
-    caches = {s: CropCache(root, split=s, lab=c_dep.get("lab", "danaLab"), size=size, cache_dir=cache_dir)
-              for s in ("train", "test")}
+    caches = {s: CropCache(root, split="val", lab=c_dep.get("lab", "danaLab"), subjects=subjects, size=size,
+                           cache_dir=cache_dir)
+              for s, subjects in (("train", cfg.train_subjects), ("eval", cfg.eval_subjects))}
     apply_r = jit(lambda b: m_rgb.apply(v_rgb, b["image"]))
     apply_d = jit(lambda b: m_dep.apply(v_dep, b["image"]))
 
@@ -90,9 +110,9 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
         return {"feat_rgb": r["f"], "feat_depth": d["f"], "hm_rgb": r["hm"], "hm_depth": d["hm"], "label": label}, er, ed
 
     train, _, _ = branch_outputs("train")
-    test, er_test, ed_test = branch_outputs("test")
+    held, er_held, ed_held = branch_outputs("eval")
     print(f"fusion: labels: RGB better on {train['label'].mean():.2f} of the training crops, "
-          f"{test['label'].mean():.2f} of the test crops", file=sys.stderr)
+          f"{held['label'].mean():.2f} of the evaluation crops", file=sys.stderr)
     fusion = M.AttentiveFusion(dim=cfg.dim, heads=cfg.heads, grid=cfg.grid, hidden=cfg.hidden)
     source = ArraySource(train, cfg.batch_size, cfg.seed)
 
@@ -108,18 +128,18 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
 
     apply_f = jit(lambda v, b: (lambda o: {"hm": o[0], "score": o[1]["score"]})(
         fusion.apply(v, b["feat_rgb"], b["feat_depth"], b["hm_rgb"], b["hm_depth"])))
-    cover = caches["test"].arrays["cover"]
+    cover = caches["eval"].arrays["cover"]
 
     def evaluate(variables):
-        o = batched_apply(lambda b: apply_f(variables, b), {k: v for k, v in test.items() if k != "label"},
+        o = batched_apply(lambda b: apply_f(variables, b), {k: v for k, v in held.items() if k != "label"},
                           cfg.eval_batch)
-        ef = frame_errors(o["hm"], caches["test"].arrays)
+        ef = frame_errors(o["hm"], caches["eval"].arrays)
         res = summarise_keypoints(ef, cover)
-        res.update(summarise_keypoints(er_test, cover, "rgb_"))
-        res.update(summarise_keypoints(ed_test, cover, "depth_"))
-        res["accuracy"] = float(np.mean((o["score"] > 0.5) == (test["label"] > 0.5)))
+        res.update(summarise_keypoints(er_held, cover, "rgb_"))
+        res.update(summarise_keypoints(ed_held, cover, "depth_"))
+        res["accuracy"] = float(np.mean((o["score"] > 0.5) == (held["label"] > 0.5)))
         res["mean_score"] = float(np.mean(o["score"]))
-        best = np.minimum(er_test["mpjpe_px"], ed_test["mpjpe_px"])
+        best = np.minimum(er_held["mpjpe_px"], ed_held["mpjpe_px"])
         res["oracle_mpjpe_px"] = float(np.mean(best))  # picking the better branch per example
         return res
 

@@ -6,8 +6,10 @@
 
 Gaussian targets (sigma 2 on the 64 x 64 grid for 256 input, scaled), MSE over all 14 joints
 (`use_visible=true` weights by the label flag), rotation / scale / flip / colour-jitter
-augmentation, 2D MPJPE (depth-frame px) and PCK@0.3 on the test split every `eval_every`
-steps; the best checkpoint by MPJPE is kept.
+augmentation. It trains on the danaLab training split (1-80) and evaluates 2D MPJPE
+(depth-frame px) and PCK@0.3 on the validation split (81-90) every `eval_every` steps; the
+best checkpoint by that MPJPE is kept. The test split (91-102) is never read here: it is for
+the final figures (`experiments/evaluate.py`).
 """
 
 from __future__ import annotations
@@ -41,7 +43,9 @@ class KeypointConfig(TrainConfig):
     data_root: str = "out/slp"
     lab: str = "danaLab"
     covers: tuple = COVERS
-    test_covers: tuple = COVERS
+    val_covers: tuple = COVERS
+    train_split: str = "train"  # danaLab 1-80
+    eval_split: str = "val"  # danaLab 81-90: the evaluation and the best checkpoint
     label_fraction: float = 1.0
     use_visible: bool = False  # weight the loss by the label's flag row
     sigma: float = 0.0  # heatmap px; 0: 2 * (heatmap size / 64)
@@ -66,6 +70,10 @@ class KeypointConfig(TrainConfig):
             raise ValueError(f"KeypointConfig: loss must be 'mse' or 'softmax', got {self.loss!r}")
         if self.input_size % 32:
             raise ValueError(f"KeypointConfig: input_size must be a multiple of 32, got {self.input_size}")
+        for name in ("train_split", "eval_split"):
+            if getattr(self, name) not in ("train", "val"):
+                raise ValueError(f"KeypointConfig: {name} must be 'train' or 'val', got {getattr(self, name)!r} (the "
+                                 f"test split is for the final figures, never for training or choosing)")
 
 
 def get_config(variant: str = "cpu") -> KeypointConfig:
@@ -97,16 +105,16 @@ def build_model(cfg) -> M.HRNet:
 
 def build_task(cfg: KeypointConfig, workdir) -> Task:
     cache_dir = Path(workdir) / "data_cache"
-    train = CropCache(cfg.data_root, split="train", lab=cfg.lab, covers=cfg.covers, size=cfg.input_size,
+    train = CropCache(cfg.data_root, split=cfg.train_split, lab=cfg.lab, covers=cfg.covers, size=cfg.input_size,
                       cache_dir=cache_dir)
-    test = CropCache(cfg.data_root, split="test", lab=cfg.lab, covers=cfg.test_covers, size=cfg.input_size,
-                     cache_dir=cache_dir)
+    val = CropCache(cfg.data_root, split=cfg.eval_split, lab=cfg.lab, covers=cfg.val_covers, size=cfg.input_size,
+                    cache_dir=cache_dir)
     aug = AugConfig(rotation=cfg.rotation, scale=cfg.scale, flip_prob=cfg.flip_prob, brightness=cfg.color_jitter,
                     contrast=cfg.color_jitter, saturation=cfg.color_jitter, enabled=cfg.augment)
     source = KeypointSource(train, cfg.modality, cfg.batch_size, seed=cfg.seed, sigma=cfg.sigma or None, aug=aug,
                             label_fraction=cfg.label_fraction, use_visible=cfg.use_visible)
     model = build_model(cfg)
-    test_x = eval_inputs(test, cfg.modality)
+    val_x = eval_inputs(val, cfg.modality)
 
     def init(key, batch):
         return model.init(key, batch["image"][:1])
@@ -123,9 +131,9 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
     apply = jit(lambda v, b: {"heatmaps": model.apply(v, b["image"])[0]})
 
     def evaluate(variables):
-        hm = batched_apply(lambda b: apply(variables, b), {"image": test_x}, cfg.eval_batch)["heatmaps"]
-        xy = M.decode_keypoints(hm, test.arrays["box"])
-        return summarise_keypoints(keypoint_errors(xy, test.arrays["joints_frame"]), test.arrays["cover"])
+        hm = batched_apply(lambda b: apply(variables, b), {"image": val_x}, cfg.eval_batch)["heatmaps"]
+        xy = M.decode_keypoints(hm, val.arrays["box"])
+        return summarise_keypoints(keypoint_errors(xy, val.arrays["joints_frame"]), val.arrays["cover"])
 
     init_from = None
     if cfg.init:
