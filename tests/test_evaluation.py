@@ -110,3 +110,14 @@ def test_mesh_picture_cameras_against_the_crop_maps():
     Kw, t = ev.weak_K(cam, pair_box, h, box, S, focal=1e8)
     q = (Xr + t) @ Kw.T
     np.testing.assert_allclose(q[:, :2] / q[:, 2:], want, atol=1e-4)
+
+
+def test_choices_are_swept_on_validation_subjects_only(tmp_path):
+    from patient_jax.evaluate.tuning import run_sweep, sweep
+
+    for bad in ([91], [81, 95], [5], []):
+        with pytest.raises(ValueError, match="validation subjects"):
+            run_sweep(tmp_path, "plane_below", [0.3], subjects=bad)
+    with pytest.raises(ValueError, match="not a PredictConfig field"):
+        sweep(None, [], "no_such_field", [1.0])
+    assert not (tmp_path / "slp").exists()  # refused before rendering anything

@@ -204,10 +204,11 @@ def _fit_plane(u, v, w_inv_z, w):
     return jnp.linalg.solve(M_, Aw.T @ w_inv_z)
 
 
-def mattress_plane(depth: ArrayLike, stride: int = 4) -> jax.Array:
+def mattress_plane(depth: ArrayLike, stride: int = 4, below: float = 0.3) -> jax.Array:
     """`depth [H, W]` metres (0 = missing) -> `coef [3]`: the mattress plane as inverse depth
     linear in the pixel coordinates, `1 / z = a u / W + b v / H + c`, fitted on every
-    `stride`-th pixel (`infer.find_patient`'s fit;
+    `stride`-th pixel, each refit on what lies at most 2 cm above and `below` m below the last
+    (`infer.find_patient`'s fit;
     `plane_in_camera` turns it into a plane in the camera's frame)."""
     d = jnp.asarray(depth, jnp.float32)
     H, W = d.shape
@@ -226,7 +227,7 @@ def mattress_plane(depth: ArrayLike, stride: int = 4) -> jax.Array:
         zp = 1.0 / jnp.maximum(coef[0] * u + coef[1] * v + coef[2], 1e-3)
         # drop what stands above the fit (the patient, the pillow); keep what lies below it, so
         # that a first fit lifted by a large patient still sinks onto the mattress
-        w = (support & (z > zp - 0.02) & (z < zp + 0.3)).astype(jnp.float32)
+        w = (support & (z > zp - 0.02) & (z < zp + below)).astype(jnp.float32)
         coef = _fit_plane(u, v, inv, w)
     return coef
 

@@ -54,14 +54,14 @@ def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tupl
     The mattress plane (`mattress_plane`): on a grid of every `plane_stride`-th pixel, inverse
     depth is fitted linearly in the pixel coordinates (a plane in the camera's frame), first on
     the pixels within 0.55 m of the nearest surface (the patient, the bed; not the floor 0.75 m
-    below the mattress), then six times on those not more than 2 cm above, nor 30 cm below,
-    the last fit: the patient always lies above the plane, so the fit sinks onto the mattress.
+    below the mattress), then six times on those not more than 2 cm above, nor `plane_below`
+    (30 cm) below, the last fit: the patient always lies above the plane, so the fit sinks onto the mattress.
     `height` is the plane's depth minus the frame's (metres above it, 0 where missing); the
     foreground (height > `fg_height`) gives the box: the 1st-99th percentile extent in x
     and y, `fg_box_scale` x its longer side, centred."""
     d = jnp.asarray(depth, jnp.float32)
     H, W = d.shape
-    coef = mattress_plane(d, cfg.plane_stride)
+    coef = mattress_plane(d, cfg.plane_stride, cfg.plane_below)
     Y, X = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
     zp = 1.0 / jnp.maximum(coef[0] * X / W + coef[1] * Y / H + coef[2], 1e-3)
     height = jnp.where(d > 0, zp - d, 0.0)

@@ -48,6 +48,7 @@ class PredictConfig:
     fg_box_scale: float = 1.1  # box side = this x the foreground's longest extent
     fg_min_fraction: float = 0.01  # foreground below this fraction of the frame: nobody there
     plane_stride: int = 4  # pixel stride of the plane fit's grid
+    plane_below: float = 0.3  # metres: the plane's refits keep what lies up to this far below the last fit
     depth_window: int = 7  # px: the median window of the depth under a torso keypoint
 
     def __post_init__(self):

@@ -1,0 +1,95 @@
+"""Choices made on the validation split: one `PredictConfig` field swept over values, full-frame
+`predict` on validation frames, the best value by the fused 2D error.
+
+    run_sweep("out/tune", field="plane_below", values=(0.05, 0.1, 0.2, 0.3, 0.5))
+
+Only validation subjects (danaLab 81-90) are accepted: the test split is for the final figures.
+Writes `sweep.json` (every value's per-cover figures and the choice), `sweep.csv` and `REPORT.md`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import smpl
+from data_synth.slp import write_slp
+from data_synth.slp_layout import COVERS, split_subjects
+from patient_jax.data.frames import load_frames
+from patient_jax.evaluate.frames import evaluate_predictions
+from patient_jax.evaluate.report import md_table, write_markdown
+from patient_jax.infer.batching import predict_all
+from patient_jax.infer.bundles import load_pretrained
+from patient_jax.infer.types import PredictConfig
+
+__all__ = ["run_sweep", "sweep"]
+
+
+def sweep(params, rows, field: str, values, batch: int = 8, progress: bool = True) -> list[dict]:
+    """`predict` with `params.config.<field>` set to each of `values` over `rows`
+    (`data.frames.load_frames`'); per value, `evaluate_predictions`' per-cover figures."""
+    if field not in {f.name for f in dataclasses.fields(PredictConfig)}:
+        raise ValueError(f"sweep: {field!r} is not a PredictConfig field")
+    out = []
+    for v in values:
+        p = params.replace(config=dataclasses.replace(params.config, **{field: v}))
+        t0 = time.perf_counter()
+        res = evaluate_predictions(predict_all(p, rows, batch, progress), rows, params.body)
+        out.append({"value": v, "seconds": time.perf_counter() - t0, "results": res})
+    return out
+
+
+def run_sweep(out, field: str, values, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
+              frames: int = 2, seed: int = 4242, batch: int = 8, progress: bool = True, tie_px: float = 0.25) -> Path:
+    """Render `frames` poses of the validation `subjects` (scene seed `seed`; or read them from
+    `data`), sweep `field` over `values` with `weights`, and choose by the fused (RGBD) 2D MPJPE
+    over every frame: the lowest, except that the weights' current value is kept when it is
+    within `tie_px` of the lowest (what 60 frames cannot separate is no reason to change).
+    Returns `OUT/REPORT.md`."""
+    subjects = [int(s) for s in subjects]
+    val = set(split_subjects("danaLab", "val"))
+    if not subjects or not set(subjects) <= val:
+        raise ValueError(f"run_sweep: choices are made on validation subjects ({min(val)}-{max(val)}) only, got "
+                         f"{subjects}")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    root = Path(data) if data is not None else out / "slp"
+    if data is None:
+        write_slp(root, smpl.load("open"), subjects, frames, seed=seed, progress=progress)
+    rows = [r for r in load_frames(root, "danaLab", subjects) if r["subject"] in subjects]
+    if not rows:
+        raise FileNotFoundError(f"run_sweep: no frames of validation subjects {subjects} under {root}")
+    params = load_pretrained(weights)
+    res = sweep(params, rows, field, values, batch, progress)
+    err = {r["value"]: r["results"]["all"]["RGBD mpjpe_px"] for r in res}
+    best = min(err, key=err.get)
+    current = getattr(params.config, field)
+    chosen = current if current in err and err[current] <= err[best] + tie_px else best
+    info = {"field": field, "values": list(values), "lowest": best, "current": current, "tie_px": tie_px,
+            "chosen": chosen, "weights": str(weights),
+            "subjects": subjects, "frames": len(rows), "seed": seed if data is None else f"of {root}",
+            "split": "validation (danaLab 81-90)", "data": "synthetic" if data is None else str(root)}
+    (out / "sweep.json").write_text(json.dumps({"info": info, "sweep": res}, indent=2, default=float))
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow([field, "cover", "frames", "RGBD mpjpe_px", "RGBD pck03_%", "RGB mpjpe_px", "D mpjpe_px"])
+        for r in res:
+            for c, g in r["results"].items():
+                w.writerow([r["value"], c, g["frames"], f"{g['RGBD mpjpe_px']:.2f}", f"{g['RGBD pck03_%']:.1f}",
+                            f"{g['RGB mpjpe_px']:.2f}", f"{g['D mpjpe_px']:.2f}"])
+    covers = ["all", *[c for c in COVERS if c in res[0]["results"]]]
+    lines = [f"# `PredictConfig.{field}` chosen on the validation split (synthetic data only)", "",
+             f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full "
+             f"frames (scene seed {info['seed']}); full-frame `predict`. Fused (RGBD) 2D MPJPE, depth-frame px, "
+             f"all 14 joints; PCK@0.3 in brackets. Lowest MPJPE over all frames: {field} = {best}; the weights' "
+             f"value {current}{' is within' if chosen == current and best != current else ''}"
+             f"{' is the lowest' if best == current else ''}"
+             f"{' is not within' if chosen != current else ''} {tie_px} px of it. Chosen: **{field} = {chosen}**.",
+             ""]
+    lines += md_table([field, *covers], [[r["value"], *[f"{r['results'][c]['RGBD mpjpe_px']:.2f} "
+                                                        f"({r['results'][c]['RGBD pck03_%']:.1f})" for c in covers]]
+                                         for r in res])
+    return write_markdown(out / "REPORT.md", lines)
