@@ -171,3 +171,16 @@ def test_parts_of_the_open_body_lie_in_order_and_isocenter_errors():
         I.isocenter(body, fake, "table", "head")
     img = I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r)
     assert img.shape == (360, 900, 3) and img.dtype == np.uint8 and (img < 250).any()
+
+
+def test_refine_weights_are_swept_on_validation_subjects_only(tmp_path):
+    from patient_jax.clinical.refine_tuning import run_refine_sweep
+
+    for bad in ([91], [81, 100], [30], []):
+        with pytest.raises(ValueError, match="validation subjects"):
+            run_refine_sweep(tmp_path, {"w_pose": [0.05]}, subjects=bad)
+    with pytest.raises(ValueError, match="not RefineConfig fields"):
+        run_refine_sweep(tmp_path, {"w_nothing": [1.0]})
+    with pytest.raises(ValueError, match="not RefineConfig fields"):
+        run_refine_sweep(tmp_path, {})
+    assert not (tmp_path / "slp").exists()  # refused before rendering anything

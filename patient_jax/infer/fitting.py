@@ -63,7 +63,9 @@ TERMS = ("depth", "free_space", "keypoints", "pose", "limits", "betas", "table",
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    """`refine`'s weights and settings (the defaults were tuned on the synthetic test split)."""
+    """`refine`'s weights and settings. `w_keypoints` and `w_free_space` (and `w_pose`, kept)
+    were re-decided on the validation split (`experiments/tune_refine.py`, RESULTS.md); the
+    others are as first tuned, on the synthetic test split, until issue 23 re-decides them."""
 
     steps: int = 100
     lr_transl: float = 0.01  # metres per Adam step (before the cosine decay)
@@ -71,8 +73,8 @@ class RefineConfig:
     lr_pose: float = 0.02  # radians
     lr_betas: float = 0.05
     w_depth: float = 1.0
-    w_free_space: float = 0.02
-    w_keypoints: float = 0.2
+    w_free_space: float = 0.005  # validation: 0.02 -> 0.005, with w_keypoints 133.5 -> 111.7 mm (abs MPJPE)
+    w_keypoints: float = 0.05  # validation: 0.2 -> 0.05
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
     w_betas: float = 0.01

@@ -1,0 +1,111 @@
+"""`refine`'s weights chosen on the validation split: one `RefineConfig` field at a time swept
+around the defaults, on fresh validation frames with each rig calibrated on its empty-table
+frame (as the study and the quickstart run it), judged by the refined mesh's absolute
+(camera-frame) MPJPE over every frame.
+
+    run_refine_sweep("out/tune_refine", {"w_keypoints": (0.05, 0.2, 0.8), "w_pose": (0.01, 0.05, 0.2)})
+
+Only validation subjects (danaLab 81-90) are accepted. A field keeps its current value unless
+another beats it by more than `tie_mm`. Writes `sweep.json`, `sweep.csv` and `REPORT.md`.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+import smpl
+from data_synth.slp import write_slp
+from data_synth.slp_layout import COVERS, split_subjects
+from patient_jax.clinical.study import calibrate_rigs
+from patient_jax.data.frames import load_frames
+from patient_jax.evaluate.meshes import mesh_errors, true_meshes
+from patient_jax.evaluate.report import md_table, write_markdown
+from patient_jax.infer.batching import predict_all, refine_all
+from patient_jax.infer.bundles import load_pretrained
+from patient_jax.infer.fitting import RefineConfig
+from patient_jax.metrics import per_cover
+
+__all__ = ["run_refine_sweep"]
+
+
+def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
+                     frames: int = 1, seed: int = 4343, batch: int = 8, progress: bool = True,
+                     tie_mm: float = 1.0, base: dict | None = None) -> Path:
+    """Sweep each `fields[name]` (values of that `RefineConfig` field, the others at their
+    defaults, or at `base`'s values) on `frames` poses of the validation `subjects` (rendered with empty-table frames,
+    scene seed `seed`, or read from `data`). Returns `OUT/REPORT.md`."""
+    subjects = [int(s) for s in subjects]
+    val = set(split_subjects("danaLab", "val"))
+    if not subjects or not set(subjects) <= val:
+        raise ValueError(f"run_refine_sweep: choices are made on validation subjects ({min(val)}-{max(val)}) only, "
+                         f"got {subjects}")
+    known = {f.name for f in dataclasses.fields(RefineConfig)}
+    base = dict(base or {})
+    bad = sorted((set(fields) | set(base)) - known)
+    if bad or not fields:
+        raise ValueError(f"run_refine_sweep: {bad or 'no fields'} not RefineConfig fields")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    root = Path(data) if data is not None else out / "slp"
+    if data is None:
+        write_slp(root, smpl.load("open"), subjects, frames, seed=seed, progress=progress, empty=True)
+    rows = [r for r in load_frames(root, "danaLab", subjects) if r["subject"] in subjects]
+    if not rows:
+        raise FileNotFoundError(f"run_refine_sweep: no frames of validation subjects {subjects} under {root}")
+    calib = calibrate_rigs(root, "danaLab", rows)
+    missing = sorted({r["subject"] for r in rows} - set(calib))
+    if missing:
+        raise FileNotFoundError(f"run_refine_sweep: no empty-table frame for subjects {missing} under {root}")
+    tables = [calib[r["subject"]] for r in rows]
+    params = load_pretrained(weights)
+    body, cover = params.body, np.array([r["cover"] for r in rows])
+    truth = true_meshes(rows, body)
+    pred = predict_all(params, rows, batch, progress)
+    alone = per_cover(mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d), cover)
+    start = dataclasses.replace(RefineConfig(), **{k: type(getattr(RefineConfig(), k))(v) for k, v in base.items()})
+    res, choice = {}, {}
+    for name, values in fields.items():
+        res[name] = []
+        for v in values:
+            t0 = time.perf_counter()
+            cfg = dataclasses.replace(start, **{name: type(getattr(start, name))(v)})
+            ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
+            me = per_cover(mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d), cover)
+            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me})
+        err = {r["value"]: r["results"]["all"]["abs_mpjpe"] for r in res[name]}
+        best, current = min(err, key=err.get), getattr(start, name)
+        choice[name] = {"lowest": best, "current": current,
+                        "chosen": current if current in err and err[current] <= err[best] + tie_mm else best}
+    info = {"weights": str(weights), "subjects": subjects, "frames": len(rows), "tie_mm": tie_mm, "base": base,
+            "seed": seed if data is None else f"of {root}", "split": "validation (danaLab 81-90)", "data": "synthetic",
+            "predict": alone, "choice": choice}
+    (out / "sweep.json").write_text(json.dumps({"info": info, "sweep": res}, indent=2, default=float))
+    covers = ["all", *[c for c in COVERS if c in alone]]
+    with open(out / "sweep.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["field", "value", "cover", "frames", "abs_mpjpe", "mpjpe", "pa_mpjpe", "transl_err"])
+        for name, rs in res.items():
+            for r in rs:
+                for c, g in r["results"].items():
+                    w.writerow([name, r["value"], c, g["frames"], *[f"{g[k]:.1f}" for k in
+                                                                  ("abs_mpjpe", "mpjpe", "pa_mpjpe", "transl_err")]])
+    lines = ["# `refine`'s weights on the validation split (synthetic data only)", "",
+             f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full frames "
+             f"(scene seed {info['seed']}), each rig calibrated on its empty-table frame. The refined mesh's absolute "
+             f"(camera-frame) MPJPE, mm, 14 keypoints; one field at a time, the others at their defaults"
+             f"{' but ' + ', '.join(f'{k} = {v}' for k, v in base.items()) if base else ''}. A field keeps its "
+             f"current value unless another beats it by more than {tie_mm} mm.", "",
+             "`predict` alone: " + ", ".join(f"{c} {alone[c]['abs_mpjpe']:.1f}" for c in covers) + " mm.", ""]
+    for name, rs in res.items():
+        ch = choice[name]
+        lines += [f"## {name}: default {ch['current']}, lowest {ch['lowest']}, chosen **{ch['chosen']}**", ""]
+        lines += md_table([name, *covers], [[r["value"], *[f"{r['results'][c]['abs_mpjpe']:.1f}" for c in covers]]
+                                            for r in rs])
+        lines.append("")
+    return write_markdown(out / "REPORT.md", lines)
