@@ -19,13 +19,11 @@ from pathlib import Path
 
 import numpy as np
 
-import smpl
-from data_synth.slp import write_slp
-from data_synth.slp_layout import COVERS, split_subjects
+from data_synth.slp_layout import COVERS
 from patient_jax.clinical.study import calibrate_rigs
-from patient_jax.data.frames import load_frames
 from patient_jax.evaluate.meshes import mesh_errors, true_meshes
 from patient_jax.evaluate.report import md_table, write_markdown
+from patient_jax.evaluate.tuning import choose, validation_frames, validation_subjects
 from patient_jax.infer.batching import predict_all, refine_all
 from patient_jax.infer.bundles import load_pretrained
 from patient_jax.infer.fitting import RefineConfig
@@ -40,11 +38,7 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     """Sweep each `fields[name]` (values of that `RefineConfig` field, the others at their
     defaults, or at `base`'s values) on `frames` poses of the validation `subjects` (rendered with empty-table frames,
     scene seed `seed`, or read from `data`). Returns `OUT/REPORT.md`."""
-    subjects = [int(s) for s in subjects]
-    val = set(split_subjects("danaLab", "val"))
-    if not subjects or not set(subjects) <= val:
-        raise ValueError(f"run_refine_sweep: choices are made on validation subjects ({min(val)}-{max(val)}) only, "
-                         f"got {subjects}")
+    subjects = validation_subjects(subjects, "run_refine_sweep")
     known = {f.name for f in dataclasses.fields(RefineConfig)}
     base = dict(base or {})
     bad = sorted((set(fields) | set(base)) - known)
@@ -52,12 +46,7 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
         raise ValueError(f"run_refine_sweep: {bad or 'no fields'} not RefineConfig fields")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    root = Path(data) if data is not None else out / "slp"
-    if data is None:
-        write_slp(root, smpl.load("open"), subjects, frames, seed=seed, progress=progress, empty=True)
-    rows = [r for r in load_frames(root, "danaLab", subjects) if r["subject"] in subjects]
-    if not rows:
-        raise FileNotFoundError(f"run_refine_sweep: no frames of validation subjects {subjects} under {root}")
+    root, rows = validation_frames(out, data, subjects, frames, seed, progress, "run_refine_sweep", empty=True)
     calib = calibrate_rigs(root, "danaLab", rows)
     missing = sorted({r["subject"] for r in rows} - set(calib))
     if missing:
@@ -78,10 +67,9 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
             ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
             me = per_cover(mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d), cover)
             res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me})
-        err = {r["value"]: r["results"]["all"]["abs_mpjpe"] for r in res[name]}
-        best, current = min(err, key=err.get), getattr(start, name)
-        choice[name] = {"lowest": best, "current": current,
-                        "chosen": current if current in err and err[current] <= err[best] + tie_mm else best}
+        current = getattr(start, name)
+        best, chosen = choose({r["value"]: r["results"]["all"]["abs_mpjpe"] for r in res[name]}, current, tie_mm)
+        choice[name] = {"lowest": best, "current": current, "chosen": chosen}
     info = {"weights": str(weights), "subjects": subjects, "frames": len(rows), "tie_mm": tie_mm, "base": base,
             "seed": seed if data is None else f"of {root}", "split": "validation (danaLab 81-90)", "data": "synthetic",
             "predict": alone, "choice": choice}

@@ -25,7 +25,36 @@ from patient_jax.infer.batching import predict_all
 from patient_jax.infer.bundles import load_pretrained
 from patient_jax.infer.types import PredictConfig
 
-__all__ = ["run_sweep", "sweep"]
+__all__ = ["run_sweep", "sweep", "validation_subjects", "validation_frames", "choose"]
+
+
+def validation_subjects(subjects, what: str) -> list[int]:
+    """`subjects` as ids, all of them danaLab validation subjects; a ValueError naming `what` else."""
+    subjects = [int(s) for s in subjects]
+    val = set(split_subjects("danaLab", "val"))
+    if not subjects or not set(subjects) <= val:
+        raise ValueError(f"{what}: choices are made on validation subjects ({min(val)}-{max(val)}) only, got "
+                         f"{subjects}")
+    return subjects
+
+
+def validation_frames(out: Path, data, subjects: list[int], frames: int, seed: int, progress: bool, what: str,
+                      empty: bool = False) -> tuple[Path, list[dict]]:
+    """`(root, rows)`: `frames` poses of `subjects` rendered into `out/slp` (scene seed `seed`, with
+    empty-table frames when `empty`), or read from `data`; `data.frames.load_frames`' rows."""
+    root = Path(data) if data is not None else Path(out) / "slp"
+    if data is None:
+        write_slp(root, smpl.load("open"), subjects, frames, seed=seed, progress=progress, empty=empty)
+    rows = [r for r in load_frames(root, "danaLab", subjects) if r["subject"] in subjects]
+    if not rows:
+        raise FileNotFoundError(f"{what}: no frames of validation subjects {subjects} under {root}")
+    return root, rows
+
+
+def choose(err: dict, current, tie: float):
+    """`(lowest, chosen)` of `{value: error}`: the lowest, but `current` is kept when within `tie` of it."""
+    best = min(err, key=err.get)
+    return best, (current if current in err and err[current] <= err[best] + tie else best)
 
 
 def sweep(params, rows, field: str, values, batch: int = 8, progress: bool = True) -> list[dict]:
@@ -49,25 +78,14 @@ def run_sweep(out, field: str, values, weights: str = "synthetic-small", data=No
     over every frame: the lowest, except that the weights' current value is kept when it is
     within `tie_px` of the lowest (what 60 frames cannot separate is no reason to change).
     Returns `OUT/REPORT.md`."""
-    subjects = [int(s) for s in subjects]
-    val = set(split_subjects("danaLab", "val"))
-    if not subjects or not set(subjects) <= val:
-        raise ValueError(f"run_sweep: choices are made on validation subjects ({min(val)}-{max(val)}) only, got "
-                         f"{subjects}")
+    subjects = validation_subjects(subjects, "run_sweep")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    root = Path(data) if data is not None else out / "slp"
-    if data is None:
-        write_slp(root, smpl.load("open"), subjects, frames, seed=seed, progress=progress)
-    rows = [r for r in load_frames(root, "danaLab", subjects) if r["subject"] in subjects]
-    if not rows:
-        raise FileNotFoundError(f"run_sweep: no frames of validation subjects {subjects} under {root}")
+    root, rows = validation_frames(out, data, subjects, frames, seed, progress, "run_sweep")
     params = load_pretrained(weights)
     res = sweep(params, rows, field, values, batch, progress)
-    err = {r["value"]: r["results"]["all"]["RGBD mpjpe_px"] for r in res}
-    best = min(err, key=err.get)
     current = getattr(params.config, field)
-    chosen = current if current in err and err[current] <= err[best] + tie_px else best
+    best, chosen = choose({r["value"]: r["results"]["all"]["RGBD mpjpe_px"] for r in res}, current, tie_px)
     info = {"field": field, "values": list(values), "lowest": best, "current": current, "tie_px": tie_px,
             "chosen": chosen, "weights": str(weights),
             "subjects": subjects, "frames": len(rows), "seed": seed if data is None else f"of {root}",
@@ -81,13 +99,13 @@ def run_sweep(out, field: str, values, weights: str = "synthetic-small", data=No
                 w.writerow([r["value"], c, g["frames"], f"{g['RGBD mpjpe_px']:.2f}", f"{g['RGBD pck03_%']:.1f}",
                             f"{g['RGB mpjpe_px']:.2f}", f"{g['D mpjpe_px']:.2f}"])
     covers = ["all", *[c for c in COVERS if c in res[0]["results"]]]
+    verdict = (f"the weights' value {current} is it" if best == current else
+               f"the weights' value {current} is {'' if chosen == current else 'not '}within {tie_px} px of it")
     lines = [f"# `PredictConfig.{field}` chosen on the validation split (synthetic data only)", "",
              f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full "
              f"frames (scene seed {info['seed']}); full-frame `predict`. Fused (RGBD) 2D MPJPE, depth-frame px, "
-             f"all 14 joints; PCK@0.3 in brackets. Lowest MPJPE over all frames: {field} = {best}; the weights' "
-             f"value {current}{' is within' if chosen == current and best != current else ''}"
-             f"{' is the lowest' if best == current else ''}"
-             f"{' is not within' if chosen != current else ''} {tie_px} px of it. Chosen: **{field} = {chosen}**.",
+             f"all 14 joints; PCK@0.3 in brackets. Lowest MPJPE over all frames: {field} = {best}; {verdict}. "
+             f"Chosen: **{field} = {chosen}**.",
              ""]
     lines += md_table([field, *covers], [[r["value"], *[f"{r['results'][c]['RGBD mpjpe_px']:.2f} "
                                                         f"({r['results'][c]['RGBD pck03_%']:.1f})" for c in covers]]
