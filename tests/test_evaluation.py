@@ -120,4 +120,6 @@ def test_choices_are_swept_on_validation_subjects_only(tmp_path):
             run_sweep(tmp_path, "plane_below", [0.3], subjects=bad)
     with pytest.raises(ValueError, match="not a PredictConfig field"):
         sweep(None, [], "no_such_field", [1.0])
+    with pytest.raises(ValueError, match="PredictParams"):
+        sweep(None, [], "plane_below", [0.3])
     assert not (tmp_path / "slp").exists()  # refused before rendering anything

@@ -23,7 +23,7 @@ from patient_jax.evaluate.frames import evaluate_predictions
 from patient_jax.evaluate.report import md_table, write_markdown
 from patient_jax.infer.batching import predict_all
 from patient_jax.infer.bundles import load_pretrained
-from patient_jax.infer.types import PredictConfig
+from patient_jax.infer.types import PredictConfig, PredictParams
 
 __all__ = ["run_sweep", "sweep", "validation_subjects", "validation_frames", "choose"]
 
@@ -62,6 +62,8 @@ def sweep(params, rows, field: str, values, batch: int = 8, progress: bool = Tru
     (`data.frames.load_frames`'); per value, `evaluate_predictions`' per-cover figures."""
     if field not in {f.name for f in dataclasses.fields(PredictConfig)}:
         raise ValueError(f"sweep: {field!r} is not a PredictConfig field")
+    if not isinstance(params, PredictParams):
+        raise ValueError(f"sweep: params must be a PredictParams (load_pretrained), got {type(params).__name__}")
     out = []
     for v in values:
         p = params.replace(config=dataclasses.replace(params.config, **{field: v}))
