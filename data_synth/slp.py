@@ -45,7 +45,7 @@ import smpl
 from data_synth import scene as S
 from data_synth.slp_layout import COVERS, subject_dir
 
-__all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "subject_key", "write_slp", "depth_to_png"]
+__all__ = ["PM_SIZE", "PM_CELL", "pm_from_table", "subject_key", "write_slp", "depth_to_png", "jpeg"]
 
 PM_SIZE = (84, 192)  # pressure map (W, H) as SLP's PMarray
 PM_CELL = 0.0102  # metres per pressure-map cell
@@ -73,6 +73,16 @@ def depth_to_png(depth_mm: np.ndarray) -> np.ndarray:
     img = cv2.applyColorMap((v * 255).astype(np.uint8), cv2.COLORMAP_JET)
     img[~valid] = 0
     return img
+
+
+def jpeg(bgr: np.ndarray, quality: int) -> np.ndarray:
+    """`bgr [H, W, 3]` uint8 through JPEG at `quality` (1-100) and back; 0: unchanged."""
+    if quality <= 0:
+        return bgr
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise OSError("cv2.imencode failed to compress an RGB frame as JPEG")
+    return cv2.imdecode(buf, cv2.IMREAD_COLOR)
 
 
 def _joints_mat(kp: np.ndarray, visible: np.ndarray) -> np.ndarray:
@@ -111,7 +121,7 @@ def _subject_scenes(model, cfg, seed: int, lab: str, sid: int, frames: int):
     subj = S.sample_subject(k_subj, model, cfg)
     fkeys = jax.vmap(lambda i: jax.random.fold_in(k_scene, i))(jnp.arange(1, frames + 1))
     scenes = S.sample_scenes(fkeys, model, cfg, subj)
-    for name in ("depth_R", "depth_t", "rgb_R", "rgb_t"):  # every frame takes frame 1's cameras
+    for name in S.RIG_KEYS:  # every frame takes frame 1's cameras, bed, room and sensor
         scenes[name] = jnp.broadcast_to(scenes[name][0], scenes[name].shape)
     return scenes, k_render
 
@@ -135,7 +145,7 @@ def _render_covers(sdir: Path, model, cfg, scenes, k_render, frames: int, batch:
             for n, fi in enumerate(idx):
                 fno = int(fi) + 1
                 pending.append(pool.submit(cv2.imwrite, str(sdir / "RGB" / cname / f"image_{fno:06d}.png"),
-                                           r["rgb"][n][..., ::-1]))
+                                           jpeg(r["rgb"][n][..., ::-1], int(r["jpeg_quality"][n]))))
                 pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
                                            depth_to_png(r["depth_mm"][n])))
                 np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
@@ -153,9 +163,8 @@ def _write_empty(sdir: Path, model, cfg, scenes, k_render, batch: int) -> None:
     np.save(sdir / "depthRaw" / "empty" / f"{1:06d}.npy", np.asarray(r["depth_mm"][0]))
 
 
-def _write_labels(sdir: Path, cfg, scenes, labels: list) -> None:
+def _write_labels(sdir: Path, scenes, labels: list) -> None:
     """`joints_gt_*.mat`, the homographies and `synth.npz` of one subject."""
-    Kd, Kr = cfg.depth_K.astype(np.float64), cfg.rgb_K.astype(np.float64)
     kp_rgb = np.stack([x["kp_rgb"] for x in labels])
     kp_depth = np.stack([x["kp_depth"] for x in labels])
     occ = np.stack([x["occluded"] for x in labels])
@@ -163,7 +172,8 @@ def _write_labels(sdir: Path, cfg, scenes, labels: list) -> None:
     savemat(sdir / "joints_gt_RGB.mat", {"joints_gt": _joints_mat(kp_rgb, vis)})
     savemat(sdir / "joints_gt_depth.mat", {"joints_gt": _joints_mat(kp_depth, vis)})
     sc = jax.tree_util.tree_map(np.asarray, scenes)
-    dR, dt, rR, rt = (sc[k][0].astype(np.float64) for k in ("depth_R", "depth_t", "rgb_R", "rgb_t"))
+    dR, dt, rR, rt, Kd, Kr = (sc[k][0].astype(np.float64) for k in ("depth_R", "depth_t", "rgb_R", "rgb_t", "depth_K",
+                                                                     "rgb_K"))
     np.save(sdir / "align_PTr_RGB.npy", _align(Kr, rR, rt))
     np.save(sdir / "align_PTr_depth.npy", _align(Kd, dR, dt))
     table_pose = np.eye(4)
@@ -174,24 +184,27 @@ def _write_labels(sdir: Path, cfg, scenes, labels: list) -> None:
              depth_K=Kd, rgb_K=Kr, depth_R=dR, depth_t=dt, rgb_R=rR, rgb_t=rt, table_pose_depth=table_pose)
 
 
-def _write_meta(out: Path, lab: str, ids: list[int], summary: dict) -> None:
-    """`out/synth.json`: the summary, and every subject written under each lab so far."""
+def _write_meta(out: Path, lab: str, ids: list[int], summary: dict, scenes: str) -> None:
+    """`out/synth.json`: the summary, every subject written under each lab so far, and the
+    scenes (`lab`, `random`, `custom`) each subject was rendered from."""
     out.mkdir(parents=True, exist_ok=True)
     meta = out / "synth.json"
-    written = {lab: ids}
+    written, by_subject = {lab: ids}, {}
     if meta.is_file():  # several calls into one root (train and test subjects, both labs)
         try:
             old = json.loads(meta.read_text())
             written = {k: sorted(set(v)) for k, v in old.get("written", {}).items()}
+            by_subject = {k: dict(v) for k, v in old.get("subject_scenes", {}).items()}
         except (ValueError, AttributeError, TypeError):
-            written = {}
+            written, by_subject = {}, {}
         written[lab] = sorted(set(written.get(lab, [])) | set(ids))
-    meta.write_text(json.dumps({**summary, "written": written}, indent=2, default=str))
+    by_subject.setdefault(lab, {}).update({str(i): scenes for i in ids})
+    meta.write_text(json.dumps({**summary, "written": written, "subject_scenes": by_subject}, indent=2, default=str))
 
 
 def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, seed: int = 0,
               cfg: S.SceneConfig | None = None, lab: str = "danaLab", first_subject: int = 1,
-              batch: int = 3, progress: bool = True, empty: bool = False) -> dict:
+              batch: int = 3, progress: bool = True, empty: bool = False, scenes: str | None = None) -> dict:
     """Render subjects x `frames` x 3 covers into `out` (see the module docstring).
 
     `subjects` is a count (ids `first_subject`, `first_subject + 1`, ...) or a sequence of
@@ -201,8 +214,11 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
     a subject does not depend on how many others are written, nor on the call that wrote
     it. `cfg` defaults to the lab's scene config (`scene.lab_config`: simLab is the shifted
     domain). `empty`: also an empty-table depth frame per subject with its rig
-    (`depthRaw/empty/000001.npy`, the table calibration's frame). Returns a summary dict; `synth.json` lists every subject written under
-    `out/lab` so far."""
+    (`depthRaw/empty/000001.npy`, the table calibration's frame). `scenes` names the scene
+    config in `synth.json` (default: "lab" for the lab's own, "custom" for a given `cfg`).
+    Returns a summary dict; `synth.json` lists every subject written under `out/lab` so far,
+    and which scenes each was rendered from."""
+    scenes = scenes or ("lab" if cfg is None else "custom")
     cfg = S.lab_config(lab) if cfg is None else cfg
     ids = _subject_ids(subjects, first_subject)
     if frames < 1:
@@ -219,13 +235,13 @@ def write_slp(out: str | Path, model: smpl.BodyModel, subjects, frames: int, see
         labels = _render_covers(sdir, model, cfg, scenes, k_render, frames, batch, pool, pending, bar)
         if empty:
             _write_empty(sdir, model, cfg, scenes, k_render, batch)
-        _write_labels(sdir, cfg, scenes, labels)
+        _write_labels(sdir, scenes, labels)
     for p in pending:
         if not p.result():
             raise OSError("cv2.imwrite failed while writing the SLP images")
     pool.shutdown()
     bar.close()
-    summary = dict(lab=lab, subjects=ids, frames=frames, covers=list(COVERS), seed=seed,
+    summary = dict(lab=lab, subjects=ids, frames=frames, covers=list(COVERS), seed=seed, scenes=scenes,
                    model=str(model), config=dataclasses.asdict(cfg), extras=list(EXTRAS))
-    _write_meta(out, lab, ids, summary)
+    _write_meta(out, lab, ids, summary, scenes)
     return summary

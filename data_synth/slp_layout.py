@@ -28,7 +28,7 @@ __all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPA
 
 COVERS = ("uncover", "cover1", "cover2")
 KEYPOINT_NAMES = SLP_KEYPOINT_NAMES
-LABS = ("danaLab", "simLab")
+LABS = ("danaLab", "simLab", "heldoutLab")
 # SLP's depth camera: f = 367.8 px, principal point (208.1, 259.7); frames 424 x 512 (W x H)
 DEPTH_FOCAL = 367.8
 DEPTH_PRINCIPAL = (208.1, 259.7)
@@ -36,9 +36,9 @@ DEPTH_K = np.array([[DEPTH_FOCAL, 0.0, DEPTH_PRINCIPAL[0]], [0.0, DEPTH_FOCAL, D
                    np.float32)
 DEPTH_SIZE = (424, 512)  # (W, H)
 # danaLab 1-80 train, 81-90 validation (every choice: checkpoints, thresholds, weights, early stops),
-# 91-102 test (the final figures only); simLab is test only
+# 91-102 test (the final figures only); simLab and heldoutLab are test only
 SPLITS = {("danaLab", "train"): range(1, 81), ("danaLab", "val"): range(81, 91), ("danaLab", "test"): range(91, 103),
-          ("simLab", "test"): range(1, 8)}
+          ("simLab", "test"): range(1, 8), ("heldoutLab", "test"): range(1, 8)}
 # synth.npz entries that are per subject, not per frame
 PER_SUBJECT_EXTRAS = ("betas", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R", "rgb_t", "table_pose_depth")
 

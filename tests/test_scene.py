@@ -15,7 +15,8 @@ from data_synth import scene as S
 from data_synth.slp import write_slp
 from patient_jax.datasets import DepthFolder, SLPDataset, apply_homography
 
-CFG = S.SceneConfig()
+CFG = S.SceneConfig()  # the randomised training domain
+DANA = S.lab_config("danaLab")  # a fixed lab: its sensor adds no flying pixels
 
 
 # ---------------------------------------------------------------- rasterizer
@@ -109,11 +110,11 @@ def test_body_rests_on_mattress_and_pillow_and_cover_stays_above(model):
         # resting: the lowest vertex is at most max_sink below the mattress top, never above it
         assert -CFG.max_sink - 1e-4 <= v[:, 1].min() <= 1e-4
         # pillow (under the head) at most 1 cm into the body
-        pcx, pcz = float(sc["pillow_dx"]), float(geo["joints"][15, 2]) - 0.02
+        pcx, pcz = float(sc["pillow_dx"]), float(geo["joints"][15, 2]) - 0.02 + float(sc["pillow_dz"])
         ph = _interp2(geo["pillow"], g.pillow_x + pcx, g.pillow_z + pcz, v[:, 0], v[:, 2])
         inside = np.isfinite(ph)
         assert np.all(ph[inside] <= v[inside, 1] + 0.01)
-        assert np.max(geo["pillow"]) > 0.01  # there is a pillow
+        assert (np.max(geo["pillow"]) > 0.01) == bool(sc["pillow_on"])  # a pillow where the scene has one
         # cover never below the body where it is
         ch = _interp2(geo["cover_height"], g.cover_x, g.cover_z, v[:, 0], v[:, 2])
         cm = _interp2(geo["cover_mask"].astype(float), g.cover_x, g.cover_z, v[:, 0], v[:, 2])
@@ -131,10 +132,10 @@ def slp_root(model, tmp_path_factory):
 
 @pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
 def test_rendered_cover_is_in_front_of_the_body(model):
-    sc = S.sample_scene(jax.random.PRNGKey(8), model, CFG)
+    sc = S.sample_scene(jax.random.PRNGKey(8), model, DANA)
     scenes = jax.tree_util.tree_map(lambda x: jnp.stack([x, x]), sc)
     out = jax.tree_util.tree_map(np.asarray, S.render_scenes(jax.random.PRNGKey(0), model, scenes,
-                                                             jnp.array([0, 2]), CFG))
+                                                             jnp.array([0, 2]), DANA))
     d0, d2 = out["depth"]
     assert np.all(d2 <= d0 + 1e-4)  # the blanket only ever comes nearer to the camera
     body0, body2 = out["body"]
@@ -319,29 +320,179 @@ def test_simlab_is_a_shifted_domain_with_subjects_of_its_own():
     from data_synth.slp import subject_key
 
     dana, sim = S.lab_config("danaLab"), S.lab_config("simLab")
-    assert dana == S.SceneConfig()
+    assert dana != S.SceneConfig()  # the default is the randomised domain
     # camera height, bed height, room, colours, light and cover materials all differ
-    for f in ("cam_height", "floor_y", "room_half", "floor_colour", "wall_colour", "mattress_colour",
+    for f in ("cam_height", "floor_drop", "room_half", "floor_colour", "wall_colour", "mattress_colour",
               "sheet_colour", "blanket_colour", "light_xy", "ambient", "thickness", "drape", "folds"):
         assert getattr(sim, f) != getattr(dana, f), f
-    assert min(sim.cam_height) > max(dana.cam_height) and sim.floor_y < dana.floor_y
+    assert min(sim.cam_height) > max(dana.cam_height) and sim.floor_drop[0] > dana.floor_drop[1]
     with pytest.raises(ValueError, match="unknown lab 'fooLab'"):
         S.lab_config("fooLab")
-    with pytest.raises(ValueError, match="floor_y must be below the bed frame"):
-        S.SceneConfig(floor_y=-0.1)
+    with pytest.raises(ValueError, match="floor_drop must put the floor below the bed frame"):
+        S.SceneConfig(floor_drop=(0.1, 0.6))
+    with pytest.raises(ValueError, match="mattress_thickness must be a range"):
+        S.SceneConfig(mattress_thickness=(0.2, 0.1))
     # danaLab keeps the documented key; simLab's subject 1 is another subject
     k = jax.random.fold_in(jax.random.PRNGKey(3), 1)
     np.testing.assert_array_equal(np.asarray(subject_key(3, "danaLab", 1)), np.asarray(k))
     assert not np.array_equal(np.asarray(subject_key(3, "simLab", 1)), np.asarray(k))
-    # the floor lies where the config puts it: a ray straight down beside the bed
+
+
+def _bed(floor_y, room_half, mattress_on=True):
+    return S.bed_of(dict(mattress_size=jnp.array([0.45, 0.975, 0.14]), mattress_on=jnp.asarray(mattress_on),
+                         frame_size=jnp.array([0.48, 0.1]), floor_y=jnp.asarray(floor_y),
+                         room_half=jnp.asarray(room_half)))
+
+
+def test_room_rays_hit_the_floor_walls_and_bed_where_the_scene_puts_them():
+    # the floor: a ray straight down beside the bed
     origin = jnp.array([1.0, 2.0, 0.0])
     down = jnp.array([[[0.0, -1.0, 0.0]]])
-    for cfg in (dana, sim):
-        t, normal, mat = S._room(origin, down, cfg.floor_y, cfg.room_half)
-        np.testing.assert_allclose(float(t[0, 0]), 2.0 - cfg.floor_y, rtol=1e-6)
+    for floor_y in (-0.75, -1.05):
+        t, normal, mat = S._room(origin, down, _bed(floor_y, [1.6, 2.6]))
+        np.testing.assert_allclose(float(t[0, 0]), 2.0 - floor_y, rtol=1e-6)
         assert S.MATERIALS[int(mat[0, 0])] == "floor"
         np.testing.assert_allclose(np.asarray(normal[0, 0]), [0.0, 1.0, 0.0])
-    # and a wall where room_half puts it: a ray along +x from the table centre
-    t, _, mat = S._room(jnp.array([0.0, 0.5, 0.0]), jnp.array([[[1.0, 0.0, 0.0]]]), sim.floor_y, sim.room_half)
-    np.testing.assert_allclose(float(t[0, 0]), sim.room_half[0], rtol=1e-6)
+    # a wall where room_half puts it: a ray along +x from above the table centre
+    t, _, mat = S._room(jnp.array([0.0, 0.5, 0.0]), jnp.array([[[1.0, 0.0, 0.0]]]), _bed(-0.9, [2.2, 3.4]))
+    np.testing.assert_allclose(float(t[0, 0]), 2.2, rtol=1e-6)
     assert S.MATERIALS[int(mat[0, 0])] == "wall"
+    # straight down onto the bed: the mattress top at y = 0; without a mattress the frame's top is there
+    above = jnp.array([0.1, 2.0, 0.2])
+    t, _, mat = S._room(above, down, _bed(-0.75, [1.6, 2.6]))
+    assert S.MATERIALS[int(mat[0, 0])] == "mattress" and abs(float(t[0, 0]) - 2.0) < 1e-6
+    t, _, mat = S._room(above, down, _bed(-0.75, [1.6, 2.6], mattress_on=False))
+    assert S.MATERIALS[int(mat[0, 0])] == "frame" and abs(float(t[0, 0]) - 2.0) < 1e-6
+
+
+# ---------------------------------------------------------------- domain randomisation
+
+RANGED = {  # scene entry -> (config range, how to read it from the scene)
+    "floor_y": ("floor_drop", lambda s: -s["floor_y"]),
+    "mattress_w": ("mattress_half_width", lambda s: s["mattress_size"][:, 0]),
+    "mattress_l": ("mattress_half_length", lambda s: s["mattress_size"][:, 1]),
+    "mattress_t": ("mattress_thickness", lambda s: s["mattress_size"][:, 2]),
+    "frame_t": ("frame_thickness", lambda s: s["frame_size"][:, 1]),
+    "frame_m": ("frame_margin", lambda s: s["frame_size"][:, 0] - s["mattress_size"][:, 0]),
+    "pillow_w": ("pillow_width", lambda s: s["pillow_size"][:, 0]),
+    "pillow_d": ("pillow_depth", lambda s: s["pillow_size"][:, 1]),
+    "pillow_h": ("pillow_height", lambda s: s["pillow_height"]),
+    "ambient": ("ambient", lambda s: s["ambient"]),
+    "noise": ("depth_noise", lambda s: s["depth_noise"]),
+    "quant": ("depth_quant", lambda s: s["depth_quant"]),
+    "edge": ("edge_drop_prob", lambda s: s["edge_drop"]),
+    "flying": ("flying_prob", lambda s: s["flying"]),
+    "grazing": ("grazing_drop_prob", lambda s: s["grazing_drop"]),
+    "dropout": ("dropout_prob", lambda s: s["dropout"]),
+    "color_noise": ("color_noise", lambda s: s["color_noise"]),
+    "blur": ("blur_sigma", lambda s: s["blur"]),
+    "gamma": ("gamma", lambda s: s["gamma"]),
+    "room_x": ("room_half", lambda s: s["room_half"][:, 0]),
+    "room_z": ("room_half", lambda s: s["room_half"][:, 1]),
+}
+
+
+def test_randomised_factors_respect_their_ranges_and_the_seed(model):
+    cfg, n = S.SceneConfig(), 400
+    keys = jax.random.split(jax.random.PRNGKey(11), n)
+    sc = jax.tree_util.tree_map(np.asarray, S.sample_scenes(keys, model, cfg))
+    for name, (field, get) in RANGED.items():
+        lo, hi = getattr(cfg, field)
+        if field == "room_half":
+            lo, hi = cfg.room_half[0] if name == "room_x" else cfg.room_half[1]
+        x = np.asarray(get(sc), np.float64)
+        assert x.min() >= lo - 1e-6 and x.max() <= hi + 1e-6, (name, x.min(), x.max(), lo, hi)
+        # uniform over the range: mean in the middle, both ends reached
+        span = hi - lo
+        assert abs(x.mean() - (lo + hi) / 2) < 0.06 * span, (name, x.mean())
+        assert x.min() < lo + 0.05 * span and x.max() > hi - 0.05 * span, name
+    # probabilities (binomial, n = 400: 4 sigma is below 0.1)
+    for key, p in (("mattress_on", cfg.mattress_prob), ("pillow_on", cfg.pillow_prob), ("mask_on", cfg.mask_prob),
+                   ("plain_body", cfg.plain_body_prob)):
+        assert abs(sc[key].mean() - p) < 4 * np.sqrt(p * (1 - p) / n) + 1e-9, (key, sc[key].mean(), p)
+    assert abs((sc["jpeg_quality"] > 0).mean() - cfg.jpeg_prob) < 0.1
+    q = sc["jpeg_quality"][sc["jpeg_quality"] > 0]
+    assert q.min() >= cfg.jpeg_quality[0] and q.max() <= cfg.jpeg_quality[1]
+    assert abs((sc["cloth_pattern"] > 0).mean() - cfg.clothing_pattern_prob) < 0.1
+    counts = np.bincount(sc["light_on"].sum(1), minlength=4)
+    assert counts[0] == 0 and np.all(np.abs(counts[1:] / n - 1 / 3) < 0.08), counts
+    tint = sc["light_colour"]
+    assert tint.min() >= 1 - cfg.light_tint - 1e-6 and tint.max() <= 1 + cfg.light_tint + 1e-6
+    # the camera: height above the mattress, yaw, focal length and principal point
+    R, t = sc["depth_R"], sc["depth_t"]
+    centre = -np.einsum("bji,bj->bi", R, t)  # -R^T t
+    h = centre[:, 1]
+    assert h.min() >= cfg.cam_height[0] - 1e-5 and h.max() <= cfg.cam_height[1] + 1e-5
+    assert h.min() < cfg.cam_height[0] + 0.1 and h.max() > cfg.cam_height[1] - 0.1
+    f = sc["depth_K"][:, 0, 0] / (cfg.depth_focal[0] * (h / cfg.ref_height) ** cfg.focal_height_power)
+    assert f.min() >= cfg.focal_scale[0] - 1e-5 and f.max() <= cfg.focal_scale[1] + 1e-5
+    dc = sc["depth_K"][:, :2, 2] - np.asarray(cfg.depth_principal)
+    assert np.abs(dc).max() <= cfg.principal_shift + 1e-4 and np.abs(dc).max() > 0.9 * cfg.principal_shift
+    # the table's long axis (Z) in the image: its angle from the image's vertical is the yaw (+ tilt)
+    zimg = R[:, :2, 2]
+    yaw = np.arctan2(zimg[:, 0], zimg[:, 1])
+    assert np.abs(yaw).max() <= cfg.max_yaw + 2 * cfg.max_tilt and np.abs(yaw).max() > 0.8 * cfg.max_yaw
+    # the head sits head_from_end from the mattress's head end (+- body_shift)
+    # the same key gives the same scene; another key another
+    again = jax.tree_util.tree_map(np.asarray, S.sample_scenes(keys, model, cfg))
+    for k in sc:
+        np.testing.assert_array_equal(sc[k], again[k], err_msg=k)
+    other = jax.tree_util.tree_map(np.asarray, S.sample_scenes(jax.random.split(jax.random.PRNGKey(12), n), model, cfg))
+    assert not np.allclose(other["floor_y"], sc["floor_y"])
+
+
+def test_fixed_labs_fix_their_factors_and_the_held_out_lab_lies_outside(model):
+    train = S.SceneConfig()
+    dana = S.lab_config("danaLab")
+    keys = jax.random.split(jax.random.PRNGKey(2), 64)
+    sc = jax.tree_util.tree_map(np.asarray, S.sample_scenes(keys, model, dana))
+    for k in ("mattress_size", "frame_size", "floor_y", "room_half", "pillow_size", "ambient", "depth_noise", "gamma",
+              "blur", "jpeg_quality", "mattress_on", "pillow_on", "plain_body", "cloth_pattern"):
+        assert np.ptp(sc[k].astype(np.float64), axis=0).max() == 0, k
+    np.testing.assert_allclose(sc["depth_K"][0], dana.depth_K, rtol=1e-6)
+    assert sc["light_on"].sum(1).max() == 1
+    held = S.lab_config("heldoutLab")
+    # outside the training ranges: camera height, bed, room, light, appearance
+    assert held.cam_height[0] > train.cam_height[1]
+    assert held.mattress_thickness[0] > train.mattress_thickness[1]
+    assert held.mattress_half_width[1] < train.mattress_half_width[0]
+    assert held.floor_drop[0] > train.floor_drop[1]
+    assert held.room_half[0][0] > train.room_half[0][1] and held.room_half[1][0] > train.room_half[1][1]
+    assert held.ambient[1] < train.ambient[0] and held.num_lights[0] > train.num_lights[1]
+    assert held.light_tint > train.light_tint
+    for f in ("floor_colour", "mattress_colour", "frame_colour", "pillow_colour", "gown_colour"):
+        lo, hi = getattr(held, f)
+        tlo, thi = getattr(train, f)
+        assert hi < tlo or lo > thi, f
+
+
+def test_sensor_noise_grows_with_distance_and_flying_pixels_lie_between_surfaces():
+    cfg = S.SceneConfig()
+    base = dict(depth_noise=jnp.float32(0.002), depth_quant=jnp.float32(0.0), edge_drop=jnp.float32(0.0),
+                flying=jnp.float32(0.0), grazing_drop=jnp.float32(0.0), dropout=jnp.float32(0.0))
+    cos = jnp.ones((200, 200))
+    stds = []
+    for z in (1.5, 3.0):
+        mm = np.asarray(S._sensor(jax.random.PRNGKey(0), jnp.full((200, 200), z), cos, base, cfg), np.float64)
+        stds.append(np.std(mm / 1000 - z))
+        np.testing.assert_allclose(stds[-1], 0.002 * z ** 2, rtol=0.05)
+    assert 3.5 < stds[1] / stds[0] < 4.5  # sigma ~ z^2
+    # quantisation: a step of depth_quant * z^2
+    q = dict(base, depth_noise=jnp.float32(0.0), depth_quant=jnp.float32(0.004))
+    mm = np.asarray(S._sensor(jax.random.PRNGKey(1), jnp.linspace(2.0, 2.5, 40000).reshape(200, 200), cos, q, cfg))
+    levels = np.unique(mm).astype(np.float64) / 1000
+    mid = (levels[1:] + levels[:-1]) / 2
+    np.testing.assert_allclose(np.diff(levels), 0.004 * mid ** 2, atol=1.5e-3)  # 16 mm at 2 m .. 25 mm at 2.5 m
+    # a step edge: a near half (1.5 m) and a far half (2.5 m): flying pixels only at the edge, between them
+    d = jnp.where(jnp.arange(200)[None, :] < 100, 1.5, 2.5) * jnp.ones((200, 200))
+    fl = dict(base, depth_noise=jnp.float32(0.0), flying=jnp.float32(1.0))
+    mm = np.asarray(S._sensor(jax.random.PRNGKey(2), d, cos, fl, cfg), np.float64) / 1000
+    np.testing.assert_allclose(mm[:, :99], 1.5, atol=1e-3)
+    np.testing.assert_allclose(mm[:, 101:], 2.5, atol=1e-3)
+    edge = mm[:, 99:101]
+    assert np.all((edge > 1.5 + 0.1) & (edge < 2.5 - 0.1))
+    # grazing angles: missing where |cos| < grazing_cos, with its probability
+    gr = dict(base, grazing_drop=jnp.float32(1.0))
+    cos2 = jnp.where(jnp.arange(200)[:, None] < 50, 0.1, 0.9) * jnp.ones((200, 200))
+    mm = np.asarray(S._sensor(jax.random.PRNGKey(3), jnp.full((200, 200), 2.0), cos2, gr, cfg))
+    assert np.all(mm[:50] == 0) and np.all(mm[50:] > 0)

@@ -63,7 +63,7 @@ def cmd_synth_pairs(a) -> int:
 
 def cmd_synth_slp(a) -> int:
     from patient_jax.app.demo import synth_slp  # at the call: only the command run loads its modules
-    synth_slp(a.model, _writable_dir(a.out), a.subjects, a.frames, a.lab, a.seed, a.sheet_subjects)
+    synth_slp(a.model, _writable_dir(a.out), a.subjects, a.frames, a.lab, a.seed, a.sheet_subjects, a.scenes)
     return 0
 
 
@@ -156,6 +156,8 @@ def _add_body_and_synthetic(sub) -> None:
     sl.add_argument("--lab", default="danaLab", choices=LABS)
     sl.add_argument("--seed", type=int, default=0)
     sl.add_argument("--sheet-subjects", type=int, default=4, help="rows of the contact sheet")
+    sl.add_argument("--scenes", default="lab", choices=("lab", "random"),
+                    help="lab: the lab's fixed scenes; random: the randomised training domain")
     sl.set_defaults(fn=cmd_synth_slp)
 
     i = sub.add_parser("info", help="summary of a body model file")

@@ -18,6 +18,7 @@ from tqdm import tqdm
 import data_synth as ds
 import smpl
 from data_synth.poses import lying_pose
+from data_synth.scene import SceneConfig
 from data_synth.slp import depth_to_png, write_slp
 from data_synth.slp_layout import COVERS, parse_subjects, subject_dir
 from patient_jax.viz import heatmap_overlay, label, render_mesh, render_mesh_camera, tile
@@ -122,15 +123,20 @@ def pair_grid(spec: str, out, n: int = 16, size: int = 192, seed: int = 0) -> Pa
 
 
 def synth_slp(spec: str, out, subjects="2", frames: int = 3, lab: str = "danaLab", seed: int = 0,
-              sheet_subjects: int = 4) -> dict:
+              sheet_subjects: int = 4, scenes: str = "lab") -> dict:
     """Synthetic RGB-D patient scenes in the SLP layout (`data_synth.slp.write_slp`), plus a
-    contact sheet (`contact_sheet.png`). `subjects`: a count or ids/ranges (`parse_subjects`)."""
+    contact sheet (`contact_sheet.png`). `subjects`: a count or ids/ranges (`parse_subjects`).
+    `scenes`: "lab" renders the lab's fixed scenes (`data_synth.scene.LAB_CONFIGS`), "random"
+    the randomised training domain (`SceneConfig()`) into the lab's folder."""
+    if scenes not in ("lab", "random"):
+        raise ValueError(f"--scenes must be 'lab' or 'random', got {scenes!r}")
     ids = parse_subjects(str(subjects)) if isinstance(subjects, str) else [int(s) for s in subjects]
     if frames < 1:
         raise ValueError(f"--frames must be >= 1, got {frames}")
     model, src = load_model(spec)
     out = Path(out)
-    summary = write_slp(out, model, ids, frames, seed=seed, lab=lab)
+    summary = write_slp(out, model, ids, frames, seed=seed, lab=lab,
+                        cfg=SceneConfig() if scenes == "random" else None, scenes=scenes)
     cv2.imwrite(str(out / "contact_sheet.png"), contact_sheet(out, lab, summary["subjects"][:sheet_subjects], frame=1))
     print(f"wrote {len(ids)} subjects ({ids[0]}..{ids[-1]}) x {frames} frames x {len(COVERS)} covers "
           f"({src}) to {out / lab}, and {out / 'contact_sheet.png'}")
