@@ -10,7 +10,12 @@ patient shifted on the table; the 14 keypoints are projected, a square crop
 is taken around them (scale and centre jitter) and mapped to the
 regressor's input grid, and one Gaussian heatmap per keypoint is drawn from
 *augmented* 2D keypoints (jitter, dropout, left/right swaps, outliers,
-amplitude and width jitter). The targets stay clean.
+amplitude and width jitter). The targets stay clean. With `residuals` (a detector's
+measured errors and confidences on validation frames, `{"error" [N, K, 2] in units of the
+crop's side, "confidence" [N, K]}`), a fraction `residual_ratio` of the pairs instead takes
+one validation frame's errors for all 14 keypoints (so that errors keep their correlation
+within a frame) and draws each Gaussian with the amplitude `confidence_amplitude(confidence,
+conf_ref)` that `predict` draws from its own confidences.
 
 Frames and units: the table frame is Y up (table surface y = 0), Z along
 the table; cameras follow OpenCV (x right, y down, z forward), metres.
@@ -36,7 +41,18 @@ from data_synth.slp_layout import DEPTH_FOCAL
 from smpl.rotations import axis_angle_to_matrix, matrix_to_rot6d
 
 __all__ = ["FLIP_PAIRS", "PairConfig", "PairStream", "clean_heatmaps", "draw_heatmaps", "project", "sample_pair",
-           "sample_pairs"]
+           "sample_pairs", "confidence_amplitude", "check_residuals", "MIN_AMPLITUDE"]
+
+MIN_AMPLITUDE = 0.1  # the faintest Gaussian a confidence draws
+
+
+def confidence_amplitude(confidence: jax.Array, conf_ref: float) -> jax.Array:
+    """A keypoint's Gaussian amplitude from a detector's confidence: `clip(c / conf_ref,
+    MIN_AMPLITUDE, 1)` (`predict` and the pairs alike); 1 when `conf_ref <= 0`."""
+    c = jnp.asarray(confidence)
+    if conf_ref <= 0:
+        return jnp.ones_like(c)
+    return jnp.clip(c / conf_ref, MIN_AMPLITUDE, 1.0)
 
 # left/right keypoint pairs in LSP order
 FLIP_PAIRS = ((0, 5), (1, 4), (2, 3), (6, 11), (7, 10), (8, 9))
@@ -79,6 +95,10 @@ class PairConfig:
     outlier_prob: float = 0.03  # keypoint moved onto another keypoint + noise
     amplitude_range: tuple = (0.7, 1.0)
     sigma_range: tuple = (0.85, 1.3)  # multiplies sigma, per keypoint
+    # measured residuals (passed to sample_pair as `residuals`): the share of pairs that take them,
+    # and the confidence that maps to amplitude 1 (confidence_amplitude)
+    residual_ratio: float = 0.0
+    conf_ref: float = 0.0
 
     def __post_init__(self):
         def bad(msg):
@@ -91,7 +111,7 @@ class PairConfig:
             bad(f"cam_height must be 0 < lo <= hi, got {self.cam_height}")
         if self.input_size % self.heatmap_size:
             bad(f"input_size {self.input_size} must be a multiple of heatmap_size {self.heatmap_size}")
-        for name in ("dropout_prob", "swap_prob", "outlier_prob"):
+        for name in ("dropout_prob", "swap_prob", "outlier_prob", "residual_ratio"):
             if not 0 <= getattr(self, name) <= 1:
                 bad(f"{name} must be a probability, got {getattr(self, name)}")
         if self.sigma <= 0:
@@ -124,7 +144,7 @@ def _camera(d: Draws, cfg: PairConfig):
 
 
 def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairConfig(),
-                pose_bank: jax.Array | None = None) -> dict:
+                pose_bank: jax.Array | None = None, residuals: dict | None = None) -> dict:
     """One synthetic pair (see the module docstring).
 
     Args:
@@ -134,6 +154,8 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
       pose_bank: optional `[N, J, 3]` poses (AMASS / STRAPS, see
         `data_synth.poses.load_pose_bank`); a fraction `cfg.bank_ratio` of the
         pairs takes a random bank pose, put on the table.
+      residuals: optional measured errors and confidences (`check_residuals`); a fraction
+        `cfg.residual_ratio` of the pairs draws its heatmaps from one of their rows.
 
     Returns a dict of arrays:
       heatmaps [H, W, K] (if cfg.heatmaps), betas [S], pose [J, 3], rotmat [J, 3, 3],
@@ -196,14 +218,15 @@ def sample_pair(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCon
                keypoints3d=kp_c, keypoints2d=kp2d, visible=visible, cam_K=k_crop, cam_R=r, cam_t=t,
                transl=transl, lying=lying, box=jnp.concatenate([x0, side[None]]).astype(dtype))
     if cfg.heatmaps:
-        out["heatmaps"] = _input_heatmaps(ks[2], kp2d, visible, cfg)
+        out["heatmaps"] = _input_heatmaps(ks[2], kp2d, visible, cfg, residuals)
     return out
 
 
-def _input_heatmaps(key, kp2d, visible, cfg: PairConfig):
-    """Heatmaps of augmented keypoints (what a real detector's mistakes look like)."""
+def _input_heatmaps(key, kp2d, visible, cfg: PairConfig, residuals=None):
+    """Heatmaps of augmented keypoints (what a real detector's mistakes look like), or of one
+    row of measured residuals."""
     K = kp2d.shape[0]
-    d = Draws(key, 2 * K + len(FLIP_PAIRS) + 2 * K + 2 * K + 3 * K)  # one threefry call (data_synth.rng)
+    d = Draws(key, 2 * K + len(FLIP_PAIRS) + 2 * K + 2 * K + 3 * K + 2)  # one threefry call (data_synth.rng)
     xy = kp2d + d.uniform(kp2d.shape, -1.0, 1.0) * cfg.jitter_px
     # left/right swaps, per pair
     swap = d.bernoulli(cfg.swap_prob, (len(FLIP_PAIRS),))
@@ -221,12 +244,21 @@ def _input_heatmaps(key, kp2d, visible, cfg: PairConfig):
     vis = vis * ~d.bernoulli(cfg.dropout_prob, (K,))
     amp = d.uniform((K,), cfg.amplitude_range[0], cfg.amplitude_range[1])
     sig = cfg.sigma * d.uniform((K,), cfg.sigma_range[0], cfg.sigma_range[1])
-    assert d.used == 9 * K + len(FLIP_PAIRS)
+    use = d.bernoulli(cfg.residual_ratio)
+    row = d.randint((), 0, 1 if residuals is None else residuals["error"].shape[0])
+    assert d.used == 9 * K + len(FLIP_PAIRS) + 2
+    if residuals is not None:
+        err = residuals["error"][row].astype(xy.dtype) * cfg.heatmap_size  # units of the crop's side -> heatmap px
+        xy = jnp.where(use, kp2d + err, xy)
+        vis = jnp.where(use, visible, vis)
+        amp = jnp.where(use, confidence_amplitude(residuals["confidence"][row].astype(xy.dtype), cfg.conf_ref), amp)
+        sig = jnp.where(use, cfg.sigma, sig)
     return draw_heatmaps(xy, vis, cfg.heatmap_size, sig, amp)
 
 
 def sample_pairs(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairConfig(),
-                 batch_size: int = 256, pose_bank: jax.Array | None = None, chunk: int | None = None) -> dict:
+                 batch_size: int = 256, pose_bank: jax.Array | None = None, chunk: int | None = None,
+                 residuals: dict | None = None) -> dict:
     """`batch_size` pairs from one key (split per example): `sample_pair` under `jax.vmap`, jitted.
     `chunk`: make them `chunk` at a time (the last chunk padded), the same pairs through the
     function a `PairStream` of that batch size has compiled already."""
@@ -234,12 +266,13 @@ def sample_pairs(key: jax.Array, model: smpl.BodyModel, cfg: PairConfig = PairCo
         raise ValueError(f"batch_size must be >= 1, got {batch_size}")
     keys = jax.random.split(key, batch_size)
     if chunk is None or chunk >= batch_size:
-        return _sample_keys(keys, model, cfg, pose_bank)
+        return _sample_keys(keys, model, cfg, pose_bank, check_residuals(residuals))
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
     pad = -batch_size % chunk
     keys = jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (pad,) + keys.shape[1:])])
-    parts = [jax.device_get(_sample_keys(keys[i:i + chunk], model, cfg, pose_bank))
+    res = check_residuals(residuals)
+    parts = [jax.device_get(_sample_keys(keys[i:i + chunk], model, cfg, pose_bank, res))
              for i in range(0, len(keys), chunk)]
     return jax.tree.map(lambda *xs: np.concatenate(xs)[:batch_size], *parts)
 
@@ -263,8 +296,24 @@ def clean_heatmaps(pairs: dict, cfg: PairConfig) -> jax.Array:
 
 
 @partial(jax.jit, static_argnums=(2,))
-def _sample_keys(keys, model, cfg, pose_bank):
-    return jax.vmap(sample_pair, in_axes=(0, None, None, None))(keys, model, cfg, pose_bank)
+def _sample_keys(keys, model, cfg, pose_bank, residuals=None):
+    return jax.vmap(sample_pair, in_axes=(0, None, None, None, None))(keys, model, cfg, pose_bank, residuals)
+
+
+def check_residuals(residuals):
+    """`{"error" [N, K, 2], "confidence" [N, K]}` (finite, N >= 1, K = 14) as jax arrays, or None."""
+    if residuals is None:
+        return None
+    if not isinstance(residuals, dict) or not {"error", "confidence"} <= set(residuals):
+        raise ValueError(f"residuals must be a dict with 'error' [N, 14, 2] and 'confidence' [N, 14], got "
+                         f"{type(residuals).__name__} {sorted(residuals) if isinstance(residuals, dict) else ''}")
+    e, c = np.asarray(residuals["error"], np.float32), np.asarray(residuals["confidence"], np.float32)
+    if e.ndim != 3 or e.shape[1:] != (14, 2) or len(e) == 0 or c.shape != e.shape[:2]:
+        raise ValueError(f"residuals: error must be [N, 14, 2] and confidence [N, 14] with N >= 1, got "
+                         f"{e.shape} and {c.shape}")
+    if not (np.all(np.isfinite(e)) and np.all(np.isfinite(c))):
+        raise ValueError("residuals contain NaN or Inf")
+    return {"error": jnp.asarray(e), "confidence": jnp.asarray(c)}
 
 
 def _check_pose_bank(pose_bank):
@@ -295,7 +344,8 @@ class PairStream:
 
     def __init__(self, model: smpl.BodyModel, cfg: PairConfig = PairConfig(), seed: int = 0,
                  epoch_size: int = 330_000, batch_size: int = 256, start_step: int = 0,
-                 pose_bank=None, mesh: jax.sharding.Mesh | None = None, data_axis: str = "data"):
+                 pose_bank=None, mesh: jax.sharding.Mesh | None = None, data_axis: str = "data",
+                 residuals: dict | None = None):
         if batch_size < 1 or epoch_size < batch_size:
             raise ValueError(f"need 1 <= batch_size <= epoch_size, got batch_size={batch_size}, "
                              f"epoch_size={epoch_size}")
@@ -306,6 +356,9 @@ class PairStream:
         self.steps_per_epoch = self.epoch_size // self.batch_size
         self.step = int(start_step)
         self.pose_bank = _check_pose_bank(pose_bank)
+        self.residuals = check_residuals(residuals)
+        if cfg.residual_ratio > 0 and self.residuals is None:
+            raise ValueError(f"PairStream: residual_ratio {cfg.residual_ratio} needs residuals")
         self.sharding = None
         if mesh is not None:
             if data_axis not in mesh.axis_names:
@@ -333,7 +386,7 @@ class PairStream:
         keys = self.keys(epoch, idx)
         if self.sharding is not None:
             keys = jax.device_put(keys, self.sharding)
-        out = _sample_keys(keys, self.model, self.cfg, self.pose_bank)
+        out = _sample_keys(keys, self.model, self.cfg, self.pose_bank, self.residuals)
         if self.sharding is not None:
             out = jax.device_put(out, self.sharding)
         return out

@@ -15,7 +15,7 @@ evaluators). Units are those of the input.
   per-vertex error of the zero-pose meshes
 
 And the means, after big_vision's evaluators (N examples):
-- `keypoint_errors(keypoints [N, K, 2], target) -> {"mpjpe_px" [N], "pck03" [N]}`
+- `keypoint_errors(keypoints [N, K, 2], target) -> {"mpjpe_px" [N], "pck03" [N], "pck03_limbs" [N]}`
 - `per_cover(values {name: [N, ...]}, cover [N]) -> {"all" | cover: {name: mean, "frames"}}`:
   the one per-cover summary (`data_synth.slp_layout.COVERS`); `summarise_keypoints` flattens
   `keypoint_errors`' for the training logs.
@@ -31,7 +31,7 @@ from jax.typing import ArrayLike
 import smpl
 from data_synth.slp_layout import COVERS
 
-__all__ = ["mpjpe_2d", "pck", "pckh", "mpjpe_3d", "pa_mpjpe", "procrustes_align", "pve_t_sc", "keypoint_errors",
+__all__ = ["LIMB_JOINTS", "mpjpe_2d", "pck", "pckh", "mpjpe_3d", "pa_mpjpe", "procrustes_align", "pve_t_sc", "keypoint_errors",
            "per_cover", "summarise_keypoints"]
 
 
@@ -138,11 +138,16 @@ def pve_t_sc(model, pred_betas: ArrayLike, target_betas: ArrayLike) -> jax.Array
 # --------------------------------------------------------------------------- means
 
 
+LIMB_JOINTS = 12  # the paper's PCK tables (its Table 4) list the first 12 joints: not the neck and head top
+
+
 def keypoint_errors(keypoints: ArrayLike, target: ArrayLike) -> dict:
     """Per example `[N]`, all 14 joints (SLP labels occluded ones too): `mpjpe_px`, and
-    `pck03` (the share of joints within 0.3 torso lengths)."""
-    return {"mpjpe_px": np.asarray(mpjpe_2d(keypoints, target)),
-            "pck03": np.asarray(jnp.mean(pck(keypoints, target, threshold=0.3), -1))}
+    `pck03` (the share of joints within 0.3 torso lengths); `pck03_limbs`, the same over the
+    paper's Table 4 subset (the first 12 joints, `LIMB_JOINTS`)."""
+    hits = pck(keypoints, target, threshold=0.3)
+    return {"mpjpe_px": np.asarray(mpjpe_2d(keypoints, target)), "pck03": np.asarray(jnp.mean(hits, -1)),
+            "pck03_limbs": np.asarray(jnp.mean(hits[..., :LIMB_JOINTS], -1))}
 
 
 def per_cover(values: dict, cover: ArrayLike, reduce=np.mean) -> dict:

@@ -282,3 +282,74 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
                      str(tmp_path / "cal.json"), "--out", str(io_)]) == 2
     assert cli.main([*base, "--protocol", "head", "--calibration", str(tmp_path / "none.json"), "--out",
                      str(io_)]) == 2
+
+
+def test_measured_finder_and_detector_errors_feed_the_crop_jitter_and_the_regressor_noise(
+        keypoint_runs, fusion_run, slp_root, tmp_path):
+    """The finder's box errors and the detectors' fused errors, measured on validation subjects
+    only, become a keypoint run's crop jitter and a regressor run's input noise and confidence scale."""
+    import csv
+
+    from patient_jax.data.pipeline import read_jitter, read_residuals
+    from patient_jax.evaluate.detector_errors import measure_detectors
+    from patient_jax.evaluate.finder import measure_finder
+    from patient_jax.infer.runs import bundle_runs
+    from patient_jax.infer.bundles import load_bundle
+
+    with pytest.raises(ValueError, match="validation subjects"):
+        measure_finder(slp_root, tmp_path / "f", subjects=[91])
+    path = measure_finder(slp_root, tmp_path / "finder", subjects=[81, 82], progress=False)
+    with open(path.parent / "finder_errors.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 2 * 2 * 3 and {int(r["subject"]) for r in rows} == {81, 82}
+    sx = np.array([float(r["shift_x"]) for r in rows])
+    ls = np.array([float(r["log_scale"]) for r in rows])
+    j = read_jitter(path)
+    np.testing.assert_allclose(j["shift_mean"][0], np.median(sx), atol=1e-6)
+    np.testing.assert_allclose(j["log_scale_std"], 1.4826 * np.median(np.abs(ls - np.median(ls))), atol=1e-6)
+    # a depth detector trained on crops jittered by them (cached with context around the nominal crop)
+    wd = tmp_path / "kp_jitter"
+    mod = script("train_keypoints")
+    assert mod.main(["--config", "smoke", "--workdir", str(wd), "--set", f"data_root={slp_root}", "--set",
+                     "modality=depth", "--set", f"crop_jitter={path}", "--set", "augment=true", "--set", "steps=4",
+                     "--set", "checkpoint_every=4", "--set", "eval_every=4", "--set", "depth_noise=0.01",
+                     "--set", "patch_prob=0.5"]) == 0
+    caches = sorted((wd / "data_cache").glob("crops_*.npz"))
+    sizes = sorted(int(np.load(c)["rgb"].shape[1]) for c in caches)
+    assert sizes == [32, 48]  # the validation crops (32) and the training crops with context 1.5 (48)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"jitter": {"shift_mean": [0]}}')
+    with pytest.raises(ValueError, match="finder_errors.json"):
+        read_jitter(bad)
+    with pytest.raises(FileNotFoundError, match="measure_finder"):
+        read_jitter(tmp_path / "none.json")
+
+    # the detectors' fused errors on the validation frames, normalised by each frame's crop side
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    for name, target in (("rgb", keypoint_runs[0]["rgb"]), ("depth", keypoint_runs[0]["depth"]),
+                         ("fusion", fusion_run)):
+        (runs / name).symlink_to(target)
+    npz = measure_detectors(runs, slp_root, tmp_path / "errors", subjects=[81, 82], progress=False)
+    z = np.load(npz)
+    side = np.maximum(1.2 * (z["joints"].max(1) - z["joints"].min(1)).max(-1), 16.0)
+    np.testing.assert_allclose(z["error"], (z["keypoints"] - z["joints"]) / side[:, None, None], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(float(z["conf_ref"]), np.percentile(z["confidence"], 90), rtol=1e-6)
+    res = read_residuals(npz)
+    assert res["error"].shape == (12, 14, 2)
+    # a regressor trained on them; its bundle draws predict's heatmaps with the same confidence scale
+    from smpl.testing import random_model
+
+    body = smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path / "body.npz")
+    reg = tmp_path / "reg"
+    assert script("train_regressor").main(["--config", "smoke", "--workdir", str(reg), "--set", f"body_model={body}",
+                                           "--set", f"noise_from={npz}", "--set", "steps=4", "--set",
+                                           "checkpoint_every=4", "--set", "eval_every=4"]) == 0
+    out = bundle_runs(runs / "rgb", runs / "depth", runs / "fusion", reg, tmp_path / "b.npz")
+    cfg = load_bundle(out, smpl.load(body)).config
+    assert cfg.regressor_conf_ref == pytest.approx(float(z["conf_ref"]), rel=1e-6)
+    assert cfg.depth_input == "table"
+    broken = tmp_path / "broken.npz"
+    np.savez(broken, error=np.zeros((3, 14, 2)))
+    with pytest.raises(ValueError, match="detector_errors.npz"):
+        read_residuals(broken)

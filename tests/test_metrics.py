@@ -101,3 +101,20 @@ def test_pve_t_sc_ignores_a_uniform_scale():
     np.testing.assert_allclose(PM.pve_t_sc(m, b2, b1), 0.0, atol=1e-6)
     assert float(PM.mpjpe_3d(np.asarray(smpl.forward(m, b2, np.zeros((1, 24, 3))).vertices),
                              np.asarray(smpl.forward(m, b1, np.zeros((1, 24, 3))).vertices), root=None)[0]) > 0.1
+
+
+def test_keypoint_errors_pck_over_all_joints_and_the_papers_limb_subset():
+    from patient_jax.metrics import LIMB_JOINTS, keypoint_errors
+
+    rs = np.random.default_rng(3)
+    gt = rs.uniform(0, 200, (5, 14, 2))
+    gt[:, 8] = [100.0, 50.0]  # R_Shoulder
+    gt[:, 3] = [100.0, 150.0]  # L_Hip: torso 100 px, PCK@0.3 radius 30 px
+    off = np.zeros((5, 14, 2))
+    off[:, :, 0] = np.where(np.arange(14) % 3 == 0, 40.0, 10.0)  # every third joint beyond 30 px
+    e = keypoint_errors(gt + off, gt)
+    hit = (np.arange(14) % 3 != 0).astype(float)
+    np.testing.assert_allclose(e["pck03"], hit.mean())
+    np.testing.assert_allclose(e["pck03_limbs"], hit[:LIMB_JOINTS].mean())
+    np.testing.assert_allclose(e["mpjpe_px"], off[..., 0].mean(1))
+    assert LIMB_JOINTS == 12

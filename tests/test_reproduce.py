@@ -46,23 +46,49 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     assert _sets(next(s for s in steps if s.name == "regressor_noaug"))["augment"] == "false"
 
 
-def test_the_shipped_plan_trains_on_the_same_data_and_bundles_its_runs(tmp_path):
+def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and_evaluates_last(tmp_path):
     rp = script("reproduce")
     steps = rp.plan_shipped(tmp_path)
     names = [s.name for s in steps]
-    paper = {s.name: s.argv for s in rp.plan(tmp_path)}
-    data = [s for s in steps if "synth-slp" in s.argv]
-    assert data and all(paper[s.name] == s.argv for s in data)  # the paper plan's data steps, shared
+    assert len(set(names)) == len(names)
+    slp = str(tmp_path / "slp_shipped")
+    data = {s.name: list(s.argv) for s in steps if "synth-slp" in s.argv}
+    for name, a in data.items():
+        assert a[a.index("--out") + 1] == slp
+        subjects = a[a.index("--subjects") + 1]
+        # training and validation subjects from the randomised domain, the test sets from the fixed labs
+        if name.startswith("data_train") or name == "data_val":
+            assert a[a.index("--scenes") + 1] == "random", name
+        else:
+            assert "--scenes" not in a, name
+        if name == "data_test":
+            assert subjects == "91-102"
+    first, last, _ = rp.SHIPPED_TRAIN
+    assert (first, last) == (1, 80)
     train = [s for s in steps if "--workdir" in s.argv]
     assert [s.name for s in train] == ["shipped_rgb", "shipped_depth", "shipped_fusion", "shipped_regressor"]
     assert all(s.argv[s.argv.index("--config") + 1] == "shipped" for s in train)
+    assert all(_sets(s).get("data_root", slp) == slp for s in train)
     wd = {s.name: s.argv[s.argv.index("--workdir") + 1] for s in train}
     f = _sets(steps[names.index("shipped_fusion")])
     assert f["rgb_run"] == wd["shipped_rgb"] and f["depth_run"] == wd["shipped_depth"]
-    b = steps[-1]
-    assert b.name == "shipped_bundle" and "bundle" in b.argv
+    # the measured errors come before what reads them: the finder's before the detectors, theirs before the regressor
+    finder = steps[names.index("shipped_finder")]
+    jitter = _sets(steps[names.index("shipped_rgb")])["crop_jitter"]
+    assert jitter == _sets(steps[names.index("shipped_depth")])["crop_jitter"]
+    assert jitter.startswith(finder.argv[finder.argv.index("--out") + 1])
+    assert names.index("shipped_finder") > max(names.index(n) for n in data)
+    errors = steps[names.index("shipped_errors")]
+    assert names.index("shipped_fusion") < names.index("shipped_errors") < names.index("shipped_regressor")
+    assert _sets(steps[names.index("shipped_regressor")])["noise_from"].startswith(
+        errors.argv[errors.argv.index("--out") + 1])
+    b = steps[names.index("shipped_bundle")]
     runs = Path(b.argv[b.argv.index("--runs") + 1])
     assert {str(runs / k) for k in ("rgb", "depth", "fusion", "regressor")} == set(wd.values())
+    # the final figures last, once each: the danaLab test split, simLab and the held-out domain
+    evals = [s for s in steps if s.name.startswith("shipped_eval_")]
+    assert steps[-len(evals):] == evals and len(evals) == 3
+    assert {s.argv[s.argv.index("--lab") + 1] for s in evals} == {"danaLab", "simLab", "heldoutLab"}
 
 
 def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monkeypatch, capsys):

@@ -257,3 +257,36 @@ def test_official_smpl_layout_file_and_cli_grid(tmp_path):
     np.testing.assert_allclose(b["keypoints3d"], kp_c, atol=1e-4)
     assert np.isfinite(b["heatmaps"]).all() and b["heatmaps"].shape == (5, 64, 64, 14)
     assert main(["synth-pairs", "--n", "0", "--out", str(out)]) == 2
+
+
+def test_measured_residuals_move_the_gaussians_and_set_their_amplitude(model):
+    """With residual_ratio 1, every heatmap is one row of the measured table: its Gaussian peaks
+    at keypoints2d + error x heatmap size and its height is confidence_amplitude(confidence)."""
+    import dataclasses
+
+    rs = np.random.default_rng(0)
+    err = rs.uniform(-0.05, 0.05, (3, 14, 2)).astype(np.float32)
+    err[:] = err[:1]  # every row the same error: the peak is known whichever row is drawn
+    conf = np.tile(np.linspace(0.02, 0.4, 14, dtype=np.float32), (3, 1))
+    cfg = dataclasses.replace(CFG, residual_ratio=1.0, conf_ref=0.2, crop_shift_jitter=0.0)
+    b = jax.tree_util.tree_map(np.asarray, ds.sample_pairs(jax.random.PRNGKey(4), model, cfg, 8,
+                                                           residuals={"error": err, "confidence": conf}))
+    h = cfg.heatmap_size
+    want_amp = np.clip(conf[0] / 0.2, ds.pairs.MIN_AMPLITUDE, 1.0)
+    for i in range(8):
+        for k in range(14):
+            xy = b["keypoints2d"][i, k] + err[0, k] * h
+            if not (b["visible"][i, k] and np.all((xy > 3) & (xy < h - 4))):
+                continue
+            hm = b["heatmaps"][i, :, :, k]
+            y, x = np.unravel_index(np.argmax(hm), hm.shape)
+            assert abs(x - xy[0]) <= 0.51 and abs(y - xy[1]) <= 0.51
+            np.testing.assert_allclose(hm.max(), want_amp[k] * np.exp(-0.5 * ((x - xy[0]) ** 2 + (y - xy[1]) ** 2)
+                                                                      / cfg.sigma ** 2), rtol=1e-4)
+    with pytest.raises(ValueError, match="residuals"):
+        ds.sample_pairs(jax.random.PRNGKey(4), model, cfg, 8, residuals={"error": err[:, :13]})
+    with pytest.raises(ValueError, match="needs residuals"):
+        ds.PairStream(model, cfg, batch_size=8, epoch_size=64)
+    np.testing.assert_allclose(np.asarray(ds.pairs.confidence_amplitude(jnp.array([0.0, 0.1, 0.5]), 0.2)),
+                               [ds.pairs.MIN_AMPLITUDE, 0.5, 1.0])
+    np.testing.assert_allclose(np.asarray(ds.pairs.confidence_amplitude(jnp.array([0.0, 0.5]), 0.0)), [1.0, 1.0])

@@ -113,13 +113,15 @@ def write_quickstart_report(out: Path, res: dict, info: dict, clinical: dict | N
              f"poses x 3 covers = {info['n']} full frames, scene seed {info['seed']}; `predict` found each patient "
              f"itself (no ground-truth box). Wall time {info['wall_s']:.0f} s (predict {info['predict_s']:.1f} s "
              f"with its compile).", "",
-             "## 2D keypoints (depth-frame px; PCK@0.3 of the torso, %)", "",
-             "| cover | frames | RGB px | D px | RGBD px | RGB PCK | D PCK | RGBD PCK | mean score P(RGB) |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "## 2D keypoints (depth-frame px over all 14 joints; PCK@0.3 of the torso, %, over all 14 "
+             "joints and over the paper's Table 4 subset, the 12 limb joints)", "",
+             "| cover | frames | RGB px | D px | RGBD px | RGB PCK (14) | D PCK (14) | RGBD PCK (14) | RGBD PCK (12) "
+             "| mean score P(RGB) |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for c, r in res.items():
         lines.append(f"| {c} | {r['frames']} | {r['RGB mpjpe_px']:.1f} | {r['D mpjpe_px']:.1f} | "
                      f"{r['RGBD mpjpe_px']:.1f} | {r['RGB pck03_%']:.1f} | {r['D pck03_%']:.1f} | "
-                     f"{r['RGBD pck03_%']:.1f} | {r['score']:.2f} |")
+                     f"{r['RGBD pck03_%']:.1f} | {r['RGBD pck03_12_%']:.1f} | {r['score']:.2f} |")
     if "PA-MPJPE mm" in res["all"]:
         lines += ["", "## The mesh (mm; 14 keypoints)", "",
                   "| cover | PA-MPJPE | MPJPE (hips aligned) | placed MPJPE (camera frame) | PVE-T-SC |",

@@ -79,24 +79,68 @@ def _data_steps(cli) -> list[Step]:
                f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)]]
 
 
+SHIPPED_TRAIN = (1, 80, 10)  # the shipped weights' training subjects (first, last) and frames per subject
+
+
+def _shipped_data_steps(out: Path) -> list[Step]:
+    """The shipped weights' data under `OUT/slp_shipped`: the randomised training domain
+    (`synth-slp --scenes random`) for the training subjects (in chunks of 10 subjects) and
+    the validation split; the fixed labs danaLab (test split), simLab and the held-out domain
+    (heldoutLab) for the final figures only."""
+    cli = ("-m", "patient_jax.app.cli", "synth-slp", "--out", str(out / "slp_shipped"))
+    first, last, frames = SHIPPED_TRAIN
+    return [
+        *[Step(f"data_train_{lo}", (*cli, "--scenes", "random", "--subjects", f"{lo}-{min(lo + 9, last)}", "--frames",
+                                    str(frames)),
+               f"randomised training subjects {lo}-{min(lo + 9, last)}: {30 * frames} frames", 6)
+          for lo in range(first, last + 1, 10)],
+        Step("data_val", (*cli, "--scenes", "random", "--subjects", "81-90", "--frames", "6"),
+             "randomised validation split (every choice made in training): 180 frames", 3),
+        Step("data_test", (*cli, "--subjects", "91-102", "--frames", "6"), "danaLab test split (fixed lab): 216 frames",
+             4),
+        Step("data_simlab", (*cli, "--lab", "simLab", "--subjects", "7", "--frames", "6"),
+             "the shifted domain (simLab, fixed): 126 frames", 2),
+        Step("data_heldout", (*cli, "--lab", "heldoutLab", "--subjects", "7", "--frames", "6"),
+             "the held-out domain (heldoutLab, outside the training ranges): 126 frames", 2)]
+
+
 def plan_shipped(out: Path) -> list[Step]:
     """The shipped weights (`patient_jax/pretrained/synthetic-small.npz`): the `shipped`
-    configs of the detectors, the fusion score and the small regressor on the same training
-    data, then `patient-jax bundle` of the four runs (copied into the package by hand)."""
-    slp, runs, cli, train = _helpers(out)
+    configs of the detectors, the fusion score and the small regressor on the randomised
+    training domain, then `patient-jax bundle` of the four runs (copied into the package by hand)."""
+    _, runs, _, train = _helpers(out)
+    slp = out / "slp_shipped"
+
+    def train(task, wd, *sets, on_slp=True, config="shipped", _t=train):
+        return _t(task, wd, *((f"data_root={slp}",) if on_slp else ()), *sets, on_slp=False, config=config)
     sh = runs / "shipped"
+    finder, errors = out / "finder", out / "detector_errors"
+    jitter = f"crop_jitter={finder / 'finder_errors.json'}"
     return [
-        *_data_steps(cli),
-        Step("shipped_rgb", train("keypoints", "shipped/rgb", "modality=rgb", config="shipped"),
-             "shipped RGB detector (W18-small, 96 x 96, cross-entropy)", 25),
-        Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", config="shipped"),
-             "shipped depth detector (from scratch)", 25),
+        *_shipped_data_steps(out),
+        Step("shipped_finder", ("-m", "patient_jax.evaluate.finder", "--data", str(slp), "--out", str(finder)),
+             "the patient finder's box errors on the validation split (the crops' jitter)", 1),
+        Step("shipped_rgb", train("keypoints", "shipped/rgb", "modality=rgb", jitter),
+             "shipped RGB detector (W18-small, 96 x 96, cross-entropy, the finder's crop jitter)", 80),
+        Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", jitter),
+             "shipped depth detector (from scratch; height above the table, validity, depth augmentation)", 80),
         Step("shipped_fusion", train("fusion", "shipped/fusion", f"rgb_run={sh / 'rgb'}",
-                                     f"depth_run={sh / 'depth'}", config="shipped"), "shipped fusion score", 8),
-        Step("shipped_regressor", train("regressor", "shipped/regressor", on_slp=False, config="shipped"),
-             "shipped mesh regressor (half-width ResNet-18)", 12),
+                                     f"depth_run={sh / 'depth'}"),
+             "shipped fusion score (on validation crops neither detector was trained on)", 8),
+        Step("shipped_errors", ("-m", "patient_jax.evaluate.detector_errors", "--runs", str(sh), "--data", str(slp),
+                                "--out", str(errors)),
+             "the detectors' fused errors and confidences on the validation split (the regressor's noise)", 3),
+        Step("shipped_regressor", train("regressor", "shipped/regressor", f"noise_from={errors / 'detector_errors.npz'}",
+                                        on_slp=False),
+             "shipped mesh regressor (half-width ResNet-18, 332,800 pairs, the measured noise)", 120),
         Step("shipped_bundle", ("-m", "patient_jax.app.cli", "bundle", "--runs", str(sh), "--out",
                                 str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
+        *[Step(f"shipped_eval_{lab}", ("-m", "patient_jax.app.cli", "quickstart", "--weights",
+                                        str(sh / "synthetic-small.npz"), "--data", str(slp), "--lab", lab,
+                                        "--subjects", subjects, "--out", str(out / "card" / lab)),
+               f"the final figures on {what} (evaluated once)", 6)
+          for lab, subjects, what in (("danaLab", "91-102", "the danaLab test split"),
+                                      ("simLab", "1-7", "simLab"), ("heldoutLab", "1-7", "the held-out domain"))],
     ]
 
 
@@ -247,7 +291,8 @@ def main(argv=None) -> int:
         return 0
     todo = [s for s in steps if (a.only is None or s.name in a.only)
             and (not _marker(out, s).is_file() or (a.force and a.only))]
-    print(f"reproduce: {len(steps) - len(todo)} of {len(steps)} steps done; {len(todo)} to run into {out}")
+    done = sum(_marker(out, s).is_file() for s in steps)
+    print(f"reproduce: {done} of {len(steps)} steps done; {len(todo)} to run now into {out}")
     bar = tqdm(todo, desc="reproduce", unit="step")
     for s in bar:
         bar.set_postfix_str(s.name)

@@ -31,15 +31,17 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
-from data_synth.pairs import PairConfig, clean_heatmaps, draw_heatmaps, sample_pairs
-from data_synth.slp_layout import COVERS, DEPTH_FOCAL
-from patient_jax.data.augment import AugConfig, augment_depth, augment_keypoints
-from patient_jax.data.inputs import network_depth, network_rgb
+from data_synth.pairs import PairConfig, check_residuals, clean_heatmaps, draw_heatmaps, sample_pairs
+from data_synth.slp_layout import COVERS, DEPTH_FOCAL, DEPTH_K
+from patient_jax.data.augment import AugConfig, augment_depth, augment_keypoints, out_size
+from patient_jax.data.inputs import check_depth_input, network_depth, network_height, network_rgb
 from patient_jax.data.readers import DepthFolder, SLPDataset, crop_example, joint_depths
 from patient_jax.geometry.camera import input_to_heatmap
+from patient_jax.geometry.table import PLANE_BELOW, PLANE_STRIDE, table_height
 
 __all__ = ["CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource", "load_depth_frames",
-           "eval_inputs", "missing_data_message", "pair_config", "held_out_pairs"]
+           "eval_inputs", "missing_data_message", "pair_config", "held_out_pairs", "read_jitter", "JITTER_KEYS",
+           "read_residuals", "RESIDUAL_KEYS"]
 
 
 def missing_data_message(root) -> str:
@@ -54,21 +56,28 @@ def missing_data_message(root) -> str:
 class CropCache:
     """The crops of an `SLPDataset` selection, decoded once.
 
-    `arrays`: `rgb [N, S, S, 3]` uint8, `depth [N, S, S, 1]` float32 metres, `joints [N, K, 2]`
-    crop px, `joints_frame [N, K, 2]` depth-frame px, `visible [N, K]`, `box [N, 3]`,
+    `arrays`: `rgb [N, S, S, 3]` uint8, `depth [N, S, S, 1]` float32 metres, `height [N, S, S, 1]`
+    float32 metres above the frame's fitted mattress plane (`geometry.table.table_height` on the
+    full frame with its own intrinsics, `plane` = (stride, below); 0 where missing), `joints [N, K, 2]`
+    crop px, `joints_frame [N, K, 2]` depth-frame px, `visible [N, K]`, `box [N, 3]` (the nominal
+    crop: `padding` x the joints' box; the images span `context` x it, `crop_example`),
     `cover [N]`, `subject [N]`, `frame [N]`, `joint_z [N, K]` (metres: the full frame's depth
     under each true joint, `datasets.joint_depths`; 0 = unknown), `focal [N]` (the depth
     camera's fx: `synth.npz`'s, else SLP's). With `cache_dir`, they are stored as
     `crops_<hash>.npz` there and read back next time (allow_pickle=False)."""
 
     def __init__(self, root, *, split: str = "train", lab: str = "danaLab", covers=COVERS, subjects=None,
-                 size: int = 128, padding: float = 1.2, cache_dir=None, progress: bool = True):
+                 size: int = 128, padding: float = 1.2, context: float = 1.0, plane=(PLANE_STRIDE, PLANE_BELOW),
+                 cache_dir=None, progress: bool = True):
         root = Path(root)
         if not (root / lab).is_dir():
             raise FileNotFoundError(missing_data_message(root))
+        if context < 1:
+            raise ValueError(f"CropCache: context must be >= 1, got {context}")
+        self.context = float(context)
         spec = dict(root=str(root.resolve()), split=split, lab=lab, covers=list(covers),
                     subjects=None if subjects is None else [int(s) for s in subjects], size=size, padding=padding,
-                    version=3)
+                    context=self.context, plane=[int(plane[0]), float(plane[1])], version=4)
         self.spec = spec
         digest = hashlib.sha1(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
         path = Path(cache_dir) / f"crops_{digest}.npz" if cache_dir else None
@@ -76,6 +85,7 @@ class CropCache:
             try:
                 with np.load(path, allow_pickle=False) as z:
                     self.arrays = {k: z[k] for k in z.files}
+                self.size = self.arrays["rgb"].shape[1]
                 return
             except Exception:  # noqa: BLE001 - a cache cut by a kill: rebuild it
                 path.unlink()
@@ -84,13 +94,18 @@ class CropCache:
             raise FileNotFoundError(f"SLP: no {split} examples under {root / lab} (subjects {subjects or split}); "
                                     + missing_data_message(root))
 
+        heights = jax.jit(lambda d, K: table_height(d, K, stride=int(plane[0]), below=float(plane[1]))[0])
+
         def one(i):
             ex = ds[i]
-            c = crop_example(ex, size, padding)
-            rgb = np.clip(np.round(c["rgb"] * 255.0), 0, 255).astype(np.uint8)
             ext = ex.get("extras") or {}
-            focal = float(ext["depth_K"][0, 0]) if "depth_K" in ext else DEPTH_FOCAL
-            return dict(rgb=rgb, depth=c["depth"].astype(np.float32), joints=c["joints"],
+            K = np.asarray(ext["depth_K"], np.float32) if "depth_K" in ext else DEPTH_K
+            focal = float(K[0, 0]) if "depth_K" in ext else DEPTH_FOCAL
+            ex = {**ex, "height": np.asarray(heights(ex["depth"], K), np.float32)}
+            c = crop_example(ex, size, padding, self.context)
+            rgb = np.clip(np.round(c["rgb"] * 255.0), 0, 255).astype(np.uint8)
+            return dict(rgb=rgb, depth=c["depth"].astype(np.float32), height=c["height"].astype(np.float32),
+                        joints=c["joints"],
                         joints_frame=ex["joints"].astype(np.float32), visible=c["visible"].astype(np.float32),
                         box=c["box"], cover=c["cover"], subject=c["subject"], frame=c["frame"],
                         joint_z=joint_depths(ex["depth"], ex["joints"]), focal=np.float32(focal))
@@ -98,6 +113,7 @@ class CropCache:
             rows = list(tqdm(pool.map(one, range(len(ds))), total=len(ds), desc=f"caching {split} crops",
                              disable=not progress))
         self.arrays = {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+        self.size = size
         if path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
             tmp = path.with_suffix(".tmp.npz")
@@ -188,15 +204,21 @@ class KeypointSource:
     epoch takes positions `t*B:(t+1)*B`; example keys are `fold_in(fold_in(key, e), position)`.
     `batch(step, lo, hi)` -> `image [b, S, S, C]` (network input), `heatmaps [b, h, h, K]`,
     `weights [b, K]`, `joints [b, K, 2]` (heatmap px).
-    `modality`: "rgb" or "depth". `label_fraction` keeps a seeded subset of the examples.
+    `modality`: "rgb" or "depth"; `depth_input` the depth network's input (`data.inputs`:
+    "table" height above the table and validity, or "median"). The crops are cached with
+    `cache.context` around them; `aug` draws the jitter from it and outputs `S = size / context`.
+    `label_fraction` keeps a seeded subset of the examples.
     `use_visible`: weight joints by the label flag (off by default: SLP labels occluded joints
     and finding them under a cover is the task)."""
 
     def __init__(self, cache: CropCache, modality: str, batch_size: int, seed: int = 0, heatmap_size=None,
                  sigma: float | None = None, aug: AugConfig = AugConfig(), label_fraction: float = 1.0,
-                 use_visible: bool = False):
+                 use_visible: bool = False, depth_input: str = "table"):
         if modality not in ("rgb", "depth"):
             raise ValueError(f"modality must be 'rgb' or 'depth', got {modality!r}")
+        self.depth_input = check_depth_input(depth_input, "KeypointSource")
+        if abs(aug.context - cache.context) > 1e-6:
+            aug = dataclasses.replace(aug, context=cache.context)
         if not 0 < label_fraction <= 1:
             raise ValueError(f"label_fraction must be in (0, 1], got {label_fraction}")
         a = cache.arrays
@@ -205,13 +227,18 @@ class KeypointSource:
         if label_fraction < 1:
             sel = np.asarray(jax.random.permutation(jax.random.PRNGKey(seed + 7919), n_all))
             keep = np.sort(sel[: max(1, int(round(label_fraction * n_all)))])
-        self.images = a["rgb"][keep] if modality == "rgb" else a["depth"][keep]
+        if modality == "rgb":
+            self.images = a["rgb"][keep]
+        elif self.depth_input == "table":
+            self.images = np.concatenate([a["height"][keep], (a["depth"][keep] > 0).astype(np.float32)], -1)
+        else:
+            self.images = a["depth"][keep]
         self.joints, self.visible = a["joints"][keep], a["visible"][keep]
         self.n = len(keep)
         self.order = EpochOrder(self.n, batch_size, seed, what="training examples")
         self.position = self.order.position
         self.modality, self.B, self.seed = modality, batch_size, seed
-        self.S = self.images.shape[1]
+        self.S = out_size(aug, self.images.shape[1])
         self.h = heatmap_size or self.S // 4
         self.sigma = sigma if sigma is not None else 2.0 * self.h / 64.0
         self.aug, self.use_visible = aug, use_visible
@@ -229,7 +256,10 @@ class KeypointSource:
             hm = draw_heatmaps(hxy, jnp.ones_like(w), self.h, self.sigma)
             return ex["image"], hm, w, hxy
         im, hm, w, hxy = jax.vmap(one)(keys, image, joints, visible)
-        im = network_rgb(im) if rgb else network_depth(im)
+        if rgb:
+            im = network_rgb(im)
+        else:
+            im = network_height(im[..., :1], im[..., 1:]) if self.depth_input == "table" else network_depth(im)
         return {"image": im, "heatmaps": hm, "weights": w, "joints": hxy}
 
     def batch(self, step: int, lo: int, hi: int) -> dict:
@@ -238,19 +268,28 @@ class KeypointSource:
                                        self.visible[idx]))
 
 
-def eval_inputs(cache: CropCache, modality: str) -> np.ndarray:
-    """The network inputs of every cached crop, unaugmented: `[N, S, S, C]`."""
+def eval_inputs(cache: CropCache, modality: str, depth_input: str = "table") -> np.ndarray:
+    """The network inputs of every cached crop, unaugmented: `[N, S, S, C]` (a cache without
+    context: `context = 1`)."""
+    if cache.context != 1:
+        raise ValueError(f"eval_inputs: the crops were cached with context {cache.context}; evaluation crops need 1")
     a = cache.arrays
     if modality == "rgb":
         return np.asarray(network_rgb(a["rgb"].astype(np.float32) / 255.0))
+    if check_depth_input(depth_input, "eval_inputs") == "table":
+        return np.asarray(network_height(a["height"], a["depth"] > 0))
     return np.concatenate([np.asarray(network_depth(a["depth"][i:i + 256])) for i in range(0, len(a["depth"]), 256)])
 
 
 def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed: int = 0, progress: bool = True,
-                      split: str = "train") -> np.ndarray:
+                      split: str = "train", depth_input: str = "median") -> np.ndarray:
     """Unlabeled depth frames `[N, H, W]` metres, resized (nearest) to `size = (H, W)`: a
     `DepthFolder` of PNG/npy images, or the depth frames of an SLP-layout tree (labels
-    ignored; every cover). `num_frames` keeps a seeded subset (None: all)."""
+    ignored; every cover). `num_frames` keeps a seeded subset (None: all). With
+    `depth_input="table"`: `[N, H, W, 2]`, each frame's height above its fitted mattress plane
+    and validity (`geometry.table.table_height` on the full frame, with the SLP tree's
+    intrinsics or SLP's own for a depth folder), then resized."""
+    check_depth_input(depth_input, "load_depth_frames")
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(missing_data_message(root))
@@ -258,29 +297,55 @@ def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed:
         ds = SLPDataset(root, split=split, modalities=("depth",),
                         lab="danaLab" if (root / "danaLab").is_dir() else "simLab")
         n = len(ds)
-        get = lambda i: ds[i]["depth"]  # noqa: E731
+
+        def get(i):
+            ex = ds[i]
+            ext = ex.get("extras") or {}
+            return ex["depth"], (np.asarray(ext["depth_K"], np.float32) if "depth_K" in ext else DEPTH_K)
     else:
         df = DepthFolder(root)
         n = len(df)
-        get = df.__getitem__
+
+        def get(i):
+            return df[i], DEPTH_K
     if n == 0:
         raise FileNotFoundError(f"no depth frames under {root}")
     idx = np.arange(n)
     if num_frames is not None and num_frames < n:
         idx = np.sort(np.asarray(jax.random.permutation(jax.random.PRNGKey(seed), n))[:num_frames])
 
+    heights = jax.jit(lambda d, K: table_height(d, K)[0])
+
     def one(i):
-        return cv2.resize(get(int(i)), (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
+        d, K = get(int(i))
+        if depth_input == "table":
+            d = np.stack([np.asarray(heights(d, K)), (d > 0).astype(np.float32)], -1)
+        return cv2.resize(d, (size[1], size[0]), interpolation=cv2.INTER_NEAREST)
     with ThreadPoolExecutor(2) as pool:
         frames = list(tqdm(pool.map(one, idx), total=len(idx), desc="reading depth frames", disable=not progress))
     return np.stack(frames).astype(np.float32)
 
 
+HEIGHT_SHIFT = 2.0  # metres: heights (>= HEIGHT_RANGE[0]) lifted above 0 for augment_depth's 0 = missing
+
+
 class DepthFrameSource:
     """Two augmented SimSiam views per frame: `batch(step, lo, hi)` -> `view1`, `view2`
-    `[b, S, S, 1]` (network input). Deterministic by step like `KeypointSource`."""
+    `[b, S, S, C]` (network input). Deterministic by step like `KeypointSource`. Frames
+    `[N, H, W]` metres (`depth_input="median"`) or `[N, H, W, 2]` height and validity
+    ("table": the heights, lifted by `HEIGHT_SHIFT` so that 0 still marks missing, go through
+    the same `augment_depth`)."""
 
-    def __init__(self, frames: np.ndarray, batch_size: int, aug_cfg, seed: int = 0):
+    def __init__(self, frames: np.ndarray, batch_size: int, aug_cfg, seed: int = 0, depth_input: str = "median"):
+        table = check_depth_input(depth_input, "DepthFrameSource") == "table"
+        if table != (frames.ndim == 4):
+            raise ValueError(f"DepthFrameSource: depth_input {depth_input!r} needs frames "
+                             f"{'[N, H, W, 2]' if table else '[N, H, W]'}, got {frames.shape}")
+        if table:
+            lo = float(np.min(frames[..., 0]))
+            if lo <= -HEIGHT_SHIFT:
+                raise ValueError(f"DepthFrameSource: a height of {lo:.2f} m is below -{HEIGHT_SHIFT} m")
+            frames = np.where(frames[..., 1] > 0, frames[..., 0] + HEIGHT_SHIFT, 0.0).astype(np.float32)
         self.frames, self.B = frames, batch_size
         self.n = len(frames)
         self.order = EpochOrder(self.n, batch_size, seed, what="depth frames")
@@ -291,19 +356,75 @@ class DepthFrameSource:
                 k1, k2 = jax.random.split(k)
                 return augment_depth(k1, x, aug_cfg), augment_depth(k2, x, aug_cfg)
             v1, v2 = jax.vmap(one)(keys, d)
-            return {"view1": network_depth(v1), "view2": network_depth(v2)}
+            if table:
+                enc = [network_height(v - HEIGHT_SHIFT, v > 0) for v in (v1, v2)]
+            else:
+                enc = [network_depth(v) for v in (v1, v2)]
+            return {"view1": enc[0], "view2": enc[1]}
         self._fn = jax.jit(make)
 
     def batch(self, step: int, lo: int, hi: int) -> dict:
         return jax.device_get(self._fn(self.order.keys(step, lo, hi), self.frames[self.order.indices(step, lo, hi)]))
 
 
-def pair_config(heatmap_size: int = 64, clean: bool = False) -> PairConfig:
+JITTER_KEYS = ("shift_mean", "shift_std", "log_scale_mean", "log_scale_std")
+
+
+def read_jitter(path) -> dict:
+    """The crop jitter of a `finder_errors.json` (`evaluate.finder.measure_finder`): its
+    `"jitter"` entry, `{shift_mean [2], shift_std [2], log_scale_mean, log_scale_std}` in
+    units of the nominal crop's side (`data.augment.AugConfig`'s fields)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"crop_jitter: no finder errors at {path}; measure them with "
+                                f"python experiments/measure_finder.py --data ROOT --out DIR")
+    try:
+        j = json.loads(path.read_text())["jitter"]
+        out = {"shift_mean": tuple(float(x) for x in j["shift_mean"]), "shift_std": tuple(float(x) for x in j["shift_std"]),
+               "log_scale_mean": float(j["log_scale_mean"]), "log_scale_std": float(j["log_scale_std"])}
+    except (ValueError, KeyError, TypeError) as e:
+        raise ValueError(f"crop_jitter: {path} is not a finder_errors.json with a 'jitter' entry of {JITTER_KEYS}: "
+                         f"{type(e).__name__}: {e}") from None
+    if len(out["shift_mean"]) != 2 or len(out["shift_std"]) != 2 or min(out["shift_std"]) < 0 \
+            or out["log_scale_std"] < 0:
+        raise ValueError(f"crop_jitter: {path}: shift_mean and shift_std need 2 values each, the stds >= 0; got {out}")
+    return out
+
+
+RESIDUAL_KEYS = ("error", "confidence", "conf_ref")
+
+
+def read_residuals(path) -> dict:
+    """A `detector_errors.npz` (`evaluate.detector_errors.measure_detectors`, read with
+    allow_pickle=False): `{"error" [N, K, 2] (units of the keypoints' crop side), "confidence"
+    [N, K], "conf_ref" (float)}`, what the mesh regressor's pairs draw their noise from."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"noise_from: no detector errors at {path}; measure them with "
+                                f"python experiments/measure_detectors.py --runs RUNS --data ROOT --out DIR")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            out = {k: z[k] for k in RESIDUAL_KEYS}
+    except Exception as e:  # noqa: BLE001 - any unreadable or incomplete file
+        raise ValueError(f"noise_from: {path} is not a detector_errors.npz with {RESIDUAL_KEYS}: "
+                         f"{type(e).__name__}: {e}") from None
+    res = check_residuals({"error": out["error"], "confidence": out["confidence"]})
+    ref = float(out["conf_ref"])
+    if not np.isfinite(ref) or ref <= 0:
+        raise ValueError(f"noise_from: {path}: conf_ref must be a positive number, got {ref}")
+    return {"error": np.asarray(res["error"]), "confidence": np.asarray(res["confidence"]), "conf_ref": ref}
+
+
+def pair_config(heatmap_size: int = 64, clean: bool = False, residual_ratio: float = 0.0,
+                conf_ref: float = 0.0) -> PairConfig:
     """The mesh regressor's synthetic pairs at `heatmap_size` (Gaussians of width 2 and a
     keypoint jitter of 2 px at 64, scaled). `clean`: heatmaps of the exact keypoints (no
-    jitter, dropout, swaps or outliers; the held-out sets and `augment=false`)."""
+    jitter, dropout, swaps or outliers; the held-out sets and `augment=false`).
+    `residual_ratio`, `conf_ref`: the share of pairs drawn from measured residuals
+    (`read_residuals`) and their confidence scale."""
     c = PairConfig(heatmap_size=heatmap_size, input_size=heatmap_size * 4, sigma=2.0 * heatmap_size / 64,
-                   jitter_px=2.0 * heatmap_size / 64)
+                   jitter_px=2.0 * heatmap_size / 64, residual_ratio=0.0 if clean else residual_ratio,
+                   conf_ref=conf_ref)
     if clean:
         c = dataclasses.replace(c, jitter_px=0.0, dropout_prob=0.0, swap_prob=0.0, outlier_prob=0.0,
                                 amplitude_range=(1.0, 1.0), sigma_range=(1.0, 1.0))

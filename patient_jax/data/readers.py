@@ -199,24 +199,30 @@ class SLPDataset:
             yield {k: np.stack([e[k] for e in exs]) for k in exs[0]}
 
 
-def crop_example(ex: dict, size: int, padding: float = 1.2) -> dict:
+def crop_example(ex: dict, size: int, padding: float = 1.2, context: float = 1.0) -> dict:
     """A square crop of an `SLPDataset` example around its joints, resized to `size`.
 
     The box `(x0, y0, side)` is in image px with pixel centres at integers: the box edge
     `x0` maps to crop px `-0.5`, and a point `x` to
-    `(x - x0) * size / side - 0.5`. `models.heatmap_to_image` inverts it (`geometry.camera`)."""
+    `(x - x0) * size / side - 0.5`. `models.heatmap_to_image` inverts it (`geometry.camera`).
+    `box` is the nominal crop (`padding` x the joints' longest side, at least 16 px); with
+    `context > 1` the image is cropped `context` x larger around the same centre (the
+    training crops' jitter draws from it) and `joints` are in that crop's px. A `height`
+    entry (metres above the table) is cropped like the depth."""
     xy = ex["joints"]
     lo, hi = xy.min(0), xy.max(0)
     side = float(max(padding * np.max(hi - lo), 16.0))
     c = (lo + hi) / 2
     x0, y0 = c[0] - side / 2, c[1] - side / 2
+    cs = side * context
     # pixel centres at integers: the box edge x0 (image px) maps to the crop edge -0.5 (geometry.camera)
-    A = box_affine((x0, y0, side), size)
+    A = box_affine((c[0] - cs / 2, c[1] - cs / 2, cs), size)
     out = dict(joints=(xy @ A[:, :2].T + A[:, 2]).astype(np.float32), visible=ex["visible"],
                box=np.array([x0, y0, side], np.float32), subject=np.int32(ex["subject"]), frame=np.int32(ex["frame"]),
                cover=np.int32(COVERS.index(ex["cover"])))
-    if "depth" in ex:
-        out["depth"] = cv2.warpAffine(ex["depth"], A, (size, size), flags=cv2.INTER_NEAREST)[..., None]
+    for k in ("depth", "height"):
+        if k in ex:
+            out[k] = cv2.warpAffine(ex[k], A, (size, size), flags=cv2.INTER_NEAREST)[..., None]
     if "rgb" in ex:
         out["rgb"] = cv2.warpAffine(ex["rgb"], A, (size, size), flags=cv2.INTER_LINEAR).astype(np.float32) / 255.0
     return out

@@ -81,7 +81,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
         cache = CropCache(data, split="test", lab=lab, size=size, cache_dir=out / "data_cache")
         a = cache.arrays
         r = batched_apply(apply_r, {"image": eval_inputs(cache, "rgb")}, batch)
-        d = batched_apply(apply_d, {"image": eval_inputs(cache, "depth")}, batch)
+        d = batched_apply(apply_d, {"image": eval_inputs(cache, "depth", c_dep.get("depth_input", "median"))}, batch)
         s_learned = batched_apply(apply_f, {"fr": r["f"], "fd": d["f"], "hr": r["hm"], "hd": d["hm"]}, batch)
         gt = a["joints_frame"]
         xy = {"RGB": decode_keypoints(r["hm"], a["box"]), "D": decode_keypoints(d["hm"], a["box"])}
@@ -216,7 +216,7 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
         cache = CropCache(data, split="test", lab="danaLab", size=rc["input_size"], cache_dir=out / "data_cache")
         a = cache.arrays
         apply = jit(lambda b, model=model, v=v: {"hm": model.apply(v, b["image"])[0]})
-        hm = batched_apply(apply, {"image": eval_inputs(cache, "depth")}, batch)["hm"]
+        hm = batched_apply(apply, {"image": eval_inputs(cache, "depth", rc.get("depth_input", "median"))}, batch)["hm"]
         xy = decode_keypoints(hm, a["box"])
         err = np.linalg.norm(xy - a["joints_frame"], axis=-1)
         hits = np.asarray(pck(xy, a["joints_frame"], threshold=0.3))

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-__all__ = ["TablePlane", "table_plane", "table_from_extrinsics", "save_calibration", "load_calibration",
+__all__ = ["TablePlane", "table_plane", "table_height", "PLANE_STRIDE", "PLANE_BELOW", "table_from_extrinsics", "save_calibration", "load_calibration",
            "mattress_plane", "plane_in_camera", "CALIBRATION_FORMAT"]
 
 CALIBRATION_FORMAT = "patient-jax-table-1"
@@ -230,6 +230,30 @@ def mattress_plane(depth: ArrayLike, stride: int = 4, below: float = 0.3) -> jax
         w = (support & (z > zp - 0.02) & (z < zp + below)).astype(jnp.float32)
         coef = _fit_plane(u, v, inv, w)
     return coef
+
+
+PLANE_STRIDE = 4  # px: the mattress plane's grid (predict's `PredictConfig.plane_stride` and training's)
+PLANE_BELOW = 0.3  # metres: its refits' band below the last fit (decided on the validation split)
+
+
+def table_height(depth: ArrayLike, K: ArrayLike, coef: ArrayLike | None = None, stride: int = PLANE_STRIDE,
+                 below: float = PLANE_BELOW) -> tuple[jax.Array, jax.Array]:
+    """`depth [H, W]` metres (0 = missing), `K [3, 3]` -> `(height [H, W], valid [H, W])`: each
+    pixel's distance above the fitted mattress plane (`mattress_plane`, or the given `coef`),
+    perpendicular to it, in metres (0 where missing), and whether the pixel has depth. The
+    floor, the camera's height and its tilt drop out: a point 0.2 m above the mattress reads
+    0.2 wherever the camera is."""
+    d = jnp.asarray(depth, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    H, W = d.shape
+    coef = mattress_plane(d, stride, below) if coef is None else jnp.asarray(coef, jnp.float32)
+    n, off = plane_in_camera(coef, K, (H, W))
+    v, u = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
+    y = (v - K[1, 2]) / K[1, 1]
+    x = (u - K[0, 2] - K[0, 1] * y) / K[0, 0]
+    h = d * (n[0] * x + n[1] * y + n[2]) + off  # n . (d * ray) + offset
+    valid = d > 0
+    return jnp.where(valid, h, 0.0), valid
 
 
 def plane_in_camera(coef: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> tuple[jax.Array, jax.Array]:

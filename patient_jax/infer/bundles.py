@@ -96,6 +96,7 @@ def _read_bundle(path: Path, body) -> PredictParams:
         raw = json.loads(str(flat.pop("__config__")))
         flat.pop("__meta__", None)
         known = {f.name for f in dataclasses.fields(PredictConfig)}
+        raw.setdefault("depth_input", "median")  # bundles from before the table input: the crop-median input
         cfg = PredictConfig(**{k: v for k, v in raw.items() if k in known})
     except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
         raise ValueError(f"{path}: bad or missing config: {e}") from None

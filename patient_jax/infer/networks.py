@@ -14,6 +14,7 @@ import numpy as np
 
 import smpl
 from patient_jax import models as M
+from patient_jax.data.inputs import depth_channels
 from patient_jax.infer.types import PredictConfig, PredictParams
 
 __all__ = ["networks", "variable_shapes", "init_params"]
@@ -50,7 +51,7 @@ def variable_shapes(config: PredictConfig, dtype=jnp.float32):
     rgb, depth, fusion, reg = networks(config)
     S, h = config.input_size, config.regressor_heatmap_size
     key = jax.random.PRNGKey(0)
-    rgb_x, dep_x = jnp.zeros((1, S, S, 3), dtype), jnp.zeros((1, S, S, 1), dtype)
+    rgb_x, dep_x = jnp.zeros((1, S, S, 3), dtype), jnp.zeros((1, S, S, depth_channels(config.depth_input)), dtype)
     s_rgb = jax.eval_shape(rgb.init, key, rgb_x)
     s_dep = jax.eval_shape(depth.init, key, dep_x)
     hm, aux = jax.eval_shape(rgb.apply, s_rgb, rgb_x)

@@ -16,12 +16,14 @@ static inside `params`). Its steps:
    square around the foreground's robust extent. A frame with (almost) no foreground gives a
    box at the frame centre and a `presence` near 0, which scales the keypoint confidence.
 2. **Both detectors** on that crop (RGB bilinear, depth nearest, normalised as in
-   training, `data.inputs`), the attentive fusion score `s = P(RGB more reliable)`, the
+   training, `data.inputs`: with `depth_input="table"` the depth network sees each pixel's
+   height above the same fitted plane, `geometry.table.table_height`, and a validity channel), the attentive fusion score `s = P(RGB more reliable)`, the
    fused heatmaps `s * hm_rgb + (1 - s) * hm_depth`, DARK decoding. With `passes = 2`, a
    second pass on the crop the training data used (1.2 x the keypoints' box, centred)
    refines them.
-3. **The mesh regressor** on clean Gaussian heatmaps of the fused keypoints (the
-   synthetic pairs' crop), SMPL in the depth camera's axes.
+3. **The mesh regressor** on Gaussian heatmaps of the fused keypoints (the synthetic pairs'
+   crop; with `regressor_conf_ref > 0` each Gaussian's amplitude follows the detectors'
+   confidence, as in the pairs the regressor trained on), SMPL in the depth camera's axes.
 4. **Placing the mesh** (`transl`, smplx semantics: `vertices = forward(body, betas, pose,
    transl)`): the depth under the visible torso keypoints (shoulders, hips) gives the body's
    surface there; the mesh's own surface above each of those joints is matched to it along
@@ -36,11 +38,11 @@ import jax.numpy as jnp
 from jax.typing import ArrayLike
 
 import smpl
-from data_synth.pairs import draw_heatmaps
+from data_synth.pairs import confidence_amplitude, draw_heatmaps
 from patient_jax import models as M
-from patient_jax.data.inputs import network_depth, network_rgb
+from patient_jax.data.inputs import network_depth, network_height, network_rgb
 from patient_jax.geometry.camera import crop_frames, keypoint_box
-from patient_jax.geometry.table import mattress_plane
+from patient_jax.geometry.table import mattress_plane, table_height
 from patient_jax.infer.networks import networks
 from patient_jax.infer.types import TORSO, PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
@@ -49,6 +51,11 @@ __all__ = ["predict", "find_patient", "place_mesh", "TRACES"]
 
 
 def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
+    box, presence, height, _ = _find_patient(depth, cfg)
+    return box, presence, height
+
+
+def _find_patient(depth, cfg):
     """`depth [H, W]` metres (0 = missing) -> `(box [3], presence [], height [H, W])`.
 
     The mattress plane (`mattress_plane`): on a grid of every `plane_stride`-th pixel, inverse
@@ -84,7 +91,7 @@ def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tupl
     side = jnp.maximum(side, 32.0)
     # box corner in the crops' convention: centre c = x0 + side / 2 - 0.5
     box = jnp.stack([cx + 0.5 - side / 2, cy + 0.5 - side / 2, side])
-    return box, presence, height
+    return box, presence, height, coef
 
 
 def _window_depth(depth, xy, r):
@@ -100,14 +107,20 @@ def _window_depth(depth, xy, r):
     return jnp.where(inside & jnp.isfinite(med), med, 0.0)
 
 
-def _detect(params: PredictParams, nets, rgb01, depth, box):
+def _detect(params: PredictParams, nets, rgb01, depth, table, box):
+    """Both detectors and the fusion on the crop `box`; `table [H, W, 2]`: the height above the
+    mattress plane and the validity (`depth_input="table"`), else unused."""
     cfg = params.config
     S = cfg.input_size
     net_rgb, net_depth, fusion, _ = nets
     c_rgb = crop_frames(rgb01, box, S, 1)
-    c_dep = crop_frames(depth[..., None], box, S, 0)
+    if cfg.depth_input == "table":
+        c_tab = crop_frames(table, box, S, 0)  # outside the frame: height 0, invalid
+        x_dep = network_height(c_tab[None, ..., :1], c_tab[None, ..., 1:])
+    else:
+        x_dep = network_depth(crop_frames(depth[..., None], box, S, 0)[None])
     hm_r, aux_r = net_rgb.apply(params.rgb, network_rgb(c_rgb)[None])
-    hm_d, aux_d = net_depth.apply(params.depth, network_depth(c_dep[None]))
+    hm_d, aux_d = net_depth.apply(params.depth, x_dep)
     fused, aux_f = fusion.apply(params.fusion, aux_r["features"], aux_d["features"], hm_r, hm_d)
     h = hm_r.shape[1]
 
@@ -123,12 +136,13 @@ def _detect(params: PredictParams, nets, rgb01, depth, box):
             "confidence": conf}
 
 
-def _regressor_input(kp, cfg: PredictConfig):
+def _regressor_input(kp, conf, cfg: PredictConfig):
     h = cfg.regressor_heatmap_size
     box = keypoint_box(kp, cfg.regressor_padding)
     k2 = (kp - box[None, :2]) * (h / box[2]) - 0.5
     inside = jnp.all((k2 >= -0.5) & (k2 < h - 0.5), -1).astype(jnp.float32)
-    return draw_heatmaps(k2, inside, h, cfg.regressor_sigma), box
+    amp = confidence_amplitude(conf, cfg.regressor_conf_ref)
+    return draw_heatmaps(k2, inside, h, cfg.regressor_sigma, amp), box
 
 
 def place_mesh(cfg: PredictConfig, kp, depth, K, verts, kp3d, cam, reg_box) -> jax.Array:
@@ -164,17 +178,22 @@ def _predict_one(params: PredictParams, rgbd, K):
     cfg = params.config
     nets = networks(cfg)
     rgb01, depth = rgbd[..., :3], rgbd[..., 3]
-    box0, presence, _ = find_patient(depth, cfg)
+    box0, presence, _, coef = _find_patient(depth, cfg)
+    if cfg.depth_input == "table":
+        h, valid = table_height(depth, K, coef)
+        table = jnp.stack([h, valid.astype(jnp.float32)], -1)
+    else:
+        table = None
 
     def one_pass(_, carry):  # a loop, so that the detectors are compiled once for both passes
         box, _, _ = carry
-        det = _detect(params, nets, rgb01, depth, box)
+        det = _detect(params, nets, rgb01, depth, table, box)
         return keypoint_box(det["keypoints"], cfg.crop_padding), det, box
 
-    det0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: _detect(params, nets, rgb01, depth, box0)))
+    det0 = jax.tree.map(jnp.zeros_like, jax.eval_shape(lambda: _detect(params, nets, rgb01, depth, table, box0)))
     _, det, box = jax.lax.fori_loop(0, cfg.passes, one_pass, (box0, det0, box0))
     kp = det["keypoints"]
-    hm, reg_box = _regressor_input(kp, cfg)
+    hm, reg_box = _regressor_input(kp, det["confidence"], cfg)
     out, _ = nets[3].apply(params.regressor, hm[None])
     body = params.body
     o = smpl.forward(body, out["betas"], out["rotmat"])

@@ -22,12 +22,12 @@ import numpy as np
 
 import smpl
 from patient_jax import models as M
-from patient_jax.data.pipeline import pair_config
+from patient_jax.data.pipeline import pair_config, read_residuals
 from patient_jax.infer.bundles import load_bundle, save_bundle
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.xla import jit
 
-__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "bundle_runs",
+__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs",
            "bundle_folder", "warn"]
 
 
@@ -116,14 +116,14 @@ def load_regressor(run_dir: Path):
     return rc, body, pair_config(int(rc.get("heatmap_size", 64)), clean=True), predict
 
 
-def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str = "float16",
-                passes: int = 2) -> Path:
-    """The last checkpoints of `train_keypoints.py` (RGB and depth), `train_fusion.py` and
-    `train_regressor.py` runs -> one bundle at `out` (`load_pretrained(out)` reads it)."""
+def detector_runs(rgb_run, depth_run, fusion_run, regressor_rc: dict | None = None, passes: int = 2):
+    """The RGB and depth detectors' and the fusion score's runs -> `(PredictConfig, (v_rgb, v_depth,
+    v_fusion))`: the config of a bundle of them (with `regressor_rc`, a regressor run's config,
+    its part too; without, the default regressor's). Checks that they belong together."""
     rc_r, v_r = read_run(rgb_run, "keypoint", "train_keypoints.py", "--set modality=rgb ")
     rc_d, v_d = read_run(depth_run, "keypoint", "train_keypoints.py", "--set modality=depth ")
     rc_f, v_f = read_run(fusion_run, "fusion", "train_fusion.py")
-    rc_g, v_g = read_run(regressor_run, "regressor", "train_regressor.py")
+    rc_g = regressor_rc or {}
     for rc, mod, run in ((rc_r, "rgb", rgb_run), (rc_d, "depth", depth_run)):
         if rc.get("modality") != mod:
             raise ValueError(f"{run} is a {rc.get('modality')!r} detector, expected {mod!r}")
@@ -134,14 +134,27 @@ def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str =
         raise ValueError(f"the detectors were trained with different losses {sorted(heads)}; bundle a matching pair")
     h = int(rc_g.get("heatmap_size", 64))
     cfg = PredictConfig(input_size=int(rc_r["input_size"]), rgb_arch=rc_r["arch"], depth_arch=rc_d["arch"],
+                        depth_input=rc_d.get("depth_input", "median"),
                         head="softmax" if heads == {"softmax"} else "linear", fusion_dim=int(rc_f["dim"]),
                         fusion_heads=int(rc_f["heads"]), fusion_grid=int(rc_f["grid"]),
-                        fusion_hidden=int(rc_f["hidden"]), regressor_arch=rc_g.get("arch", "resnet18"),
+                        fusion_hidden=int(rc_f["hidden"]),
+                        regressor_arch=rc_g.get("arch", "resnet18" if regressor_rc else PredictConfig.regressor_arch),
                         regressor_heatmap_size=h,
                         regressor_sigma=pair_config(h).sigma,  # the width the regressor trained on
+                        regressor_conf_ref=read_residuals(rc_g["noise_from"])["conf_ref"]
+                        if rc_g.get("noise_from") and rc_g.get("augment", True) else 0.0,
                         body_model=rc_g.get("body_model", "open"), passes=passes)
-    body = smpl.load(cfg.body_model)
     v_f = {k: v for k, v in v_f.items() if k == "params"} if "params" in v_f else v_f
+    return cfg, (v_r, v_d, v_f)
+
+
+def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str = "float16",
+                passes: int = 2) -> Path:
+    """The last checkpoints of `train_keypoints.py` (RGB and depth), `train_fusion.py` and
+    `train_regressor.py` runs -> one bundle at `out` (`load_pretrained(out)` reads it)."""
+    rc_g, v_g = read_run(regressor_run, "regressor", "train_regressor.py")
+    cfg, (v_r, v_d, v_f) = detector_runs(rgb_run, depth_run, fusion_run, rc_g, passes)
+    body = smpl.load(cfg.body_model)
     params = PredictParams(rgb=v_r, depth=v_d, fusion=v_f, regressor=v_g, body=body, config=cfg)
     meta = {"runs": {k: str(Path(r).resolve()) for k, r in
                      (("rgb", rgb_run), ("depth", depth_run), ("fusion", fusion_run), ("regressor", regressor_run))}}

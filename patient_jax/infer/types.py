@@ -17,6 +17,8 @@ import numpy as np
 
 import smpl
 from data_synth.slp_layout import DEPTH_K
+from patient_jax.data.inputs import check_depth_input
+from patient_jax.geometry.table import PLANE_BELOW, PLANE_STRIDE
 from patient_jax.models.pose_hrnet import HRNET_ARCHS
 from patient_jax.models.mesh_regressor import REGRESSOR_ARCHS
 
@@ -32,6 +34,9 @@ class PredictConfig:
     input_size: int = 96  # the detectors' square input crop
     rgb_arch: str = "w18_small"
     depth_arch: str = "w18_small"
+    # the depth network's input (data.inputs): "table", the height above the fitted mattress plane
+    # and a validity channel; "median", the v1 weights' height above the crop's median
+    depth_input: str = "table"
     head: str = "softmax"  # the detectors' HRNet head ("linear" or "softmax")
     fusion_dim: int = 128
     fusion_heads: int = 4
@@ -41,19 +46,23 @@ class PredictConfig:
     regressor_heatmap_size: int = 64
     regressor_sigma: float = 2.0  # the regressor's input Gaussians (heatmap px)
     regressor_padding: float = 1.2  # the pairs' crop: padding x the keypoints' longest side
+    # > 0: each keypoint's Gaussian has the amplitude data_synth.confidence_amplitude(confidence, this),
+    # as the regressor's pairs drew from the detectors' measured confidences; 0: amplitude 1 (v1)
+    regressor_conf_ref: float = 0.0
     crop_padding: float = 1.2  # the detectors' crop (CropCache's padding)
     passes: int = 2  # 1: the foreground box only; 2: refine on the keypoints' box
     body_model: str = "open"  # what `load_bundle` loads when no body model is given
     fg_height: float = 0.06  # metres above the mattress plane that count as the patient
     fg_box_scale: float = 1.1  # box side = this x the foreground's longest extent
     fg_min_fraction: float = 0.01  # foreground below this fraction of the frame: nobody there
-    plane_stride: int = 4  # pixel stride of the plane fit's grid
-    plane_below: float = 0.3  # metres: the plane's refits keep what lies up to this far below the last fit
+    plane_stride: int = PLANE_STRIDE  # pixel stride of the plane fit's grid
+    plane_below: float = PLANE_BELOW  # metres: the plane's refits keep what lies up to this far below the last fit
     depth_window: int = 7  # px: the median window of the depth under a torso keypoint
 
     def __post_init__(self):
         if self.input_size % 32:
             raise ValueError(f"PredictConfig: input_size must be a multiple of 32, got {self.input_size}")
+        check_depth_input(self.depth_input, "PredictConfig")
         if self.passes not in (1, 2):
             raise ValueError(f"PredictConfig: passes must be 1 or 2, got {self.passes}")
         if self.head not in ("linear", "softmax"):

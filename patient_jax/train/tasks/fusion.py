@@ -103,7 +103,7 @@ def build_task(cfg: FusionConfig, workdir) -> Task:
         r = batched_apply(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(apply_r(b)),
                           {"image": eval_inputs(c, "rgb")}, cfg.eval_batch)
         d = batched_apply(lambda b: (lambda o: {"hm": o[0], "f": o[1]["features"]})(apply_d(b)),
-                          {"image": eval_inputs(c, "depth")}, cfg.eval_batch)
+                          {"image": eval_inputs(c, "depth", c_dep.get("depth_input", "median"))}, cfg.eval_batch)
         er, ed = frame_errors(r["hm"], c.arrays), frame_errors(d["hm"], c.arrays)
         label = np.asarray(M.fusion_labels(er["keypoints"], ed["keypoints"], c.arrays["joints_frame"],
                                            np.ones(c.arrays["visible"].shape, np.float32)))

@@ -6,7 +6,12 @@
 
 Gaussian targets (sigma 2 on the 64 x 64 grid for 256 input, scaled), MSE over all 14 joints
 (`use_visible=true` weights by the label flag), rotation / scale / flip / colour-jitter
-augmentation. It trains on the danaLab training split (1-80) and evaluates 2D MPJPE
+augmentation, and for depth offset / scale / noise / holes / dropout patches. The depth
+network sees the height above the frame's fitted mattress plane and a validity channel
+(`depth_input="table"`, `data.inputs`), or the v1 weights' crop-median input ("median").
+With `crop_jitter` (a `finder_errors.json` of `experiments/measure_finder.py`, measured on the
+validation split), the training crops are cut from crops cached with `crop_context` around
+them, their centre and side jittered as the patient finder errs. It trains on the danaLab training split (1-80) and evaluates 2D MPJPE
 (depth-frame px) and PCK@0.3 on the validation split (81-90) every `eval_every` steps; the
 best checkpoint by that MPJPE is kept. The test split (91-102) is never read here: it is for
 the final figures (`experiments/evaluate.py`).
@@ -15,13 +20,15 @@ the final figures (`experiments/evaluate.py`).
 from __future__ import annotations
 
 import dataclasses
+import json
 import sys
 from pathlib import Path
 
 from data_synth.slp_layout import COVERS
 from patient_jax import models as M
 from patient_jax.data.augment import AugConfig
-from patient_jax.data.pipeline import CropCache, KeypointSource, eval_inputs
+from patient_jax.data.inputs import check_depth_input
+from patient_jax.data.pipeline import CropCache, KeypointSource, eval_inputs, read_jitter
 from patient_jax.infer.batching import batched_apply
 from patient_jax.metrics import keypoint_errors, summarise_keypoints
 from patient_jax.train.config import TrainConfig
@@ -59,6 +66,14 @@ class KeypointConfig(TrainConfig):
     color_jitter: float = 0.3
     augment: bool = True
     eval_batch: int = 32
+    depth_input: str = "table"  # the depth network's input (data.inputs): "table" or "median"
+    depth_offset: float = 0.0  # depth augmentation (data.augment.AugConfig): metres +-
+    depth_scale: float = 0.0
+    depth_noise: float = 0.0
+    hole_fraction: float = 0.0
+    patch_prob: float = 0.0
+    crop_jitter: str = ""  # finder_errors.json: the crops' shift and scale jitter drawn from it
+    crop_context: float = 1.5  # with crop_jitter: the cached crops' side over the nominal one
 
     def __post_init__(self):
         super().__post_init__()
@@ -70,6 +85,9 @@ class KeypointConfig(TrainConfig):
             raise ValueError(f"KeypointConfig: loss must be 'mse' or 'softmax', got {self.loss!r}")
         if self.input_size % 32:
             raise ValueError(f"KeypointConfig: input_size must be a multiple of 32, got {self.input_size}")
+        check_depth_input(self.depth_input, "KeypointConfig")
+        if self.crop_context < 1:
+            raise ValueError(f"KeypointConfig: crop_context must be >= 1, got {self.crop_context}")
         for name in ("train_split", "eval_split"):
             if getattr(self, name) not in ("train", "val"):
                 raise ValueError(f"KeypointConfig: {name} must be 'train' or 'val', got {getattr(self, name)!r} (the "
@@ -88,10 +106,13 @@ def get_config(variant: str = "cpu") -> KeypointConfig:
                               warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10, min_lr_ratio=0.02)
     if variant == "shipped":
         # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
-        # heatmaps), spatial cross-entropy; about 23 examples/s on 2 cores
-        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=900, batch_size=32,
+        # heatmaps), spatial cross-entropy, the table-referenced depth input with depth
+        # augmentation; about 23 examples/s on 2 cores. reproduce.py --plan shipped adds the
+        # finder's measured crop jitter (crop_jitter=...)
+        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=2400, batch_size=32,
                               lr=2e-3, warmup_steps=50, eval_every=300, checkpoint_every=150, log_every=10,
-                              min_lr_ratio=0.02)
+                              min_lr_ratio=0.02, depth_offset=0.03, depth_scale=0.05, depth_noise=0.01,
+                              hole_fraction=0.03, patch_prob=0.3)
     if variant == "paper":
         # HRNet-W32 at 256 x 256; Adam 1e-3, about 210 epochs of SLP's 12,150 training frames
         return KeypointConfig(arch="w32", input_size=256, steps=80_000, batch_size=32, lr=1e-3, warmup_steps=1000,
@@ -105,16 +126,23 @@ def build_model(cfg) -> M.HRNet:
 
 def build_task(cfg: KeypointConfig, workdir) -> Task:
     cache_dir = Path(workdir) / "data_cache"
-    train = CropCache(cfg.data_root, split=cfg.train_split, lab=cfg.lab, covers=cfg.covers, size=cfg.input_size,
-                      cache_dir=cache_dir)
+    jitter = read_jitter(cfg.crop_jitter) if cfg.crop_jitter else {}
+    context = cfg.crop_context if jitter else 1.0
+    if jitter:
+        print(f"crop jitter from {cfg.crop_jitter}: {jitter}", file=sys.stderr)
+    train = CropCache(cfg.data_root, split=cfg.train_split, lab=cfg.lab, covers=cfg.covers,
+                      size=int(round(cfg.input_size * context)), context=context, cache_dir=cache_dir)
     val = CropCache(cfg.data_root, split=cfg.eval_split, lab=cfg.lab, covers=cfg.val_covers, size=cfg.input_size,
                     cache_dir=cache_dir)
     aug = AugConfig(rotation=cfg.rotation, scale=cfg.scale, flip_prob=cfg.flip_prob, brightness=cfg.color_jitter,
-                    contrast=cfg.color_jitter, saturation=cfg.color_jitter, enabled=cfg.augment)
+                    contrast=cfg.color_jitter, saturation=cfg.color_jitter, enabled=cfg.augment, context=context,
+                    out_size=cfg.input_size, depth_offset=cfg.depth_offset, depth_scale=cfg.depth_scale,
+                    depth_noise=cfg.depth_noise, hole_fraction=cfg.hole_fraction, patch_prob=cfg.patch_prob, **jitter)
     source = KeypointSource(train, cfg.modality, cfg.batch_size, seed=cfg.seed, sigma=cfg.sigma or None, aug=aug,
-                            label_fraction=cfg.label_fraction, use_visible=cfg.use_visible)
+                            label_fraction=cfg.label_fraction, use_visible=cfg.use_visible,
+                            depth_input=cfg.depth_input)
     model = build_model(cfg)
-    val_x = eval_inputs(val, cfg.modality)
+    val_x = eval_inputs(val, cfg.modality, cfg.depth_input)
 
     def init(key, batch):
         return model.init(key, batch["image"][:1])
@@ -137,6 +165,13 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
 
     init_from = None
     if cfg.init:
+        src_cfg = Path(cfg.init) / "config.json"
+        if cfg.modality == "depth" and src_cfg.is_file():
+            src_input = json.loads(src_cfg.read_text()).get("depth_input", "median")
+            if src_input != cfg.depth_input:
+                raise ValueError(f"init: {cfg.init} was trained on depth_input={src_input!r}, this run uses "
+                                 f"{cfg.depth_input!r}; pretrain on the same input")
+
         def init_from(variables):
             src = load_init(cfg.init)
             prefix = "backbone" if "backbone" in src.get("params", {}) else ""

@@ -3,6 +3,10 @@
     python experiments/train_regressor.py --config cpu --workdir out/runs/regressor
 
 Pairs come straight from the jitted generator (`data_synth.PairStream`; 330,000 an epoch).
+With `noise_from` (a `detector_errors.npz` of `experiments/measure_detectors.py`: the shipped
+detectors' fused errors and confidences on validation frames), a share `residual_ratio` of the
+pairs draws its input heatmaps from those measured errors, with amplitudes from the measured
+confidences (as `predict` draws them); the rest keeps the synthetic augmentation.
 Losses (weights in the config): root-centred vertices and joints through the
 differentiable SMPL, 2D keypoint reprojection through the weak-perspective camera,
 rotation matrices, betas. `augment=false` trains on clean heatmaps (the ablation). The
@@ -14,6 +18,7 @@ MPJPE and PA-MPJPE of the 14 keypoints and PVE-T-SC, in mm.
 from __future__ import annotations
 
 import dataclasses
+import sys
 
 import jax
 import numpy as np
@@ -21,7 +26,7 @@ import numpy as np
 import data_synth as ds
 import smpl
 from patient_jax import models as M
-from patient_jax.data.pipeline import held_out_pairs, pair_config
+from patient_jax.data.pipeline import held_out_pairs, pair_config, read_residuals
 from patient_jax.infer.batching import batched_apply
 from patient_jax.metrics import mpjpe_3d, pa_mpjpe, pve_t_sc
 from patient_jax.train.config import TrainConfig
@@ -51,12 +56,16 @@ class RegressorConfig(TrainConfig):
     bank_path: str = ""  # optional AMASS / STRAPS pose bank (.npz)
     fixed_pairs: int = 0  # > 0: train on this many fixed pairs, repeated (for overfitting checks)
     augment: bool = True  # false: train on clean heatmaps (no jitter, dropout, swaps, outliers; the ablation)
+    noise_from: str = ""  # detector_errors.npz: measured residuals the pairs' input noise is drawn from
+    residual_ratio: float = 0.8  # with noise_from: the share of pairs drawn from them
     eval_batch: int = 64
 
     def __post_init__(self):
         super().__post_init__()
         if self.arch not in M.REGRESSOR_ARCHS:
             raise ValueError(f"RegressorConfig: arch must be one of {sorted(M.REGRESSOR_ARCHS)}, got {self.arch!r}")
+        if not 0 <= self.residual_ratio <= 1:
+            raise ValueError(f"RegressorConfig: residual_ratio must be in [0, 1], got {self.residual_ratio}")
         if self.heatmap_size % 32:
             raise ValueError(f"RegressorConfig: heatmap_size must be a multiple of 32, got {self.heatmap_size}")
 
@@ -72,18 +81,21 @@ def get_config(variant: str = "cpu") -> RegressorConfig:
         return RegressorConfig(steps=500, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=125,
                                checkpoint_every=125, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "shipped":
-        # the weights inside the package (patient_jax/weights): the half-width regressor
-        return RegressorConfig(arch="small", steps=800, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=200,
-                               checkpoint_every=200, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
+        # the weights inside the package (patient_jax/pretrained): the half-width regressor, one full
+        # 330,000-pair epoch (5,157 steps of 64) and a little more; reproduce.py --plan shipped adds
+        # the detectors' measured errors (noise_from=...)
+        return RegressorConfig(arch="small", steps=5200, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=400,
+                               checkpoint_every=200, log_every=20, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "paper":
         return RegressorConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000, eval_every=5000,
                                checkpoint_every=5000, log_every=50, eval_pairs=4096)
     raise ValueError(f"unknown config variant {variant!r}; choose smoke, cpu, shipped or paper")
 
 
-def pairs(cfg: RegressorConfig, clean: bool = False) -> ds.PairConfig:
+def pairs(cfg: RegressorConfig, clean: bool = False, conf_ref: float = 0.0) -> ds.PairConfig:
     """The run's synthetic pairs (`data.pipeline.pair_config` at its heatmap size)."""
-    return pair_config(cfg.heatmap_size, clean)
+    ratio = cfg.residual_ratio if cfg.noise_from else 0.0
+    return pair_config(cfg.heatmap_size, clean, ratio, conf_ref)
 
 
 def build_model(cfg) -> M.MeshRegressor:
@@ -93,8 +105,13 @@ def build_model(cfg) -> M.MeshRegressor:
 def build_task(cfg: RegressorConfig, workdir) -> Task:
     body = smpl.load(cfg.body_model)
     bank = ds.poses.load_pose_bank(cfg.bank_path) if cfg.bank_path else None
-    stream = ds.PairStream(body, pairs(cfg, clean=not cfg.augment), seed=cfg.seed, epoch_size=cfg.epoch_size,
-                           batch_size=cfg.batch_size, pose_bank=bank)
+    res = read_residuals(cfg.noise_from) if cfg.noise_from and cfg.augment else None
+    if res is not None:
+        print(f"input noise from {cfg.noise_from}: {len(res['error'])} measured frames, conf_ref "
+              f"{res['conf_ref']:.4f}, {cfg.residual_ratio:.0%} of the pairs", file=sys.stderr)
+    stream = ds.PairStream(body, pairs(cfg, clean=not cfg.augment, conf_ref=res["conf_ref"] if res else 0.0),
+                           seed=cfg.seed, epoch_size=cfg.epoch_size, batch_size=cfg.batch_size, pose_bank=bank,
+                           residuals=None if res is None else {k: res[k] for k in ("error", "confidence")})
     data = _FixedPairs(stream, cfg.fixed_pairs, cfg.batch_size) if cfg.fixed_pairs else stream
     # the held-out set: pairs of its own seed through the training stream's compiled sampler,
     # their heatmaps redrawn from the exact keypoints (the same set the clean config samples)

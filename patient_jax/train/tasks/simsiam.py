@@ -40,6 +40,7 @@ class SimSiamConfig(TrainConfig):
     frame_size: tuple = (256, 212)  # (H, W) frames are stored at (nearest resize)
     data_root: str = "out/slp"
     num_frames: int = 0  # 0: all frames; the ablation varies it
+    depth_input: str = "table"  # the depth network's input (data.inputs): "table" or "median"
     dim: int = 2048
     pred_dim: int = 512
     base_lr: float = 0.05  # lr = base_lr * batch_size / 256
@@ -68,9 +69,10 @@ def get_config(variant: str = "cpu") -> SimSiamConfig:
 def build_task(cfg: SimSiamConfig, workdir) -> Task:
     if cfg.arch not in M.HRNET_ARCHS:
         raise ValueError(f"arch must be one of {sorted(M.HRNET_ARCHS)}, got {cfg.arch!r}")
-    frames = load_depth_frames(cfg.data_root, cfg.num_frames or None, tuple(cfg.frame_size), seed=cfg.seed)
+    frames = load_depth_frames(cfg.data_root, cfg.num_frames or None, tuple(cfg.frame_size), seed=cfg.seed,
+                               depth_input=cfg.depth_input)
     aug = DepthAugConfig(out_size=(cfg.input_size, cfg.input_size), crop_scale=(cfg.crop_scale_min, 1.0))
-    source = DepthFrameSource(frames, cfg.batch_size, aug, seed=cfg.seed)
+    source = DepthFrameSource(frames, cfg.batch_size, aug, seed=cfg.seed, depth_input=cfg.depth_input)
     model = M.SimSiam(M.hrnet(cfg.arch, num_joints=0), dim=cfg.dim, pred_dim=cfg.pred_dim)
 
     def init(key, batch):
