@@ -51,11 +51,6 @@ __all__ = ["predict", "find_patient", "place_mesh", "TRACES"]
 
 
 def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
-    box, presence, height, _ = _find_patient(depth, cfg)
-    return box, presence, height
-
-
-def _find_patient(depth, cfg):
     """`depth [H, W]` metres (0 = missing) -> `(box [3], presence [], height [H, W])`.
 
     The mattress plane (`mattress_plane`): on a grid of every `plane_stride`-th pixel, inverse
@@ -66,6 +61,12 @@ def _find_patient(depth, cfg):
     `height` is the plane's depth minus the frame's (metres above it, 0 where missing); the
     foreground (height > `fg_height`) gives the box: the 1st-99th percentile extent in x
     and y, `fg_box_scale` x its longer side, centred."""
+    box, presence, height, _ = _find_patient(depth, cfg)
+    return box, presence, height
+
+
+def _find_patient(depth, cfg):
+    """`find_patient`, and the mattress plane's `coef [3]` it fitted."""
     d = jnp.asarray(depth, jnp.float32)
     H, W = d.shape
     coef = mattress_plane(d, cfg.plane_stride, cfg.plane_below)
