@@ -305,8 +305,8 @@ def test_measured_finder_and_detector_errors_feed_the_crop_jitter_and_the_regres
     sx = np.array([float(r["shift_x"]) for r in rows])
     ls = np.array([float(r["log_scale"]) for r in rows])
     j = read_jitter(path)
-    np.testing.assert_allclose(j["shift_mean"][0], np.median(sx), atol=1e-6)
-    np.testing.assert_allclose(j["log_scale_std"], 1.4826 * np.median(np.abs(ls - np.median(ls))), atol=1e-6)
+    np.testing.assert_allclose(j["shift_mean"][0], np.mean(sx), atol=1e-6)
+    np.testing.assert_allclose(j["log_scale_std"], np.std(ls), atol=1e-6)
     # a depth detector trained on crops jittered by them (cached with context around the nominal crop)
     wd = tmp_path / "kp_jitter"
     mod = script("train_keypoints")

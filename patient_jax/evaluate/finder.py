@@ -12,8 +12,11 @@ the mattress plane and the foreground above it) is compared with the training cr
 - `log_scale` = log(finder side / nominal side);
 - `log_aspect` = log of the foreground's extent's width / height over the joints' box's. Both
   crops are square, so the aspect does not change a crop; it is reported, not drawn.
-The jitter is a Gaussian fitted robustly (median and 1.4826 x MAD, so that a few failed frames do
-not widen it); the plain mean, standard deviation and percentiles are reported beside it.
+The jitter is a Gaussian with the errors' mean and standard deviation: the finder's failures (its
+heavy tails: on the randomised validation frames the 5th-95th percentiles of the x shift are
+-0.02..+0.14 of the side, while 1.4826 x MAD is 0.013) are exactly what the detectors must
+survive, so they widen it. The robust fit (median, 1.4826 x MAD) and the percentiles are
+reported beside it.
 """
 
 from __future__ import annotations
@@ -76,9 +79,9 @@ def fit_jitter(rows: list[dict]) -> dict:
         med, rstd = _robust(x)
         stats[k] = {"median": med, "robust_std": rstd, "mean": float(x.mean()), "std": float(x.std()),
                     "p5": float(np.percentile(x, 5)), "p95": float(np.percentile(x, 95)), "n": int(len(x))}
-    jitter = {"shift_mean": [stats["shift_x"]["median"], stats["shift_y"]["median"]],
-              "shift_std": [stats["shift_x"]["robust_std"], stats["shift_y"]["robust_std"]],
-              "log_scale_mean": stats["log_scale"]["median"], "log_scale_std": stats["log_scale"]["robust_std"]}
+    jitter = {"shift_mean": [stats["shift_x"]["mean"], stats["shift_y"]["mean"]],
+              "shift_std": [stats["shift_x"]["std"], stats["shift_y"]["std"]],
+              "log_scale_mean": stats["log_scale"]["mean"], "log_scale_std": stats["log_scale"]["std"]}
     return {"jitter": jitter, "stats": stats}
 
 
@@ -116,8 +119,9 @@ def measure_finder(data, out, lab: str = "danaLab", subjects=range(81, 91), cfg:
               f"{s['p5']:+.4f}", f"{s['p95']:+.4f}"] for k, s in fit["stats"].items()]
     write_markdown(out / "REPORT.md", ["# The patient finder's box errors (synthetic validation frames)", "",
         f"{len(rows)} frames of {lab} subjects {subjects[0]}-{subjects[-1]} under {data}; units of the nominal "
-        "crop's side (shift) and natural logs (scale, aspect). The training crops' jitter is the robust fit "
-        "(median, 1.4826 x MAD) of shift and scale; the aspect does not change a square crop.", "",
+        "crop's side (shift) and natural logs (scale, aspect). The training crops' jitter is a Gaussian of "
+        "the shift's and the scale's mean and std (their tails included); the aspect does not change a square "
+        "crop.", "",
         *md_table(["error", "median", "robust std", "mean", "std", "p5", "p95"], table)])
     return path
 
