@@ -122,4 +122,10 @@ def test_choices_are_swept_on_validation_subjects_only(tmp_path):
         sweep(None, [], "no_such_field", [1.0])
     with pytest.raises(ValueError, match="PredictParams"):
         sweep(None, [], "plane_below", [0.3])
+    from patient_jax.infer.types import PredictConfig, PredictParams
+
+    params = PredictParams(rgb=None, depth=None, fusion=None, regressor=None, body=None, config=PredictConfig())
+    with pytest.raises(ValueError, match="passes takes whole numbers"):
+        sweep(params, [], "passes", [1.0, 1.5])
+    assert sweep(params, [], "passes", []) == []
     assert not (tmp_path / "slp").exists()  # refused before rendering anything

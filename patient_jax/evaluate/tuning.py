@@ -64,8 +64,12 @@ def sweep(params, rows, field: str, values, batch: int = 8, progress: bool = Tru
         raise ValueError(f"sweep: {field!r} is not a PredictConfig field")
     if not isinstance(params, PredictParams):
         raise ValueError(f"sweep: params must be a PredictParams (load_pretrained), got {type(params).__name__}")
+    kind = type(getattr(params.config, field))
+    if kind is int and any(float(v) != int(v) for v in values):
+        raise ValueError(f"sweep: {field} takes whole numbers, got {list(values)}")
     out = []
     for v in values:
+        v = kind(v) if kind in (int, float) else v  # "--values 1,2" arrives as floats
         p = params.replace(config=dataclasses.replace(params.config, **{field: v}))
         t0 = time.perf_counter()
         res = evaluate_predictions(predict_all(p, rows, batch, progress), rows, params.body)
