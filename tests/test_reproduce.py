@@ -85,6 +85,10 @@ def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and
     b = steps[names.index("shipped_bundle")]
     runs = Path(b.argv[b.argv.index("--runs") + 1])
     assert {str(runs / k) for k in ("rgb", "depth", "fusion", "regressor")} == set(wd.values())
+    # predict's settings re-decided with the new weights on the validation subjects, before the final figures
+    tunes = [s for s in steps if s.name.startswith("shipped_tune_")]
+    assert tunes and all(names.index(s.name) > names.index("shipped_bundle") for s in tunes)
+    assert all(s.argv[s.argv.index("--data") + 1] == slp and "--subjects" not in s.argv for s in tunes)  # 81-90
     # the final figures last, once each: the danaLab test split, simLab and the held-out domain
     evals = [s for s in steps if s.name.startswith("shipped_eval_")]
     assert steps[-len(evals):] == evals and len(evals) == 3

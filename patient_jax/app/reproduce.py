@@ -135,6 +135,11 @@ def plan_shipped(out: Path) -> list[Step]:
              "shipped mesh regressor (half-width ResNet-18, 332,800 pairs, the measured noise)", 120),
         Step("shipped_bundle", ("-m", "patient_jax.app.cli", "bundle", "--runs", str(sh), "--out",
                                 str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
+        *[Step(f"shipped_tune_{field}", ("experiments/tune_predict.py", "--out", str(out / "tune" / field), "--weights",
+                                          str(sh / "synthetic-small.npz"), "--data", str(slp), "--field", field,
+                                          "--values", values, "--no-progress"),
+               f"predict's {field} re-decided with these weights on the validation split", 8)
+          for field, values in (("plane_below", "0.1,0.2,0.3,0.5"), ("passes", "1,2"))],
         *[Step(f"shipped_eval_{lab}", ("-m", "patient_jax.app.cli", "quickstart", "--weights",
                                         str(sh / "synthetic-small.npz"), "--data", str(slp), "--lab", lab,
                                         "--subjects", subjects, "--out", str(out / "card" / lab)),
