@@ -29,7 +29,7 @@ import numpy as np
 import smpl
 from data_synth.slp_layout import COVERS, KEYPOINT_NAMES, parse_subjects
 from patient_jax.data.frames import load_frames, stack_rows
-from patient_jax.evaluate.report import md_table, write_markdown
+from patient_jax.evaluate.report import md_table, print_report, write_markdown
 from patient_jax.evaluate.tuning import validation_subjects
 from patient_jax.infer.batching import predict_all
 from patient_jax.infer.networks import init_params
@@ -55,9 +55,9 @@ def measure_detectors(runs, data, out, subjects=range(81, 91), batch: int = 8, p
     subjects = validation_subjects(subjects, "measure_detectors")
     runs, out = Path(runs), Path(out)
     cfg, (v_r, v_d, v_f) = detector_runs(runs / "rgb", runs / "depth", runs / "fusion")
-    reg = init_params(jax.random.PRNGKey(0), cfg, smpl.load(cfg.body_model)).regressor  # not used by the keypoints
-    params = PredictParams(rgb=v_r, depth=v_d, fusion=v_f, regressor=reg, body=smpl.load(cfg.body_model),
-                           config=cfg)
+    body = smpl.load(cfg.body_model)
+    reg = init_params(jax.random.PRNGKey(0), cfg, body).regressor  # not used by the keypoints
+    params = PredictParams(rgb=v_r, depth=v_d, fusion=v_f, regressor=reg, body=body, config=cfg)
     rows = load_frames(data, "danaLab", subjects)
     if not rows:
         raise FileNotFoundError(f"measure_detectors: no frames of subjects {subjects} under {Path(data) / 'danaLab'}")
@@ -118,13 +118,8 @@ def main(argv=None) -> int:
     ap.add_argument("--subjects", default="81-90")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    try:
-        path = measure_detectors(a.runs, a.data, a.out, parse_subjects(a.subjects), progress=not a.no_progress)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"measure_detectors: error: {e}", file=sys.stderr)
-        return 2
-    print((path.parent / "REPORT.md").read_text())
-    return 0
+    return print_report("measure_detectors", lambda: measure_detectors(
+        a.runs, a.data, a.out, parse_subjects(a.subjects), progress=not a.no_progress))
 
 
 if __name__ == "__main__":

@@ -33,7 +33,7 @@ from tqdm import tqdm
 
 from data_synth.slp_layout import COVERS, parse_subjects
 from patient_jax.data.frames import load_frames
-from patient_jax.evaluate.report import md_table, write_markdown
+from patient_jax.evaluate.report import md_table, print_report, write_markdown
 from patient_jax.evaluate.tuning import validation_subjects
 from patient_jax.infer.pipeline import find_patient
 from patient_jax.infer.types import PredictConfig
@@ -134,13 +134,8 @@ def main(argv=None) -> int:
     ap.add_argument("--subjects", default="81-90")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
-    try:
-        path = measure_finder(a.data, a.out, subjects=parse_subjects(a.subjects), progress=not a.no_progress)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"measure_finder: error: {e}", file=sys.stderr)
-        return 2
-    print((path.parent / "REPORT.md").read_text())
-    return 0
+    return print_report("measure_finder", lambda: measure_finder(
+        a.data, a.out, subjects=parse_subjects(a.subjects), progress=not a.no_progress))
 
 
 if __name__ == "__main__":
