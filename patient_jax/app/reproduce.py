@@ -79,7 +79,7 @@ def _data_steps(cli) -> list[Step]:
                f"danaLab training subjects {lo}-{lo + 9}: 360 frames", 4) for i, lo in enumerate((1, 11, 21), 1)]]
 
 
-SHIPPED_TRAIN = (1, 80, 10)  # the shipped weights' training subjects (first, last) and frames per subject
+SHIPPED_TRAIN = (1, 80, 6)  # the shipped weights' training subjects (first, last) and frames per subject
 
 
 def _shipped_data_steps(out: Path) -> list[Step]:
@@ -92,7 +92,7 @@ def _shipped_data_steps(out: Path) -> list[Step]:
     return [
         *[Step(f"data_train_{lo}", (*cli, "--scenes", "random", "--subjects", f"{lo}-{min(lo + 9, last)}", "--frames",
                                     str(frames)),
-               f"randomised training subjects {lo}-{min(lo + 9, last)}: {30 * frames} frames", 6)
+               f"randomised training subjects {lo}-{min(lo + 9, last)}: {30 * frames} frames", 4)
           for lo in range(first, last + 1, 10)],
         Step("data_val", (*cli, "--scenes", "random", "--subjects", "81-90", "--frames", "6"),
              "randomised validation split (every choice made in training): 180 frames", 3),
@@ -142,8 +142,8 @@ def plan_shipped(out: Path) -> list[Step]:
           for field, values in (("plane_below", "0.1,0.2,0.3,0.5"), ("passes", "1,2"))],
         *[Step(f"shipped_eval_{lab}", ("-m", "patient_jax.app.cli", "quickstart", "--weights",
                                         str(sh / "synthetic-small.npz"), "--data", str(slp), "--lab", lab,
-                                        "--subjects", subjects, "--out", str(out / "card" / lab)),
-               f"the final figures on {what} (evaluated once)", 6)
+                                        "--subjects", subjects, "--no-refine", "--out", str(out / "card" / lab)),
+               f"the final figures on {what} (evaluated once; predict alone, no refine)", 3)
           for lab, subjects, what in (("danaLab", "91-102", "the danaLab test split"),
                                       ("simLab", "1-7", "simLab"), ("heldoutLab", "1-7", "the held-out domain"))],
     ]
