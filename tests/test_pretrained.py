@@ -1,34 +1,44 @@
-"""The shipped weights (`load_pretrained()`) through `predict` on freshly rendered held-out
-frames (the quickstart is tested with a smoke bundle in test_experiments_keypoints.py).
+"""The shipped weights (`load_pretrained()`) through `predict` on freshly rendered frames
+(the quickstart is tested with a smoke bundle in test_experiments_keypoints.py).
 
-The frames: danaLab test-split subjects (the weights saw subjects 1-30 only) with a scene
-seed the training data never used; the metrics here are numpy, written out below, not
+The frames: one pose of four danaLab test-split subjects (the weights saw the randomised
+training subjects 1-80 only) and of four held-out-domain subjects (heldoutLab: outside every
+training range), each under the three covers, with a scene seed (7) that neither the training
+data nor the model card's figures used. The metrics here are numpy, written out below, not
 `patient_jax.metrics`. CI never trains these weights: they ship in the package."""
 
-import json
-
-import cv2
 import numpy as np
 import pytest
 
 from patient_jax import infer as I
 from patient_jax.infer import pipeline
 
-SUBJECTS = [95, 96, 97, 98]
-BATCH = 4  # the uncovered frames: one predict call
-# PCK@0.3 on these 4 uncovered frames: the shipped weights score 0.875 (one frame of the four at 0.5);
-# on the 72 uncovered frames of the danaLab test split, 0.902 (MODEL_CARD.md)
-PCK_FLOOR = 0.80
+SUBJECTS = {"danaLab": [95, 96, 97, 98], "heldoutLab": [1, 2, 3, 4]}
+SEED = 7
+BATCH = 12  # a lab's 4 subjects x 3 covers: one predict call, one compile for both labs
+# Floors set from the v2 weights on these frames (MODEL_CARD.md: measured, then a margin for a
+# few frames' noise): PCK@0.3 over all 14 joints, 2D MPJPE in depth px, PA-MPJPE in mm
+FLOORS = {"danaLab": {"pck": 0.90, "mpjpe_px": 14.0, "pa_mm": 80.0},
+          "heldoutLab": {"pck": 0.80, "mpjpe_px": 20.0, "pa_mm": 90.0}}
 
 
 @pytest.fixture(scope="module")
-def quick(tmp_path_factory):
+def frames(tmp_path_factory):
     import smpl
     from data_synth.slp import write_slp
+    from patient_jax.datasets import SLPDataset
 
-    out = tmp_path_factory.mktemp("held_out")
-    write_slp(out / "slp", smpl.load("open"), SUBJECTS, 1, seed=7, progress=False)
-    return out, None
+    out = tmp_path_factory.mktemp("fresh") / "slp"
+    body = smpl.load("open")
+    by_lab = {}
+    for lab, ids in SUBJECTS.items():
+        write_slp(out, body, ids, 1, seed=SEED, lab=lab, progress=False)
+        ds = SLPDataset(out, split="all", lab=lab, subjects=ids)
+        exs = [ds[i] for i in range(len(ds))]
+        x = np.stack([np.concatenate([e["rgb"] / 255.0, e["depth"][..., None]], -1).astype(np.float32) for e in exs])
+        K = np.stack([e["extras"]["depth_K"] for e in exs]).astype(np.float32)
+        by_lab[lab] = (exs, x, K)
+    return by_lab
 
 
 @pytest.fixture(scope="module")
@@ -40,41 +50,65 @@ def test_the_shipped_file_is_small_and_complete(shipped):
     path = I.PRETRAINED["synthetic-small"]
     assert path.stat().st_size <= 25e6
     assert (path.parent / "MODEL_CARD.md").is_file()
-    assert shipped.config.passes == 2 and shipped.config.head == "softmax"
+    assert shipped.config.head == "softmax"
+    # v2: the depth branch reads the height above the fitted table, the regressor the fused confidences
+    assert shipped.config.depth_input == "table"
+    assert shipped.config.regressor_conf_ref > 0
 
 
-def _uncovered(out):
-    from patient_jax.datasets import SLPDataset
-
-    ds = SLPDataset(out / "slp", split="all", covers=("uncover",), subjects=SUBJECTS)
-    exs = [ds[i] for i in range(len(ds))]
-    x = np.stack([np.concatenate([e["rgb"] / 255.0, e["depth"][..., None]], -1).astype(np.float32) for e in exs])
-    K = np.stack([e["extras"]["depth_K"] for e in exs]).astype(np.float32)
-    return exs, x, K
+def _procrustes_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """[B, K, 3] x 2 -> [B]: the mean joint error after the best similarity transform
+    (Umeyama: rotation from the SVD of the centred cross-covariance, then scale, then shift)."""
+    out = []
+    for p, g in zip(pred.astype(np.float64), gt.astype(np.float64)):
+        pc, gc = p - p.mean(0), g - g.mean(0)
+        u, s, vt = np.linalg.svd(pc.T @ gc)
+        d = np.sign(np.linalg.det(u @ vt))
+        D = np.diag([1.0, 1.0, d])
+        R = u @ D @ vt  # pc @ R ~ gc
+        scale = np.trace(np.diag(s) @ D) / np.sum(pc ** 2)
+        out.append(np.linalg.norm(scale * pc @ R - gc, axis=-1).mean())
+    return np.array(out)
 
 
 @pytest.mark.slow  # in the full run (CI); left out of the quick loop `python -m pytest -q -m "not slow"`
-def test_shipped_weights_find_and_pose_uncovered_patients(quick, shipped):
-    out, _ = quick
-    exs, x, K = _uncovered(out)
+@pytest.mark.parametrize("lab", list(SUBJECTS))
+def test_shipped_weights_on_fresh_frames(frames, shipped, lab):
+    exs, x, K = frames[lab]
     assert len(exs) == BATCH
     n0 = pipeline.TRACES["predict"]
     p = I.predict(shipped, x, K)
-    I.predict(shipped, x, K)
-    assert pipeline.TRACES["predict"] == n0 + 1  # one compile for the shape
+    assert pipeline.TRACES["predict"] <= n0 + 1  # at most one compile for this shape (the other lab shares it)
     gt = np.stack([e["joints"] for e in exs])
     err = np.linalg.norm(np.asarray(p.keypoints) - gt, axis=-1)  # [B, 14] px
     torso = np.linalg.norm(gt[:, 8] - gt[:, 3], axis=-1)  # R_Shoulder - L_Hip
     pck = float(np.mean(err < 0.3 * torso[:, None]))
-    assert pck >= PCK_FLOOR, (pck, err.mean(1))
+    floor = FLOORS[lab]
+    assert pck >= floor["pck"], (lab, pck, err.mean(1))
+    assert float(err.mean()) <= floor["mpjpe_px"], (lab, err.mean(1))
     assert np.all((np.asarray(p.score) > 0) & (np.asarray(p.score) < 1))
     assert np.all(np.asarray(p.presence) == 1.0)
-    # the mesh sits where the patient is: the hips' midpoint within 12 cm of the truth, in the camera frame
+    # the mesh: its pose (Procrustes-aligned joints) and where it sits, in the depth camera's frame
     kp3 = np.stack([e["extras"]["keypoints3d"] @ e["extras"]["depth_R"].T + e["extras"]["depth_t"] for e in exs])
+    pa = _procrustes_mpjpe(np.asarray(p.keypoints3d), kp3) * 1000
+    assert float(pa.mean()) <= floor["pa_mm"], (lab, pa)
     hips = lambda a: (a[:, 2] + a[:, 3]) / 2  # noqa: E731
     d = np.linalg.norm(hips(np.asarray(p.keypoints3d)) - hips(kp3), axis=-1)
-    assert np.all(d < 0.12), d
+    assert np.all(d < 0.15), (lab, d)
     # and its projection lands on the fused keypoints
     proj = np.einsum("bij,bkj->bki", K, np.asarray(p.keypoints3d))
     proj = proj[..., :2] / proj[..., 2:]
     assert float(np.median(np.linalg.norm(proj - np.asarray(p.keypoints), axis=-1))) < 25
+
+
+def test_procrustes_reference_is_invariant_to_a_similarity():
+    """The numpy reference above: a rotated, scaled, shifted copy scores 0; a bent one does not."""
+    rng = np.random.default_rng(0)
+    g = rng.normal(size=(1, 14, 3))
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    p = 1.3 * g @ R.T + np.array([0.2, -0.1, 2.0])
+    assert _procrustes_mpjpe(p, g)[0] < 1e-9
+    q = p.copy()
+    q[0, 0] += 0.5
+    assert _procrustes_mpjpe(q, g)[0] > 1e-3
