@@ -2,6 +2,7 @@
 
     python experiments/benchmarks/bench_predict.py                       # torch in this Python
     python experiments/benchmarks/bench_predict.py --torch-python /path/to/venv/bin/python
+    python experiments/benchmarks/bench_predict.py --cases shipped --skip-torch   # the shipped weights only
 
 Cases (float32, full 512 x 424 SLP frames, medians over --reps after a warm-up call):
 1. the shipped config (`load_pretrained()`: two HRNet-W18-small at 96 x 96, fusion, the
@@ -81,7 +82,10 @@ def frames(batch: int):
     return np.repeat(f[None], batch, 0)
 
 
-def jax_cases(reps: int) -> dict:
+CASES = ("shipped", "paper", "paper_2pass")
+
+
+def jax_cases(reps: int, which=CASES) -> dict:
     import jax
 
     from patient_jax import infer as I  # after the peers' subprocess is started
@@ -99,6 +103,8 @@ def jax_cases(reps: int) -> dict:
                                                  body=p1.body, config=I.PredictConfig(
                                                      **{**paper.__dict__, "passes": 2}))))
     for name, params in cases:
+        if name not in which:
+            continue
         for b in (1, 8):
             x = frames(b)
             t0 = time.perf_counter()
@@ -118,8 +124,13 @@ def main(argv=None) -> int:
     p.add_argument("--torch-python", default=sys.executable, help="a Python with torch and timm")
     p.add_argument("--skip-torch", action="store_true")
     p.add_argument("--torch-only", action="store_true", help=argparse.SUPPRESS)
+    p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {', '.join(CASES)}")
     p.add_argument("--out", default="out/bench_predict")
     args = p.parse_args(argv)
+    which = tuple(c for c in args.cases.split(",") if c)
+    bad = [c for c in which if c not in CASES]
+    if bad or not which:
+        p.error(f"--cases: unknown {bad or args.cases!r}; choose from {', '.join(CASES)}")
     if args.torch_only:
         print(json.dumps(torch_sum(args.reps)))
         return 0
@@ -139,7 +150,7 @@ def main(argv=None) -> int:
             res["pytorch"] = t
             print(f"[torch {t['torch']}, timm {t['timm']}, {t['threads']} threads] 2 x hrnet_w32 + resnet18: "
                   f"batch 1 {t['sum_b1'] * 1e3:.1f} ms, batch 8 {t['sum_b8'] * 1e3:.1f} ms", flush=True)
-    res["jax_predict"] = ours = jax_cases(args.reps)
+    res["jax_predict"] = ours = jax_cases(args.reps, which)
     if t is not None:
         res["ratios"] = {}
         print(f"{'case':40s} {'predict ms':>10s} {'torch ms':>9s} {'ratio':>6s}")
