@@ -107,10 +107,10 @@ def get_config(variant: str = "cpu") -> KeypointConfig:
     if variant == "shipped":
         # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
         # heatmaps), spatial cross-entropy, the table-referenced depth input with depth
-        # augmentation; about 46 examples/s on 2 cores (2,000 steps: 44 epochs of the 1,440 training
+        # augmentation; about 46 examples/s on 2 cores (1,600 steps: 36 epochs of the 1,440 training
         # crops). reproduce.py --plan shipped adds the finder's measured crop jitter (crop_jitter=...)
-        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=2000, batch_size=32,
-                              lr=2e-3, warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10,
+        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=1600, batch_size=32,
+                              lr=2e-3, warmup_steps=50, eval_every=200, checkpoint_every=200, log_every=10,
                               min_lr_ratio=0.02, depth_offset=0.03, depth_scale=0.05, depth_noise=0.01,
                               hole_fraction=0.03, patch_prob=0.3)
     if variant == "paper":
