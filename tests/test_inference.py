@@ -228,6 +228,38 @@ def test_bundle_round_trip_and_errors(tiny, tmp_path):
         I.load_pretrained("no-such-weights")
 
 
+def test_a_bundle_part_as_a_training_init(tiny, tmp_path):
+    """`train.weights.load_init(bundle, part)`: one network of a bundle, to fine-tune from (the
+    shipped v2 detectors start from v1's); the whole bundle without a part is refused."""
+    from patient_jax.infer.bundles import is_bundle
+    from patient_jax.train.weights import load_init
+
+    p = I.save_bundle(tiny, tmp_path / "b.npz")
+    back = I.load_bundle(p, tiny.body)
+    got = load_init(p, "depth")
+    flat = lambda t: {"/".join(str(k.key) for k in path): np.asarray(v)  # noqa: E731
+                      for path, v in jax.tree_util.tree_flatten_with_path(t)[0]}
+    want, have = flat(back.depth), flat(got)
+    assert want and set(have) == set(want)
+    for k in want:
+        np.testing.assert_array_equal(have[k], want[k])
+    with pytest.raises(ValueError, match="say which one"):
+        load_init(p)
+    np.savez(tmp_path / "plain.npz", **{"params/a/kernel": np.zeros(2)})
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    assert is_bundle(p) and is_bundle("synthetic-small-v1")
+    assert not is_bundle(tmp_path / "plain.npz") and not is_bundle(tmp_path / "junk.npz")
+    assert not is_bundle(tmp_path / "missing.npz")
+    assert set(load_init(tmp_path / "plain.npz")["params"]["a"]) == {"kernel"}  # a plain file reads as before
+
+
+def test_the_first_shipped_weights_stay_readable():
+    """v1 (`synthetic-small-v1`, v2's starting point) is a bundle of the crop-median depth input."""
+    v1 = I.load_pretrained("synthetic-small-v1")
+    assert v1.config.depth_input == "median"
+    assert v1.config.input_size == 96
+
+
 def test_depth_input_is_the_height_above_the_crops_median_surface():
     """The depth network's input on a hand-made frame: a floor 2 m away with a box raised 0.3 m
     on a third of it and a hole; the box is +1.2 (0.3 m in units of 0.25 m, nearer is higher),

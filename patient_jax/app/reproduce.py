@@ -116,14 +116,17 @@ def plan_shipped(out: Path) -> list[Step]:
     sh = runs / "shipped"
     finder, errors = out / "finder", out / "detector_errors"
     jitter = f"crop_jitter={finder / 'finder_errors.json'}"
+    v1 = "init=synthetic-small-v1"  # the detectors are fine-tuned from the first shipped weights (in the package)
     return [
         *_shipped_data_steps(out),
         Step("shipped_finder", ("-m", "patient_jax.evaluate.finder", "--data", str(slp), "--out", str(finder)),
              "the patient finder's box errors on the validation split (the crops' jitter)", 1),
-        Step("shipped_rgb", train("keypoints", "shipped/rgb", "modality=rgb", jitter),
-             "shipped RGB detector (W18-small, 96 x 96, cross-entropy, the finder's crop jitter)", 20),
-        Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", jitter),
-             "shipped depth detector (from scratch; height above the table, validity, depth augmentation)", 20),
+        Step("shipped_rgb", train("keypoints", "shipped/rgb", "modality=rgb", jitter, v1),
+             "shipped RGB detector: v1's, fine-tuned 400 steps (W18-small, 96 x 96, cross-entropy, the finder's "
+             "crop jitter)", 13),
+        Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", jitter, v1),
+             "shipped depth detector: v1's, fine-tuned 400 steps on the height above the table and validity (a "
+             "fresh stem conv), depth augmentation", 13),
         Step("shipped_fusion", train("fusion", "shipped/fusion", f"rgb_run={sh / 'rgb'}",
                                      f"depth_run={sh / 'depth'}"),
              "shipped fusion score (on validation crops neither detector was trained on)", 8),

@@ -21,10 +21,13 @@ from patient_jax.infer.networks import variable_shapes
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.models.transfer import flatten_variables
 
-__all__ = ["save_bundle", "load_bundle", "load_pretrained", "PRETRAINED", "BUNDLE_FORMAT"]
+__all__ = ["save_bundle", "load_bundle", "load_pretrained", "is_bundle", "PRETRAINED", "BUNDLE_FORMAT"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
-PRETRAINED = {"synthetic-small": PRETRAINED_DIR / "synthetic-small.npz"}
+# synthetic-small: the shipped weights (v2); synthetic-small-v1: the first ones, kept as v2's
+# starting point for the detectors and for comparison (MODEL_CARD.md)
+PRETRAINED = {"synthetic-small": PRETRAINED_DIR / "synthetic-small.npz",
+              "synthetic-small-v1": PRETRAINED_DIR / "synthetic-small-v1.npz"}
 BUNDLE_FORMAT = "patient-jax-bundle-1"
 
 
@@ -119,6 +122,21 @@ def _read_bundle(path: Path, body) -> PredictParams:
         parts[part] = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32),
                                    _nest({k[len(part) + 1:]: v for k, v in have.items()}))
     return PredictParams(**parts, body=body, config=cfg)
+
+
+def is_bundle(name_or_path) -> bool:
+    """Whether `name_or_path` names shipped weights (`PRETRAINED`) or is a bundle file (its
+    `__format__` marker; any other file, or an unreadable one, is not)."""
+    if str(name_or_path) in PRETRAINED:
+        return True
+    p = Path(name_or_path)
+    if not p.is_file():
+        return False
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return "__format__" in z.files and str(z["__format__"]) == BUNDLE_FORMAT
+    except Exception:  # noqa: BLE001 - not an npz at all
+        return False
 
 
 def load_pretrained(name_or_path: str | Path = "synthetic-small", body: smpl.BodyModel | None = None) -> PredictParams:

@@ -1,16 +1,20 @@
 """Variables as flat `.npz` files (no pickle): keys `"collection/module/.../leaf"`.
 
 `save_variables(path, variables)` / `load_variables(path)`; `load_init(path)` reads either
-such a file or a run folder of the training scripts (its exported `backbone.npz`, else its
-best checkpoint, chosen on the validation split, else its last).
+such a file, a run folder of the training scripts (its exported `backbone.npz`, else its
+best checkpoint, chosen on the validation split, else its last), or, with `part`, one
+network of a bundle (`patient-jax bundle`, or shipped weights by name such as
+"synthetic-small-v1").
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
 
+from patient_jax.infer.bundles import is_bundle, load_pretrained
 from patient_jax.infer.runs import load_checkpoint
 from patient_jax.models.transfer import flatten_variables
 
@@ -51,8 +55,17 @@ def load_variables(path) -> dict:
     return out
 
 
-def load_init(path) -> dict:
-    """Variables from a `.npz` file, or from a run folder (`backbone.npz`, else its checkpoint)."""
+BUNDLE_PARTS = ("rgb", "depth", "fusion", "regressor")
+
+
+def load_init(path, part: str | None = None) -> dict:
+    """Variables from a `.npz` file, from a run folder (`backbone.npz`, else its checkpoint),
+    or the `part` network ("rgb", "depth", "fusion", "regressor") of a bundle or shipped weights."""
+    if is_bundle(path):
+        if part not in BUNDLE_PARTS:
+            raise ValueError(f"init: {path} is a bundle of four networks; say which one (part in {BUNDLE_PARTS}), "
+                             f"got {part!r}")
+        return jax.tree.map(np.asarray, getattr(load_pretrained(path), part))
     path = Path(path)
     if path.is_file():
         return load_variables(path)

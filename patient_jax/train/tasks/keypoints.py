@@ -30,6 +30,7 @@ from patient_jax.data.augment import AugConfig
 from patient_jax.data.inputs import check_depth_input
 from patient_jax.data.pipeline import CropCache, KeypointSource, eval_inputs, read_jitter
 from patient_jax.infer.batching import batched_apply
+from patient_jax.infer.bundles import is_bundle
 from patient_jax.metrics import keypoint_errors, summarise_keypoints
 from patient_jax.train.config import TrainConfig
 from patient_jax.train.losses import heatmap_cross_entropy, heatmap_mse
@@ -59,7 +60,7 @@ class KeypointConfig(TrainConfig):
     # "mse": heatmap MSE (HRNet's recipe); "softmax": spatial cross-entropy on logits (the
     # HRNet head="softmax"), which learns in hundreds of steps where the MSE first predicts zero
     loss: str = "mse"
-    init: str = ""  # a SimSiam run folder or backbone .npz for the backbone
+    init: str = ""  # a SimSiam run folder or backbone .npz; or a bundle (or shipped name) to fine-tune
     rotation: float = 30.0
     scale: float = 0.25
     flip_prob: float = 0.5
@@ -107,9 +108,10 @@ def get_config(variant: str = "cpu") -> KeypointConfig:
     if variant == "shipped":
         # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
         # heatmaps), spatial cross-entropy, the table-referenced depth input with depth
-        # augmentation; about 46 examples/s on 2 cores (1,600 steps: 36 epochs of the 1,440 training
-        # crops). reproduce.py --plan shipped adds the finder's measured crop jitter (crop_jitter=...)
-        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=1600, batch_size=32,
+        # augmentation; about 22 examples/s on 2 cores. reproduce.py --plan shipped fine-tunes the
+        # v1 detectors (init=synthetic-small-v1: 900 steps on the fixed lab) for 400 steps (9 epochs
+        # of the 1,440 randomised crops) and adds the finder's measured crop jitter (crop_jitter=...)
+        return KeypointConfig(arch="w18_small", input_size=96, sigma=1.5, loss="softmax", steps=400, batch_size=32,
                               lr=2e-3, warmup_steps=50, eval_every=200, checkpoint_every=200, log_every=10,
                               min_lr_ratio=0.02, depth_offset=0.03, depth_scale=0.05, depth_noise=0.01,
                               hole_fraction=0.03, patch_prob=0.3)
@@ -165,15 +167,19 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
 
     init_from = None
     if cfg.init:
+        bundle = is_bundle(cfg.init)
         src_cfg = Path(cfg.init) / "config.json"
-        if cfg.modality == "depth" and src_cfg.is_file():
+        if cfg.modality == "depth" and src_cfg.is_file() and not bundle:
             src_input = json.loads(src_cfg.read_text()).get("depth_input", "median")
             if src_input != cfg.depth_input:
                 raise ValueError(f"init: {cfg.init} was trained on depth_input={src_input!r}, this run uses "
                                  f"{cfg.depth_input!r}; pretrain on the same input")
 
         def init_from(variables):
-            src = load_init(cfg.init)
+            # a bundle: its detector of this modality, whole (fine-tuning); a leaf whose shape differs
+            # (a depth stem for another depth input: 1 channel against 2) keeps its fresh init, and
+            # the report lists it
+            src = load_init(cfg.init, cfg.modality if bundle else None)
             prefix = "backbone" if "backbone" in src.get("params", {}) else ""
             new, report = M.transfer_params(src, variables, prefix, "")
             print(f"init from {cfg.init}:\n{report}", file=sys.stderr)
