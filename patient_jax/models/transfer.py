@@ -4,7 +4,10 @@ Variables are nested dicts (`{"params": ..., "batch_stats": ...}`, as Flax's
 `init` returns them). A leaf's name is its path inside its collection,
 joined by "/" (e.g. "backbone/stem1/conv/kernel"). `transfer_params` copies
 every source leaf whose name, with `src_prefix` replaced by `dst_prefix`,
-exists in the destination with the same shape; the rest stays as in `dst`.
+exists in the destination with the same shape; the rest stays as in `dst`. With
+`widen_inputs`, a kernel `[..., C_in, C_out]` whose source has fewer input channels (a
+depth stem of 1 channel into one of 2) fills the destination's first input channels, the
+others zero: the network computes what the source did while the new channels start silent.
 """
 
 from __future__ import annotations
@@ -25,10 +28,14 @@ class TransferReport:
     shape_mismatch: list[tuple[str, tuple, tuple]]  # (destination name, source shape, destination shape), skipped
     skipped: list[str]  # source names with no destination (or outside src_prefix)
     missing: list[str]  # destination names left as they were (no source leaf)
+    widened: list[tuple[str, tuple, tuple]] = dataclasses.field(default_factory=list)  # copied into more inputs
 
     def __str__(self) -> str:
         lines = [f"matched {len(self.matched)}, shape mismatch {len(self.shape_mismatch)}, "
-                 f"skipped {len(self.skipped)} (source only), missing {len(self.missing)} (destination kept)"]
+                 f"skipped {len(self.skipped)} (source only), missing {len(self.missing)} (destination kept)"
+                 + (f", widened {len(self.widened)}" if self.widened else "")]
+        for n, a, b in self.widened:
+            lines.append(f"  widened: {n}: source {a} into the first input channels of {b}, the rest 0")
         for n, a, b in self.shape_mismatch:
             lines.append(f"  shape mismatch: {n}: source {a} vs destination {b}")
         for title, names in (("skipped", self.skipped), ("missing", self.missing)):
@@ -75,8 +82,12 @@ def _copy(tree):
     return tree
 
 
+def _widens(a: tuple, b: tuple) -> bool:
+    return len(a) == len(b) >= 2 and a[:-2] == b[:-2] and a[-1] == b[-1] and a[-2] < b[-2]
+
+
 def transfer_params(src: Mapping, dst: Mapping, src_prefix: str = "", dst_prefix: str = "",
-                    strict: bool = False) -> tuple[dict, TransferReport]:
+                    strict: bool = False, widen_inputs: bool = False) -> tuple[dict, TransferReport]:
     """Copy `src` leaves into (a copy of) `dst` by name; see the module docstring.
 
     Example: a SimSiam-pretrained HRNet (`SimSiam(backbone=HRNet(...))`, leaves
@@ -88,7 +99,7 @@ def transfer_params(src: Mapping, dst: Mapping, src_prefix: str = "", dst_prefix
     fs, fd = flatten_variables(src), flatten_variables(dst)
     sp, dp = _prefix(src_prefix), _prefix(dst_prefix)
     out = _copy(dst)
-    matched, mismatch, skipped = [], [], []
+    matched, mismatch, skipped, widened = [], [], [], []
     used = set()
     for (col, name), leaf in sorted(fs.items()):
         if not name.startswith(sp):
@@ -101,6 +112,13 @@ def transfer_params(src: Mapping, dst: Mapping, src_prefix: str = "", dst_prefix
         if not isinstance(leaf, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(leaf, np.float64))):
             raise ValueError(f"transfer_params: source leaf {col}/{name} has NaN or Inf values")
         a, b = tuple(np.shape(leaf)), tuple(np.shape(fd[target]))
+        if a != b and widen_inputs and _widens(a, b):
+            wide = np.zeros(b, np.asarray(fd[target]).dtype)
+            wide[..., :a[-2], :] = np.asarray(leaf)
+            _set(out, [target[0]] + target[1].split("/"), jnp.asarray(wide))
+            widened.append((f"{target[0]}/{target[1]}", a, b))
+            used.add(target)
+            continue
         if a != b:
             mismatch.append((f"{target[0]}/{target[1]}", a, b))
             continue
@@ -108,7 +126,7 @@ def transfer_params(src: Mapping, dst: Mapping, src_prefix: str = "", dst_prefix
         matched.append(f"{target[0]}/{target[1]}")
         used.add(target)
     missing = sorted(f"{c}/{n}" for (c, n) in fd if (c, n) not in used)
-    report = TransferReport(matched, mismatch, skipped, missing)
+    report = TransferReport(matched, mismatch, skipped, missing, widened)
     if strict and (mismatch or missing):
         raise ValueError(f"transfer_params(strict=True): not every destination leaf was filled\n{report}")
     return out, report

@@ -176,12 +176,12 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
                                  f"{cfg.depth_input!r}; pretrain on the same input")
 
         def init_from(variables):
-            # a bundle: its detector of this modality, whole (fine-tuning); a leaf whose shape differs
-            # (a depth stem for another depth input: 1 channel against 2) keeps its fresh init, and
-            # the report lists it
+            # a bundle: its detector of this modality, whole (fine-tuning); a depth stem of another
+            # input (v1's crop-median height, 1 channel, in the same 0.25 m unit) fills the height
+            # channel of this one, the validity channel starting at 0; the report lists it
             src = load_init(cfg.init, cfg.modality if bundle else None)
             prefix = "backbone" if "backbone" in src.get("params", {}) else ""
-            new, report = M.transfer_params(src, variables, prefix, "")
+            new, report = M.transfer_params(src, variables, prefix, "", widen_inputs=bundle)
             print(f"init from {cfg.init}:\n{report}", file=sys.stderr)
             if not report.matched:
                 raise ValueError(f"init: nothing in {cfg.init} matches this {cfg.arch} model:\n{report}")
