@@ -125,8 +125,8 @@ def plan_shipped(out: Path) -> list[Step]:
              "shipped RGB detector: v1's, fine-tuned 400 steps (W18-small, 96 x 96, cross-entropy, the finder's "
              "crop jitter)", 13),
         Step("shipped_depth", train("keypoints", "shipped/depth", "modality=depth", jitter, v1),
-             "shipped depth detector: v1's, fine-tuned 400 steps on the height above the table and validity (a "
-             "fresh stem conv), depth augmentation", 13),
+             "shipped depth detector: v1's, fine-tuned 400 steps on the height above the table and validity (v1's "
+             "stem widened), depth augmentation", 13),
         Step("shipped_fusion", train("fusion", "shipped/fusion", f"rgb_run={sh / 'rgb'}",
                                      f"depth_run={sh / 'depth'}"),
              "shipped fusion score (on validation crops neither detector was trained on)", 8),
