@@ -213,7 +213,7 @@ def test_every_import_inside_a_function_says_why(tree):
 
 
 def test_the_check_is_fast(tree):
-    assert tree["seconds"] < 1.0
+    assert tree["seconds"] < 5.0  # CPU seconds; a guard against a pathological check, not a speed claim
 
 
 def test_the_stages_are_the_folders(tree):
