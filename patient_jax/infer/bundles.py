@@ -21,7 +21,8 @@ from patient_jax.infer.networks import variable_shapes
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.models.transfer import flatten_variables
 
-__all__ = ["save_bundle", "load_bundle", "load_pretrained", "is_bundle", "PRETRAINED", "BUNDLE_FORMAT"]
+__all__ = ["save_bundle", "load_bundle", "load_pretrained", "is_bundle", "PRETRAINED", "BUNDLE_FORMAT",
+           "BUNDLE_PARTS"]
 
 PRETRAINED_DIR = Path(__file__).resolve().parent.parent / "pretrained"
 # synthetic-small: the shipped weights (v2); synthetic-small-v1: the first ones, kept as v2's
@@ -31,7 +32,7 @@ PRETRAINED = {"synthetic-small": PRETRAINED_DIR / "synthetic-small.npz",
 BUNDLE_FORMAT = "patient-jax-bundle-1"
 
 
-_PARTS = ("rgb", "depth", "fusion", "regressor")
+BUNDLE_PARTS = ("rgb", "depth", "fusion", "regressor")
 
 
 def save_bundle(params: PredictParams, path, dtype: str = "float16", meta: dict | None = None) -> Path:
@@ -41,7 +42,7 @@ def save_bundle(params: PredictParams, path, dtype: str = "float16", meta: dict 
     if dtype not in ("float16", "float32"):
         raise ValueError(f"save_bundle: dtype must be 'float16' or 'float32', got {dtype!r}")
     flat = {}
-    for part in _PARTS:
+    for part in BUNDLE_PARTS:
         for (col, name), leaf in flatten_variables(getattr(params, part)).items():
             a = np.asarray(leaf)
             flat[f"{part}/{col}/{name}"] = a.astype(dtype) if np.issubdtype(a.dtype, np.floating) else a
@@ -104,9 +105,9 @@ def _read_bundle(path: Path, body) -> PredictParams:
     except (KeyError, TypeError, ValueError) as e:  # json.JSONDecodeError is a ValueError
         raise ValueError(f"{path}: bad or missing config: {e}") from None
     body = smpl.load(cfg.body_model) if body is None else body
-    ref = dict(zip(_PARTS, variable_shapes(cfg)))
+    ref = dict(zip(BUNDLE_PARTS, variable_shapes(cfg)))
     parts = {}
-    for part in _PARTS:
+    for part in BUNDLE_PARTS:
         want = {f"{part}/{c}/{n}": leaf for (c, n), leaf in flatten_variables(ref[part]).items()}
         have = {k: v for k, v in flat.items() if k.startswith(part + "/")}
         missing, extra = sorted(set(want) - set(have)), sorted(set(have) - set(want))

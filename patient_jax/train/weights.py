@@ -14,7 +14,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from patient_jax.infer.bundles import is_bundle, load_pretrained
+from patient_jax.infer.bundles import BUNDLE_PARTS, is_bundle, load_pretrained
 from patient_jax.infer.runs import load_checkpoint
 from patient_jax.models.transfer import flatten_variables
 
@@ -53,9 +53,6 @@ def load_variables(path) -> dict:
             d = d.setdefault(p, {})
         d[parts[-1]] = v
     return out
-
-
-BUNDLE_PARTS = ("rgb", "depth", "fusion", "regressor")
 
 
 def load_init(path, part: str | None = None) -> dict:
