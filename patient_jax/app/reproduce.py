@@ -135,7 +135,7 @@ def plan_shipped(out: Path) -> list[Step]:
              "the detectors' fused errors and confidences on the validation split (the regressor's noise)", 3),
         Step("shipped_regressor", train("regressor", "shipped/regressor", f"noise_from={errors / 'detector_errors.npz'}",
                                         on_slp=False),
-             "shipped mesh regressor (half-width ResNet-18, 153,600 pairs, the measured noise)", 40),
+             "shipped mesh regressor (half-width ResNet-18, 332,800 pairs, the measured noise)", 85),
         Step("shipped_bundle", ("-m", "patient_jax.app.cli", "bundle", "--runs", str(sh), "--out",
                                 str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
         *[Step(f"shipped_tune_{field}", ("experiments/tune_predict.py", "--out", str(out / "tune" / field), "--weights",

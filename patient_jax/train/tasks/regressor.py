@@ -81,11 +81,11 @@ def get_config(variant: str = "cpu") -> RegressorConfig:
         return RegressorConfig(steps=500, batch_size=64, lr=5e-4, warmup_steps=25, eval_every=125,
                                checkpoint_every=125, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "shipped":
-        # the weights inside the package (patient_jax/pretrained): the half-width regressor, 2,400
-        # steps of 64 (153,600 pairs, 47% of the paper's 330,000-pair epoch: at the measured 67 pairs/s
-        # on 2 cores a full epoch is an 82-minute step, which did not fit the session beside the
-        # detectors); reproduce.py --plan shipped adds the detectors' measured errors (noise_from=...)
-        return RegressorConfig(arch="small", steps=2400, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=400,
+        # the weights inside the package (patient_jax/pretrained): the half-width regressor, 5,200
+        # steps of 64 (332,800 pairs, one paper epoch of 330,000; about 82 minutes on 2 cores at the
+        # measured 67 pairs/s); reproduce.py --plan shipped adds the detectors' measured errors
+        # (noise_from=...)
+        return RegressorConfig(arch="small", steps=5200, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=400,
                                checkpoint_every=200, log_every=20, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "paper":
         return RegressorConfig(steps=100_000, batch_size=256, lr=1e-4, warmup_steps=1000, eval_every=5000,
