@@ -61,6 +61,30 @@ def test_find_patient_box_centre_on_an_exactly_known_foreground():
     assert abs(x0 + side / 2 - 0.5 - 205.0) < 1e-3 and abs(y0 + side / 2 - 0.5 - 235.5) < 1e-3
 
 
+def test_find_patient_box_matches_a_sort_of_the_foregrounds_coordinates():
+    """The box from its definition in numpy: an irregular foreground (three overlapping
+    ellipses and scattered specks 0.2 m above a flat mattress) whose 1st-99th percentile
+    extent is read off `np.sort` of the foreground pixels' coordinates, as the docstring says."""
+    rng = np.random.default_rng(5)
+    y, x = np.mgrid[:H, :W].astype(np.float32)
+    fg = np.zeros((H, W), bool)
+    for cx, cy, ax, ay in ((190, 150, 40, 60), (230, 280, 55, 90), (170, 400, 30, 45)):
+        fg |= ((x - cx) / ax) ** 2 + ((y - cy) / ay) ** 2 <= 1
+    fg |= rng.random((H, W)) < 0.002  # specks: the percentiles must skip them
+    d = np.where(fg, 1.8, 2.0).astype(np.float32)
+    cfg = I.PredictConfig()
+    box, _, height = (np.asarray(a) for a in I.find_patient(d, cfg))
+    got_fg = (height > cfg.fg_height) & (height < 1.0)
+    np.testing.assert_array_equal(got_fg, fg)  # the plane is exact here: the foreground is the drawn one
+    n = int(fg.sum())
+    ys, xs = np.nonzero(fg)
+    lo = lambda c: np.sort(c)[n // 100]  # noqa: E731
+    hi = lambda c: np.sort(c)[n - 1 - n // 100]  # noqa: E731
+    cx, cy = (lo(xs) + hi(xs)) / 2, (lo(ys) + hi(ys)) / 2
+    side = max(cfg.fg_box_scale * max(hi(xs) - lo(xs), hi(ys) - lo(ys)) + 1.0, 32.0)
+    np.testing.assert_allclose(box, [cx + 0.5 - side / 2, cy + 0.5 - side / 2, side], atol=1e-3)
+
+
 def test_find_patient_on_an_empty_table():
     cfg = I.PredictConfig()
     box, presence, height = (np.asarray(a) for a in I.find_patient(scene(patient=False), cfg))

@@ -77,14 +77,17 @@ def _find_patient(depth, cfg):
     n = jnp.sum(fg)
     presence = jnp.clip(n / (cfg.fg_min_fraction * H * W), 0.0, 1.0)
 
-    def extent(coord):
-        c = jnp.sort(jnp.where(fg, coord, jnp.inf).reshape(-1))
-        lo = c[jnp.clip(n // 100, 0, H * W - 1)]
-        hi = c[jnp.clip(n - 1 - n // 100, 0, H * W - 1)]
-        return lo, hi
+    def extent(counts):
+        # the (n // 100)-th and (n - 1 - n // 100)-th of the foreground's sorted pixel coordinates,
+        # from the count of foreground pixels per column (row): the k-th smallest coordinate is the
+        # first whose cumulative count exceeds k (exact, as a sort of the H * W coordinates, and
+        # linear in the pixels)
+        cum = jnp.cumsum(counts)
+        pick = lambda k: jnp.searchsorted(cum, k, side="right").astype(jnp.float32)  # noqa: E731
+        return pick(n // 100), pick(n - 1 - n // 100)
 
-    x_lo, x_hi = extent(X)
-    y_lo, y_hi = extent(Y)
+    x_lo, x_hi = extent(jnp.sum(fg, axis=0, dtype=jnp.int32))
+    y_lo, y_hi = extent(jnp.sum(fg, axis=1, dtype=jnp.int32))
     ok = n >= 16
     cx = jnp.where(ok, (x_lo + x_hi) / 2, (W - 1) / 2)
     cy = jnp.where(ok, (y_lo + y_hi) / 2, (H - 1) / 2)
