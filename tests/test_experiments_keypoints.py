@@ -5,12 +5,14 @@ writes metrics.jsonl, curves.png and checkpoints; over 80 steps on a fixed tiny 
 each loss falls."""
 
 import contextlib
+import dataclasses
 import io
 import json
 import re
 import sys
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -191,6 +193,28 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
     assert cli.main(["bundle", "--rgb", str(kp["depth"]), "--depth", str(kp["depth"]), "--fusion", str(fusion_run),
                      "--regressor", str(reg), "--out", str(tmp_path / "bad.npz")]) == 2
     assert cli.main(["bundle", "--runs", str(tmp_path / "none"), "--out", str(tmp_path / "bad.npz")]) == 2
+
+    # --from: another bundle's detectors and fusion (here v1's shipped ones) beside this regressor run
+    from patient_jax.infer.bundles import bundle_meta
+
+    mixed = tmp_path / "mixed.npz"
+    assert cli.main(["bundle", "--from", "synthetic-small-v1", "--regressor", str(reg), "--out", str(mixed)]) == 0
+    v1, m = load_pretrained("synthetic-small-v1"), load_pretrained(mixed)
+    leaves = lambda t: jax.tree_util.tree_leaves(t)  # noqa: E731
+    for part in ("rgb", "depth", "fusion"):  # float16 -> float16: exact
+        for a, b in zip(leaves(getattr(v1, part)), leaves(getattr(m, part)), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for a, b in zip(leaves(params.regressor), leaves(m.regressor), strict=True):  # the same run as `out`'s
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    want = dataclasses.replace(v1.config, **{f: getattr(params.config, f) for f in (
+        "regressor_arch", "regressor_heatmap_size", "regressor_sigma", "regressor_conf_ref", "body_model")})
+    assert m.config == want and m.config.passes == v1.config.passes  # passes: the base bundle's unless given
+    assert bundle_meta(mixed)["runs"]["regressor"] == str(reg.resolve())
+    assert bundle_meta(mixed)["detectors_from"] == "synthetic-small-v1"
+    for bad in (["--from", str(out), "--regressor", str(reg), "--runs", str(tmp_path)],  # runs and --from
+                ["--from", str(out)],  # no regressor
+                ["--from", str(tmp_path / "body.npz"), "--regressor", str(reg)]):  # not a bundle
+        assert cli.main(["bundle", *bad, "--out", str(tmp_path / "bad.npz")]) == 2, bad
 
     # the CLI on one synthetic SLP frame: its three files
     od = tmp_path / "pred"

@@ -10,6 +10,8 @@
     patient-jax isocenter ... --protocol abdomen (--empty-depth D | --calibration C)   CT isocentering
     patient-jax bundle --runs DIR | --rgb R --depth D --fusion F --regressor G, --out FILE.npz
                                                   training runs -> one predict bundle
+    patient-jax bundle --from BUNDLE --regressor G --out FILE.npz
+                                                  a bundle's detectors with another regressor run
     patient-jax quickstart [--out DIR] [--train]  render held-out scenes, predict, evaluate, REPORT.md
 
 Bad input (a missing or corrupt file, a bad value, an output that cannot be written) exits
@@ -94,7 +96,8 @@ def cmd_isocenter(a) -> int:
 
 def cmd_bundle(a) -> int:
     from patient_jax.infer.runs import bundle_folder  # at the call: only the command run loads its modules
-    path, p = bundle_folder(_writable_file(a.out), a.runs, a.rgb, a.depth, a.fusion, a.regressor, a.dtype, a.passes)
+    path, p = bundle_folder(_writable_file(a.out), a.runs, a.rgb, a.depth, a.fusion, a.regressor, a.dtype, a.passes,
+                            a.from_bundle)
     print(f"bundle: {path} ({path.stat().st_size / 1e6:.1f} MB, {a.dtype}); config {p.config}")
     return 0
 
@@ -192,7 +195,11 @@ def _add_frame_commands(sub) -> None:
         bu.add_argument(f"--{k}", help=f"the {k} run folder (overrides --runs)")
     bu.add_argument("--out", required=True, help="the bundle file to write (.npz)")
     bu.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="weight storage")
-    bu.add_argument("--passes", type=int, default=2, choices=(1, 2), help="detector passes in predict")
+    bu.add_argument("--from", dest="from_bundle", metavar="BUNDLE",
+                    help="take the detectors and the fusion score from this bundle ('synthetic-small' or a .npz); "
+                         "with --regressor only")
+    bu.add_argument("--passes", type=int, default=None, choices=(1, 2),
+                    help="detector passes in predict (default 2; with --from, the bundle's)")
     bu.set_defaults(fn=cmd_bundle)
 
 

@@ -125,6 +125,21 @@ def _read_bundle(path: Path, body) -> PredictParams:
     return PredictParams(**parts, body=body, config=cfg)
 
 
+def bundle_meta(name_or_path) -> dict:
+    """The `meta` dict a bundle was saved with (shipped weights by name, or a bundle path):
+    for `patient-jax bundle`'s, the runs each part came from."""
+    p = PRETRAINED.get(str(name_or_path), Path(name_or_path))
+    if not is_bundle(p):
+        raise ValueError(f"{name_or_path} is not a patient-jax bundle (a shipped name {sorted(PRETRAINED)} or a "
+                         f"`patient-jax bundle` file)")
+    with np.load(p, allow_pickle=False) as z:
+        try:
+            meta = json.loads(str(z["__meta__"])) if "__meta__" in z.files else {}
+        except ValueError as e:
+            raise ValueError(f"{p}: bad meta: {e}") from None
+    return meta if isinstance(meta, dict) else {}
+
+
 def is_bundle(name_or_path) -> bool:
     """Whether `name_or_path` names shipped weights (`PRETRAINED`) or is a bundle file (its
     `__format__` marker; any other file, or an unreadable one, is not)."""

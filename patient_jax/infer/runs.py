@@ -7,10 +7,13 @@ rebuilt from the run's config (`models.hrnet`, `models.regressor`).
 - `load_checkpoint(workdir, which)`, `read_run(run_dir, what, script)`: variables and config.
 - `load_keypoint_run`, `load_fusion_run`, `load_regressor`: a run's network, ready to apply.
 - `bundle_runs(rgb, depth, fusion, regressor, out)`: four runs -> one predict bundle.
+- `rebundle_regressor(base, regressor, out)`: a bundle's detectors and fusion with another
+  regressor run (the runs of the detectors need not exist any more).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import json
 import sys
@@ -23,11 +26,11 @@ import numpy as np
 import smpl
 from patient_jax import models as M
 from patient_jax.data.pipeline import pair_config, read_residuals
-from patient_jax.infer.bundles import load_bundle, save_bundle
+from patient_jax.infer.bundles import bundle_meta, load_bundle, load_pretrained, save_bundle
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.xla import jit
 
-__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs",
+__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs", "rebundle_regressor",
            "bundle_folder", "warn"]
 
 
@@ -116,6 +119,17 @@ def load_regressor(run_dir: Path):
     return rc, body, pair_config(int(rc.get("heatmap_size", 64)), clean=True), predict
 
 
+def _regressor_fields(rc_g: dict, given: bool = True) -> dict:
+    """The `PredictConfig` fields that a regressor run's config `rc_g` decides."""
+    h = int(rc_g.get("heatmap_size", 64))
+    return dict(regressor_arch=rc_g.get("arch", "resnet18" if given else PredictConfig.regressor_arch),
+                regressor_heatmap_size=h,
+                regressor_sigma=pair_config(h).sigma,  # the width the regressor trained on
+                regressor_conf_ref=read_residuals(rc_g["noise_from"])["conf_ref"]
+                if rc_g.get("noise_from") and rc_g.get("augment", True) else 0.0,
+                body_model=rc_g.get("body_model", "open"))
+
+
 def detector_runs(rgb_run, depth_run, fusion_run, regressor_rc: dict | None = None, passes: int = 2):
     """The RGB and depth detectors' and the fusion score's runs -> `(PredictConfig, (v_rgb, v_depth,
     v_fusion))`: the config of a bundle of them (with `regressor_rc`, a regressor run's config,
@@ -132,18 +146,12 @@ def detector_runs(rgb_run, depth_run, fusion_run, regressor_rc: dict | None = No
     heads = {rc.get("loss", "mse") for rc in (rc_r, rc_d)}
     if len(heads) > 1:
         raise ValueError(f"the detectors were trained with different losses {sorted(heads)}; bundle a matching pair")
-    h = int(rc_g.get("heatmap_size", 64))
     cfg = PredictConfig(input_size=int(rc_r["input_size"]), rgb_arch=rc_r["arch"], depth_arch=rc_d["arch"],
                         depth_input=rc_d.get("depth_input", "median"),
                         head="softmax" if heads == {"softmax"} else "linear", fusion_dim=int(rc_f["dim"]),
                         fusion_heads=int(rc_f["heads"]), fusion_grid=int(rc_f["grid"]),
                         fusion_hidden=int(rc_f["hidden"]),
-                        regressor_arch=rc_g.get("arch", "resnet18" if regressor_rc else PredictConfig.regressor_arch),
-                        regressor_heatmap_size=h,
-                        regressor_sigma=pair_config(h).sigma,  # the width the regressor trained on
-                        regressor_conf_ref=read_residuals(rc_g["noise_from"])["conf_ref"]
-                        if rc_g.get("noise_from") and rc_g.get("augment", True) else 0.0,
-                        body_model=rc_g.get("body_model", "open"), passes=passes)
+                        **_regressor_fields(rc_g, given=regressor_rc is not None), passes=passes)
     v_f = {k: v for k, v in v_f.items() if k == "params"} if "params" in v_f else v_f
     return cfg, (v_r, v_d, v_f)
 
@@ -163,15 +171,47 @@ def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str =
     return Path(out)
 
 
+def rebundle_regressor(base, regressor_run, out, dtype: str = "float16", passes: int | None = None) -> Path:
+    """The detectors and fusion of the bundle `base` (a shipped name or a bundle path) with the
+    last checkpoint of the regressor run `regressor_run` -> a bundle at `out`. The config's
+    regressor fields (architecture, heatmap size and width, confidence scale, body model) come
+    from the run; the rest, and `passes` unless given, from `base`. Re-saving `base`'s float16
+    weights as float16 is exact."""
+    old = load_pretrained(base)
+    rc_g, v_g = read_run(regressor_run, "regressor", "train_regressor.py")
+    fields = _regressor_fields(rc_g)
+    cfg = dataclasses.replace(old.config, **fields, passes=old.config.passes if passes is None else passes)
+    body = smpl.load(cfg.body_model)
+    params = PredictParams(rgb=old.rgb, depth=old.depth, fusion=old.fusion, regressor=v_g, body=body, config=cfg)
+    meta = bundle_meta(base)
+    runs = dict(meta.get("runs", {})) if isinstance(meta.get("runs"), dict) else {}
+    runs["regressor"] = str(Path(regressor_run).resolve())
+    save_bundle(params, out, dtype, {**meta, "runs": runs, "detectors_from": str(base)})
+    load_bundle(out, body)  # the written file checks out against the config's networks
+    return Path(out)
+
+
 def bundle_folder(out, runs=None, rgb=None, depth=None, fusion=None, regressor=None, dtype: str = "float16",
-                  passes: int = 2) -> tuple[Path, PredictParams]:
+                  passes: int | None = None, from_bundle=None) -> tuple[Path, PredictParams]:
     """`patient-jax bundle`: the four runs (each given, else `runs/<name>`) -> a bundle at `out`;
-    returns its path and what `load_bundle` reads back from it."""
+    or, with `from_bundle`, that bundle's detectors and fusion with the `regressor` run
+    (`rebundle_regressor`). Returns the path and what `load_bundle` reads back from it."""
+    if from_bundle is not None:
+        clash = [k for k, v in (("runs", runs), ("rgb", rgb), ("depth", depth), ("fusion", fusion)) if v]
+        if clash:
+            raise ValueError(f"bundle: --from takes the detectors and the fusion score from {from_bundle}; "
+                             f"--{' --'.join(clash)} cannot be given with it (only --regressor)")
+        if not regressor:
+            raise ValueError("bundle: --from needs --regressor RUN (the regressor run to put beside the bundle's "
+                             "detectors)")
+        path = rebundle_regressor(from_bundle, regressor, out, dtype, passes)
+        return path, load_bundle(path)
     given = {"rgb": rgb, "depth": depth, "fusion": fusion, "regressor": regressor}
     paths = {k: v or (str(Path(runs) / k) if runs else None) for k, v in given.items()}
     missing = [k for k, v in paths.items() if not v]
     if missing:
         raise ValueError(f"bundle: no run given for {missing}; pass --runs DIR (with rgb/, depth/, fusion/, "
                          f"regressor/) or --{' --'.join(missing)}")
-    path = bundle_runs(paths["rgb"], paths["depth"], paths["fusion"], paths["regressor"], out, dtype, passes)
+    path = bundle_runs(paths["rgb"], paths["depth"], paths["fusion"], paths["regressor"], out, dtype,
+                       2 if passes is None else passes)
     return path, load_bundle(path)
