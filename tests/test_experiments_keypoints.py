@@ -9,7 +9,6 @@ import dataclasses
 import io
 import json
 import re
-import sys
 from pathlib import Path
 
 import jax

@@ -33,7 +33,9 @@ def frames(tmp_path_factory):
     body = smpl.load("open")
     by_lab = {}
     for lab, ids in SUBJECTS.items():
-        write_slp(out, body, ids, 1, seed=SEED, lab=lab, progress=False)
+        # batch=1: one frame a subject and cover, so no padded frames are rendered (the default
+        # batch of 3 would render three for each)
+        write_slp(out, body, ids, 1, seed=SEED, lab=lab, batch=1, progress=False)
         ds = SLPDataset(out, split="all", lab=lab, subjects=ids)
         exs = [ds[i] for i in range(len(ds))]
         x = np.stack([np.concatenate([e["rgb"] / 255.0, e["depth"][..., None]], -1).astype(np.float32) for e in exs])
