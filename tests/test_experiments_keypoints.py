@@ -96,6 +96,30 @@ def fusion_run(keypoint_runs, tmp_path_factory):
     return wd
 
 
+@pytest.fixture(scope="module")
+def regressor_run(keypoint_runs, fusion_run, slp_root, tmp_path_factory):
+    """The detectors' fused errors on the validation frames (`measure_detectors`) and a smoke
+    regressor (on a small random body) trained with them as its input noise: one regressor run
+    for the bundle tests and the noise test. Returns `(run, detector_errors.npz, body.npz, runs)`."""
+    from smpl.testing import random_model
+
+    from patient_jax.evaluate.detector_errors import measure_detectors
+
+    tmp = tmp_path_factory.mktemp("regressor")
+    runs = tmp / "runs"
+    runs.mkdir()
+    for name, target in (("rgb", keypoint_runs[0]["rgb"]), ("depth", keypoint_runs[0]["depth"]),
+                         ("fusion", fusion_run)):
+        (runs / name).symlink_to(target)
+    npz = measure_detectors(runs, slp_root, tmp / "errors", subjects=[81, 82], progress=False)
+    body = smpl.save_npz(random_model(seed=5, num_vertices=400), tmp / "body.npz")
+    reg = tmp / "reg"
+    assert script("train_regressor").main(["--config", "smoke", "--workdir", str(reg), "--set", f"body_model={body}",
+                                           "--set", f"noise_from={npz}", "--set", "steps=4", "--set",
+                                           "checkpoint_every=4", "--set", "eval_every=4"]) == 0
+    return reg, npz, body, runs
+
+
 def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     keypoint_runs = keypoint_runs[0]
     mod = script("train_fusion")
@@ -160,7 +184,7 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2
 
 
-def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp_root, tmp_path):
+def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, regressor_run, slp_root, tmp_path):
     """`patient-jax bundle` of the smoke runs (and a smoke regressor on a small body), read by
     `load_pretrained(path)`, predicting a rendered frame; `patient-jax predict` writes its files."""
     import cv2
@@ -170,12 +194,7 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
     from data_synth.slp_layout import DEPTH_K as SLP_DEPTH_K
 
     kp = keypoint_runs[0]
-    from smpl.testing import random_model
-
-    body = smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path / "body.npz")
-    reg = tmp_path / "reg"
-    assert script("train_regressor").main(["--config", "smoke", "--workdir", str(reg), "--set",
-                                           f"body_model={body}"]) == 0
+    reg, _, body, _ = regressor_run
     out = tmp_path / "b.npz"
     assert cli.main(["bundle", "--rgb", str(kp["rgb"]), "--depth", str(kp["depth"]), "--fusion", str(fusion_run),
                      "--regressor", str(reg), "--out", str(out), "--passes", "1"]) == 0
@@ -209,10 +228,29 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
         "regressor_arch", "regressor_heatmap_size", "regressor_sigma", "regressor_conf_ref", "body_model")})
     assert m.config == want and m.config.passes == v1.config.passes  # passes: the base bundle's unless given
     assert bundle_meta(mixed)["runs"]["regressor"] == str(reg.resolve())
-    assert bundle_meta(mixed)["detectors_from"] == "synthetic-small-v1"
+    assert bundle_meta(mixed)["from"] == "synthetic-small-v1"
+    # --tuned: a validation sweep's choice into the config, nothing else changed
+    def sweep(name, **info):
+        (tmp_path / name).write_text(json.dumps({"info": info}))
+        return tmp_path / name
+
+    good = sweep("good.json", field="plane_below", chosen=0.45, split="validation (danaLab 81-90)")
+    tuned = tmp_path / "tuned.npz"
+    assert cli.main(["bundle", "--from", str(out), "--tuned", str(good), "--out", str(tuned)]) == 0
+    t = load_pretrained(tuned)
+    assert t.config == dataclasses.replace(params.config, plane_below=0.45)
+    for a, b in zip(leaves((params.rgb, params.depth, params.fusion, params.regressor)),
+                    leaves((t.rgb, t.depth, t.fusion, t.regressor)), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert bundle_meta(tuned)["settings"] == {"plane_below": 0.45}
+    on_test = sweep("test.json", field="plane_below", chosen=0.45, split="test (danaLab 91-102)")
+    shape = sweep("shape.json", field="input_size", chosen=64, split="validation (danaLab 81-90)")
     for bad in (["--from", str(out), "--regressor", str(reg), "--runs", str(tmp_path)],  # runs and --from
-                ["--from", str(out)],  # no regressor
-                ["--from", str(tmp_path / "body.npz"), "--regressor", str(reg)]):  # not a bundle
+                ["--from", str(tmp_path / "body.npz"), "--regressor", str(reg)],  # not a bundle
+                ["--from", str(out), "--tuned", str(tmp_path / "none.json")],  # no such sweep
+                ["--from", str(out), "--tuned", str(on_test)],  # chosen on the test split
+                ["--from", str(out), "--tuned", str(shape)],  # a field that shapes the networks
+                ["--runs", str(tmp_path), "--tuned", str(good)]):  # a sweep without the bundle it was made with
         assert cli.main(["bundle", *bad, "--out", str(tmp_path / "bad.npz")]) == 2, bad
 
     # the CLI on one synthetic SLP frame: its three files
@@ -308,13 +346,12 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, slp
 
 
 def test_measured_finder_and_detector_errors_feed_the_crop_jitter_and_the_regressor_noise(
-        keypoint_runs, fusion_run, slp_root, tmp_path):
+        keypoint_runs, fusion_run, regressor_run, slp_root, tmp_path):
     """The finder's box errors and the detectors' fused errors, measured on validation subjects
     only, become a keypoint run's crop jitter and a regressor run's input noise and confidence scale."""
     import csv
 
     from patient_jax.data.pipeline import read_jitter, read_residuals
-    from patient_jax.evaluate.detector_errors import measure_detectors
     from patient_jax.evaluate.finder import measure_finder
     from patient_jax.infer.runs import bundle_runs
     from patient_jax.infer.bundles import load_bundle
@@ -347,27 +384,16 @@ def test_measured_finder_and_detector_errors_feed_the_crop_jitter_and_the_regres
     with pytest.raises(FileNotFoundError, match="measure_finder"):
         read_jitter(tmp_path / "none.json")
 
-    # the detectors' fused errors on the validation frames, normalised by each frame's crop side
-    runs = tmp_path / "runs"
-    runs.mkdir()
-    for name, target in (("rgb", keypoint_runs[0]["rgb"]), ("depth", keypoint_runs[0]["depth"]),
-                         ("fusion", fusion_run)):
-        (runs / name).symlink_to(target)
-    npz = measure_detectors(runs, slp_root, tmp_path / "errors", subjects=[81, 82], progress=False)
+    # the detectors' fused errors on the validation frames (the regressor_run fixture measured
+    # them on subjects 81 and 82), normalised by each frame's crop side
+    reg, npz, body, runs = regressor_run
     z = np.load(npz)
     side = np.maximum(1.2 * (z["joints"].max(1) - z["joints"].min(1)).max(-1), 16.0)
     np.testing.assert_allclose(z["error"], (z["keypoints"] - z["joints"]) / side[:, None, None], rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(float(z["conf_ref"]), np.percentile(z["confidence"], 90), rtol=1e-6)
     res = read_residuals(npz)
     assert res["error"].shape == (12, 14, 2)
-    # a regressor trained on them; its bundle draws predict's heatmaps with the same confidence scale
-    from smpl.testing import random_model
-
-    body = smpl.save_npz(random_model(seed=5, num_vertices=400), tmp_path / "body.npz")
-    reg = tmp_path / "reg"
-    assert script("train_regressor").main(["--config", "smoke", "--workdir", str(reg), "--set", f"body_model={body}",
-                                           "--set", f"noise_from={npz}", "--set", "steps=4", "--set",
-                                           "checkpoint_every=4", "--set", "eval_every=4"]) == 0
+    # the regressor trained on them: its bundle draws predict's heatmaps with the same confidence scale
     out = bundle_runs(runs / "rgb", runs / "depth", runs / "fusion", reg, tmp_path / "b.npz")
     cfg = load_bundle(out, smpl.load(body)).config
     assert cfg.regressor_conf_ref == pytest.approx(float(z["conf_ref"]), rel=1e-6)

@@ -89,9 +89,17 @@ def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and
     tunes = [s for s in steps if s.name.startswith("shipped_tune_")]
     assert tunes and all(names.index(s.name) > names.index("shipped_bundle") for s in tunes)
     assert all(s.argv[s.argv.index("--data") + 1] == slp and "--subjects" not in s.argv for s in tunes)  # 81-90
+    # their choices go into the bundle that ships, and the final figures are that bundle's
+    tuned = steps[names.index("shipped_tuned")]
+    assert names.index("shipped_tuned") > max(names.index(s.name) for s in tunes)
+    sweeps = list(tuned.argv[tuned.argv.index("--tuned") + 1:tuned.argv.index("--out")])
+    assert sweeps == [str(Path(s.argv[s.argv.index("--out") + 1]) / "sweep.json") for s in tunes]
+    assert tuned.argv[tuned.argv.index("--from") + 1] == b.argv[b.argv.index("--out") + 1]
+    shipped = tuned.argv[tuned.argv.index("--out") + 1]
     # the final figures last, once each: the danaLab test split, simLab and the held-out domain
     evals = [s for s in steps if s.name.startswith("shipped_eval_")]
     assert steps[-len(evals):] == evals and len(evals) == 3
+    assert all(s.argv[s.argv.index("--weights") + 1] == shipped for s in evals)
     assert {s.argv[s.argv.index("--lab") + 1] for s in evals} == {"danaLab", "simLab", "heldoutLab"}
 
 

@@ -10,8 +10,8 @@
     patient-jax isocenter ... --protocol abdomen (--empty-depth D | --calibration C)   CT isocentering
     patient-jax bundle --runs DIR | --rgb R --depth D --fusion F --regressor G, --out FILE.npz
                                                   training runs -> one predict bundle
-    patient-jax bundle --from BUNDLE --regressor G --out FILE.npz
-                                                  a bundle's detectors with another regressor run
+    patient-jax bundle --from BUNDLE [--regressor G] [--tuned SWEEP.json ...] --out FILE.npz
+                                                  a bundle's detectors with another regressor run or settings
     patient-jax quickstart [--out DIR] [--train]  render held-out scenes, predict, evaluate, REPORT.md
 
 Bad input (a missing or corrupt file, a bad value, an output that cannot be written) exits
@@ -95,9 +95,12 @@ def cmd_isocenter(a) -> int:
 
 
 def cmd_bundle(a) -> int:
-    from patient_jax.infer.runs import bundle_folder  # at the call: only the command run loads its modules
+    from patient_jax.evaluate.tuning import read_choice  # at the call: only the command run loads its modules
+    from patient_jax.infer.runs import bundle_folder
+
+    settings = dict(read_choice(s) for s in a.tuned or ())
     path, p = bundle_folder(_writable_file(a.out), a.runs, a.rgb, a.depth, a.fusion, a.regressor, a.dtype, a.passes,
-                            a.from_bundle)
+                            a.from_bundle, settings)
     print(f"bundle: {path} ({path.stat().st_size / 1e6:.1f} MB, {a.dtype}); config {p.config}")
     return 0
 
@@ -197,7 +200,9 @@ def _add_frame_commands(sub) -> None:
     bu.add_argument("--dtype", default="float16", choices=("float16", "float32"), help="weight storage")
     bu.add_argument("--from", dest="from_bundle", metavar="BUNDLE",
                     help="take the detectors and the fusion score from this bundle ('synthetic-small' or a .npz); "
-                         "with --regressor only")
+                         "with --regressor, --tuned or --passes only")
+    bu.add_argument("--tuned", nargs="+", metavar="SWEEP", help="with --from: set each tune_predict.py sweep.json's "
+                    "chosen value (made on the validation split) in the bundle's config")
     bu.add_argument("--passes", type=int, default=None, choices=(1, 2),
                     help="detector passes in predict (default 2; with --from, the bundle's)")
     bu.set_defaults(fn=cmd_bundle)

@@ -104,10 +104,16 @@ def _shipped_data_steps(out: Path) -> list[Step]:
              "the held-out domain (heldoutLab, outside the training ranges): 126 frames", 2)]
 
 
+TUNED = (("plane_below", "0.1,0.2,0.3,0.5"), ("passes", "1,2"))  # predict's settings swept on validation
+SHIPPED_FILE = "synthetic-small-tuned.npz"  # the plan's last bundle: copied into the package as synthetic-small.npz
+
+
 def plan_shipped(out: Path) -> list[Step]:
     """The shipped weights (`patient_jax/pretrained/synthetic-small.npz`): the `shipped`
     configs of the detectors, the fusion score and the small regressor on the randomised
-    training domain, then `patient-jax bundle` of the four runs (copied into the package by hand)."""
+    training domain, `patient-jax bundle` of the four runs, predict's settings swept on the
+    validation split and set in the bundle (`SHIPPED_FILE`, copied into the package by hand as
+    synthetic-small.npz), then the final figures with it."""
     _, runs, _, train = _helpers(out)
     slp = out / "slp_shipped"
 
@@ -142,9 +148,13 @@ def plan_shipped(out: Path) -> list[Step]:
                                           str(sh / "synthetic-small.npz"), "--data", str(slp), "--field", field,
                                           "--values", values, "--no-progress"),
                f"predict's {field} re-decided with these weights on the validation split", 8)
-          for field, values in (("plane_below", "0.1,0.2,0.3,0.5"), ("passes", "1,2"))],
+          for field, values in TUNED],
+        Step("shipped_tuned", ("-m", "patient_jax.app.cli", "bundle", "--from", str(sh / "synthetic-small.npz"),
+                               "--tuned", *[str(out / "tune" / field / "sweep.json") for field, _ in TUNED],
+                               "--out", str(sh / SHIPPED_FILE)),
+             "the bundle with the validation sweeps' choices in its config (the file that ships)", 1),
         *[Step(f"shipped_eval_{lab}", ("-m", "patient_jax.app.cli", "quickstart", "--weights",
-                                        str(sh / "synthetic-small.npz"), "--data", str(slp), "--lab", lab,
+                                        str(sh / SHIPPED_FILE), "--data", str(slp), "--lab", lab,
                                         "--subjects", subjects, "--no-refine", "--out", str(out / "card" / lab)),
                f"the final figures on {what} (evaluated once; predict alone, no refine)", 3)
           for lab, subjects, what in (("danaLab", "91-102", "the danaLab test split"),

@@ -25,7 +25,7 @@ from patient_jax.infer.batching import predict_all
 from patient_jax.infer.bundles import load_pretrained
 from patient_jax.infer.types import PredictConfig, PredictParams
 
-__all__ = ["run_sweep", "sweep", "validation_subjects", "validation_frames", "choose"]
+__all__ = ["run_sweep", "sweep", "validation_subjects", "validation_frames", "choose", "read_choice"]
 
 
 def validation_subjects(subjects, what: str) -> list[int]:
@@ -55,6 +55,24 @@ def choose(err: dict, current, tie: float):
     """`(lowest, chosen)` of `{value: error}`: the lowest, but `current` is kept when within `tie` of it."""
     best = min(err, key=err.get)
     return best, (current if current in err and err[current] <= err[best] + tie else best)
+
+
+def read_choice(path) -> tuple[str, float]:
+    """A `run_sweep` `sweep.json` -> `(field, chosen value)`; a clear error for a missing file,
+    one that is not a sweep, or a sweep that was not made on the validation split."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"sweep file not found: {path} (experiments/tune_predict.py writes OUT/sweep.json)")
+    try:
+        info = json.loads(path.read_text())["info"]
+        field, chosen, split = info["field"], info["chosen"], str(info["split"])
+    except (ValueError, KeyError, TypeError) as e:  # json.JSONDecodeError is a ValueError
+        raise ValueError(f"{path} is not a tune_predict sweep.json (info.field, info.chosen, info.split): {e}") from None
+    if not split.startswith("validation"):
+        raise ValueError(f"{path}: the sweep was made on {split!r}; only the validation split decides a setting")
+    if field not in {f.name for f in dataclasses.fields(PredictConfig)}:
+        raise ValueError(f"{path}: {field!r} is not a PredictConfig field")
+    return field, chosen
 
 
 def sweep(params, rows, field: str, values, batch: int = 8, progress: bool = True) -> list[dict]:

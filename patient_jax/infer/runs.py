@@ -7,8 +7,8 @@ rebuilt from the run's config (`models.hrnet`, `models.regressor`).
 - `load_checkpoint(workdir, which)`, `read_run(run_dir, what, script)`: variables and config.
 - `load_keypoint_run`, `load_fusion_run`, `load_regressor`: a run's network, ready to apply.
 - `bundle_runs(rgb, depth, fusion, regressor, out)`: four runs -> one predict bundle.
-- `rebundle_regressor(base, regressor, out)`: a bundle's detectors and fusion with another
-  regressor run (the runs of the detectors need not exist any more).
+- `rebundle(base, out, regressor, settings)`: a bundle's detectors and fusion with another
+  regressor run, or other `predict` settings (the detectors' runs need not exist any more).
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from patient_jax.infer.bundles import bundle_meta, load_bundle, load_pretrained,
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.xla import jit
 
-__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs", "rebundle_regressor",
+__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs", "rebundle", "SETTINGS",
            "bundle_folder", "warn"]
 
 
@@ -171,41 +171,67 @@ def bundle_runs(rgb_run, depth_run, fusion_run, regressor_run, out, dtype: str =
     return Path(out)
 
 
-def rebundle_regressor(base, regressor_run, out, dtype: str = "float16", passes: int | None = None) -> Path:
-    """The detectors and fusion of the bundle `base` (a shipped name or a bundle path) with the
-    last checkpoint of the regressor run `regressor_run` -> a bundle at `out`. The config's
-    regressor fields (architecture, heatmap size and width, confidence scale, body model) come
-    from the run; the rest, and `passes` unless given, from `base`. Re-saving `base`'s float16
-    weights as float16 is exact."""
+SETTINGS = ("passes", "plane_below", "plane_stride", "fg_height", "fg_box_scale", "fg_min_fraction", "crop_padding",
+            "regressor_padding", "depth_window")  # the PredictConfig fields a bundle may change: not the networks'
+
+
+def rebundle(base, out, regressor_run=None, settings: dict | None = None, dtype: str = "float16") -> Path:
+    """The bundle `base` (a shipped name or a bundle path) -> a bundle at `out` with the last
+    checkpoint of the regressor run `regressor_run` in place of its regressor (the config's
+    regressor fields, architecture, heatmap size and width, confidence scale and body model,
+    from the run), and/or `settings` (`SETTINGS` fields, e.g. the validation sweeps' choices)
+    in its config. The detectors and the fusion score are `base`'s; re-saving float16 weights
+    as float16 is exact. `meta` keeps `base`'s runs and adds what changed."""
     old = load_pretrained(base)
-    rc_g, v_g = read_run(regressor_run, "regressor", "train_regressor.py")
-    fields = _regressor_fields(rc_g)
-    cfg = dataclasses.replace(old.config, **fields, passes=old.config.passes if passes is None else passes)
-    body = smpl.load(cfg.body_model)
-    params = PredictParams(rgb=old.rgb, depth=old.depth, fusion=old.fusion, regressor=v_g, body=body, config=cfg)
+    settings = dict(settings or {})
+    bad = sorted(set(settings) - set(SETTINGS))
+    if bad:
+        raise ValueError(f"rebundle: {bad} cannot be changed in a bundle (they shape its networks); settable: "
+                         f"{list(SETTINGS)}")
+    fields = {}
+    for k, v in settings.items():
+        kind = type(getattr(old.config, k))
+        if kind is int and float(v) != int(v):
+            raise ValueError(f"rebundle: {k} takes a whole number, got {v!r}")
+        fields[k] = kind(v)
+    if "passes" in fields and fields["passes"] not in (1, 2):
+        raise ValueError(f"rebundle: passes must be 1 or 2, got {fields['passes']}")
     meta = bundle_meta(base)
     runs = dict(meta.get("runs", {})) if isinstance(meta.get("runs"), dict) else {}
-    runs["regressor"] = str(Path(regressor_run).resolve())
-    save_bundle(params, out, dtype, {**meta, "runs": runs, "detectors_from": str(base)})
+    regressor, body = old.regressor, old.body
+    if regressor_run is not None:
+        rc_g, regressor = read_run(regressor_run, "regressor", "train_regressor.py")
+        fields.update(_regressor_fields(rc_g))
+        runs["regressor"] = str(Path(regressor_run).resolve())
+    cfg = dataclasses.replace(old.config, **fields)
+    if cfg.body_model != old.config.body_model:
+        body = smpl.load(cfg.body_model)
+    params = PredictParams(rgb=old.rgb, depth=old.depth, fusion=old.fusion, regressor=regressor, body=body, config=cfg)
+    changed = {k: v for k, v in settings.items()}
+    save_bundle(params, out, dtype, {**meta, "runs": runs, "from": str(base),
+                                     "settings": {**meta.get("settings", {}), **changed}})
     load_bundle(out, body)  # the written file checks out against the config's networks
     return Path(out)
 
 
 def bundle_folder(out, runs=None, rgb=None, depth=None, fusion=None, regressor=None, dtype: str = "float16",
-                  passes: int | None = None, from_bundle=None) -> tuple[Path, PredictParams]:
+                  passes: int | None = None, from_bundle=None, settings: dict | None = None
+                  ) -> tuple[Path, PredictParams]:
     """`patient-jax bundle`: the four runs (each given, else `runs/<name>`) -> a bundle at `out`;
-    or, with `from_bundle`, that bundle's detectors and fusion with the `regressor` run
-    (`rebundle_regressor`). Returns the path and what `load_bundle` reads back from it."""
+    or, with `from_bundle`, that bundle's detectors and fusion, with the `regressor` run if given
+    and `settings` (`rebundle`). Returns the path and what `load_bundle` reads back from it."""
+    settings = dict(settings or {})
+    if passes is not None:
+        settings["passes"] = passes
     if from_bundle is not None:
         clash = [k for k, v in (("runs", runs), ("rgb", rgb), ("depth", depth), ("fusion", fusion)) if v]
         if clash:
             raise ValueError(f"bundle: --from takes the detectors and the fusion score from {from_bundle}; "
-                             f"--{' --'.join(clash)} cannot be given with it (only --regressor)")
-        if not regressor:
-            raise ValueError("bundle: --from needs --regressor RUN (the regressor run to put beside the bundle's "
-                             "detectors)")
-        path = rebundle_regressor(from_bundle, regressor, out, dtype, passes)
+                             f"--{' --'.join(clash)} cannot be given with it (only --regressor, --tuned, --passes)")
+        path = rebundle(from_bundle, out, regressor, settings, dtype)
         return path, load_bundle(path)
+    if set(settings) - {"passes"}:
+        raise ValueError("bundle: --tuned needs --from BUNDLE (the sweeps were made with a bundle's weights)")
     given = {"rgb": rgb, "depth": depth, "fusion": fusion, "regressor": regressor}
     paths = {k: v or (str(Path(runs) / k) if runs else None) for k, v in given.items()}
     missing = [k for k, v in paths.items() if not v]
@@ -213,5 +239,5 @@ def bundle_folder(out, runs=None, rgb=None, depth=None, fusion=None, regressor=N
         raise ValueError(f"bundle: no run given for {missing}; pass --runs DIR (with rgb/, depth/, fusion/, "
                          f"regressor/) or --{' --'.join(missing)}")
     path = bundle_runs(paths["rgb"], paths["depth"], paths["fusion"], paths["regressor"], out, dtype,
-                       2 if passes is None else passes)
+                       int(settings.get("passes", 2)))
     return path, load_bundle(path)
