@@ -89,13 +89,18 @@ def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and
     tunes = [s for s in steps if s.name.startswith("shipped_tune_")]
     assert tunes and all(names.index(s.name) > names.index("shipped_bundle") for s in tunes)
     assert all(s.argv[s.argv.index("--data") + 1] == slp and "--subjects" not in s.argv for s in tunes)  # 81-90
-    # their choices go into the bundle that ships, and the final figures are that bundle's
-    tuned = steps[names.index("shipped_tuned")]
-    assert names.index("shipped_tuned") > max(names.index(s.name) for s in tunes)
-    sweeps = list(tuned.argv[tuned.argv.index("--tuned") + 1:tuned.argv.index("--out")])
-    assert sweeps == [str(Path(s.argv[s.argv.index("--out") + 1]) / "sweep.json") for s in tunes]
-    assert tuned.argv[tuned.argv.index("--from") + 1] == b.argv[b.argv.index("--out") + 1]
-    shipped = tuned.argv[tuned.argv.index("--out") + 1]
+    # one after the other: each sweep runs with the bundle that holds the choices before it, and
+    # its choice goes into the next bundle; the last one ships, and the final figures are its
+    weights = b.argv[b.argv.index("--out") + 1]
+    for t in tunes:
+        field = t.argv[t.argv.index("--field") + 1]
+        tuned = steps[names.index(f"shipped_tuned_{field}")]
+        assert names.index(tuned.name) == names.index(t.name) + 1
+        assert t.argv[t.argv.index("--weights") + 1] == weights == tuned.argv[tuned.argv.index("--from") + 1]
+        assert tuned.argv[tuned.argv.index("--tuned") + 1] == str(Path(t.argv[t.argv.index("--out") + 1]) / "sweep.json")
+        weights = tuned.argv[tuned.argv.index("--out") + 1]
+    shipped = weights
+    assert Path(shipped).name == rp.SHIPPED_FILE
     # the final figures last, once each: the danaLab test split, simLab and the held-out domain
     evals = [s for s in steps if s.name.startswith("shipped_eval_")]
     assert steps[-len(evals):] == evals and len(evals) == 3

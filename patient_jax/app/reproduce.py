@@ -104,8 +104,28 @@ def _shipped_data_steps(out: Path) -> list[Step]:
              "the held-out domain (heldoutLab, outside the training ranges): 126 frames", 2)]
 
 
-TUNED = (("plane_below", "0.1,0.2,0.3,0.5"), ("passes", "1,2"))  # predict's settings swept on validation
+# predict's settings swept on the validation split, one after the other: each sweep runs with the
+# bundle that holds the choices before it (coordinate descent), and its choice goes into the next bundle
+TUNED = (("passes", "1,2"), ("plane_below", "0.1,0.2,0.3,0.5"))
 SHIPPED_FILE = "synthetic-small-tuned.npz"  # the plan's last bundle: copied into the package as synthetic-small.npz
+
+
+def _tune_steps(out: Path, sh: Path, slp: Path) -> list[Step]:
+    steps, weights = [], sh / "synthetic-small.npz"
+    for i, (field, values) in enumerate(TUNED):
+        tuned = sh / (SHIPPED_FILE if i == len(TUNED) - 1 else f"synthetic-small-{field}.npz")
+        steps += [Step(f"shipped_tune_{field}", ("experiments/tune_predict.py", "--out", str(out / "tune" / field),
+                                                 "--weights", str(weights), "--data", str(slp), "--field", field,
+                                                 "--values", values, "--no-progress"),
+                       f"predict's {field} re-decided on the validation split, with "
+                       + ("these weights" if i == 0 else "the choices before it in the bundle"), 8),
+                  Step(f"shipped_tuned_{field}", ("-m", "patient_jax.app.cli", "bundle", "--from", str(weights),
+                                                  "--tuned", str(out / "tune" / field / "sweep.json"), "--out",
+                                                  str(tuned)),
+                       f"the bundle with {field}'s choice in its config"
+                       + (" (the file that ships)" if tuned.name == SHIPPED_FILE else ""), 1)]
+        weights = tuned
+    return steps
 
 
 def plan_shipped(out: Path) -> list[Step]:
@@ -144,15 +164,7 @@ def plan_shipped(out: Path) -> list[Step]:
              "shipped mesh regressor (half-width ResNet-18, 332,800 pairs, the measured noise)", 85),
         Step("shipped_bundle", ("-m", "patient_jax.app.cli", "bundle", "--runs", str(sh), "--out",
                                 str(sh / "synthetic-small.npz")), "the four runs as one float16 bundle", 1),
-        *[Step(f"shipped_tune_{field}", ("experiments/tune_predict.py", "--out", str(out / "tune" / field), "--weights",
-                                          str(sh / "synthetic-small.npz"), "--data", str(slp), "--field", field,
-                                          "--values", values, "--no-progress"),
-               f"predict's {field} re-decided with these weights on the validation split", 8)
-          for field, values in TUNED],
-        Step("shipped_tuned", ("-m", "patient_jax.app.cli", "bundle", "--from", str(sh / "synthetic-small.npz"),
-                               "--tuned", *[str(out / "tune" / field / "sweep.json") for field, _ in TUNED],
-                               "--out", str(sh / SHIPPED_FILE)),
-             "the bundle with the validation sweeps' choices in its config (the file that ships)", 1),
+        *_tune_steps(out, sh, slp),
         *[Step(f"shipped_eval_{lab}", ("-m", "patient_jax.app.cli", "quickstart", "--weights",
                                         str(sh / SHIPPED_FILE), "--data", str(slp), "--lab", lab,
                                         "--subjects", subjects, "--no-refine", "--out", str(out / "card" / lab)),
