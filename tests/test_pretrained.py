@@ -16,11 +16,12 @@ from patient_jax.infer import pipeline
 SUBJECTS = {"danaLab": [95, 96, 97, 98], "heldoutLab": [1, 2, 3, 4]}
 SEED = 7
 BATCH = 12  # a lab's 4 subjects x 3 covers: one predict call, one compile for both labs
-# Floors from the v2 weights on these 12 + 12 frames, with a margin for so few frames: measured
-# danaLab PCK@0.3 (14 joints) 0.875, 2D MPJPE 14.0 px, PA-MPJPE 56.8 mm; heldoutLab 1.0, 6.4 px,
-# 46.2 mm (on the full test sets, MODEL_CARD.md: 96.2% / 10.9 px / 58.4 mm and 95.3% / 10.6 px / 55.7 mm)
-FLOORS = {"danaLab": {"pck": 0.80, "mpjpe_px": 18.0, "pa_mm": 70.0},
-          "heldoutLab": {"pck": 0.85, "mpjpe_px": 12.0, "pa_mm": 65.0}}
+# Floors from the v2 weights (one detector pass, the full-epoch regressor) on these 12 + 12
+# frames, with a margin for so few frames: measured danaLab PCK@0.3 (14 joints) 0.899, 2D MPJPE
+# 12.0 px, PA-MPJPE 56.3 mm; heldoutLab 0.988, 8.4 px, 42.8 mm (on the full test sets,
+# MODEL_CARD.md: 96.2% / 10.6 px / 57.5 mm and 92.2% / 12.7 px / 60.5 mm)
+FLOORS = {"danaLab": {"pck": 0.85, "mpjpe_px": 16.0, "pa_mm": 70.0},
+          "heldoutLab": {"pck": 0.90, "mpjpe_px": 12.0, "pa_mm": 60.0}}
 
 
 @pytest.fixture(scope="module")
@@ -57,6 +58,7 @@ def test_the_shipped_file_is_small_and_complete(shipped):
     # v2: the depth branch reads the height above the fitted table, the regressor the fused confidences
     assert shipped.config.depth_input == "table"
     assert shipped.config.regressor_conf_ref > 0
+    assert shipped.config.passes == 1  # chosen on the validation split (MODEL_CARD.md)
 
 
 def _procrustes_mpjpe(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
@@ -97,7 +99,7 @@ def test_shipped_weights_on_fresh_frames(frames, shipped, lab):
     assert float(pa.mean()) <= floor["pa_mm"], (lab, pa)
     hips = lambda a: (a[:, 2] + a[:, 3]) / 2  # noqa: E731
     d = np.linalg.norm(hips(np.asarray(p.keypoints3d)) - hips(kp3), axis=-1)
-    assert np.all(d < 0.25), (lab, d)  # measured: at most 0.18 m on danaLab's 12 frames, 0.07 m on heldoutLab's
+    assert np.all(d < 0.25), (lab, d)  # measured: at most 0.16 m on danaLab's 12 frames, 0.09 m on heldoutLab's
     # and its projection lands on the fused keypoints
     proj = np.einsum("bij,bkj->bki", K, np.asarray(p.keypoints3d))
     proj = proj[..., :2] / proj[..., 2:]
