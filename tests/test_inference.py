@@ -277,6 +277,28 @@ def test_a_bundle_part_as_a_training_init(tiny, tmp_path):
     assert set(load_init(tmp_path / "plain.npz")["params"]["a"]) == {"kernel"}  # a plain file reads as before
 
 
+def test_rebundle_sets_predict_settings_and_refuses_bad_ones(tiny, tmp_path):
+    """`infer.runs.rebundle` with settings only: the config changes in those fields, every
+    weight stays; a network-shaping field, a non-number, NaN and a fractional count are refused."""
+    import dataclasses
+
+    from patient_jax.infer.runs import rebundle
+
+    base = I.save_bundle(tiny, tmp_path / "b.npz")
+    back = I.load_bundle(base, tiny.body)
+    out = rebundle(base, tmp_path / "s.npz", settings={"plane_below": 0.4, "passes": 1})
+    got = I.load_bundle(out, tiny.body)
+    assert got.config == dataclasses.replace(back.config, plane_below=0.4, passes=1)
+    for a, b in zip(jax.tree_util.tree_leaves((back.rgb, back.regressor)), jax.tree_util.tree_leaves((got.rgb, got.regressor)),
+                    strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for bad, msg in (({"input_size": 64}, "shape its networks"), ({"plane_below": "x"}, "finite number"),
+                     ({"plane_below": float("nan")}, "finite number"), ({"passes": 1.5}, "whole number"),
+                     ({"passes": 3}, "1 or 2")):
+        with pytest.raises(ValueError, match=msg):
+            rebundle(base, tmp_path / "bad.npz", settings=bad)
+
+
 def test_the_first_shipped_weights_stay_readable():
     """v1 (`synthetic-small-v1`, v2's starting point) is a bundle of the crop-median depth input."""
     v1 = I.load_pretrained("synthetic-small-v1")

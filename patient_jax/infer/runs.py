@@ -191,6 +191,8 @@ def rebundle(base, out, regressor_run=None, settings: dict | None = None, dtype:
     fields = {}
     for k, v in settings.items():
         kind = type(getattr(old.config, k))
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not np.isfinite(v):
+            raise ValueError(f"rebundle: {k} must be a finite number, got {v!r}")
         if kind is int and float(v) != int(v):
             raise ValueError(f"rebundle: {k} takes a whole number, got {v!r}")
         fields[k] = kind(v)
@@ -207,9 +209,8 @@ def rebundle(base, out, regressor_run=None, settings: dict | None = None, dtype:
     if cfg.body_model != old.config.body_model:
         body = smpl.load(cfg.body_model)
     params = PredictParams(rgb=old.rgb, depth=old.depth, fusion=old.fusion, regressor=regressor, body=body, config=cfg)
-    changed = {k: v for k, v in settings.items()}
     save_bundle(params, out, dtype, {**meta, "runs": runs, "from": str(base),
-                                     "settings": {**meta.get("settings", {}), **changed}})
+                                     "settings": {**meta.get("settings", {}), **{k: fields[k] for k in settings}}})
     load_bundle(out, body)  # the written file checks out against the config's networks
     return Path(out)
 
