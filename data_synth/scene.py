@@ -53,7 +53,7 @@ from data_synth.poses import sample_pose
 from data_synth.rng import Draws
 from smpl.rotations import axis_angle_to_matrix
 
-__all__ = ["COVERS", "COVERAGE", "MATERIALS", "LAB_CONFIGS", "RIG_KEYS", "SceneConfig", "lab_config", "bed_of", "sample_subject", "sample_scene", "sample_scenes",
+__all__ = ["COVERS", "COVERAGE", "MATERIALS", "surface_labels", "LAB_CONFIGS", "RIG_KEYS", "SceneConfig", "lab_config", "bed_of", "sample_subject", "sample_scene", "sample_scenes",
            "render_scene", "render_scenes", "empty_table", "scene_geometry", "body_materials", "plane_homography"]
 
 COVERS = slp_layout.COVERS  # defined once, with the SLP layout
@@ -62,6 +62,17 @@ MATERIALS = ("none", "floor", "wall", "frame", "mattress", "pillow", "cover", "s
              "mask")
 _M = {n: i for i, n in enumerate(MATERIALS)}
 _J = {n: i for i, n in enumerate(smpl.SMPL_JOINT_NAMES)}
+
+_BODY_MATERIALS = np.array([_M[n] for n in ("skin", "gown", "pants", "hair", "mask")])
+
+
+def surface_labels(material: jax.Array) -> jax.Array:
+    """`material [...]` (indices into MATERIALS) -> `[...]` uint8 indices into
+    `slp_layout.SURFACES`: 1 the patient (skin, clothes, hair, mask), 2 a cover, 0 the rest."""
+    m = jnp.asarray(material)
+    body = jnp.isin(m, jnp.asarray(_BODY_MATERIALS))
+    return jnp.where(body, 1, jnp.where(m == _M["cover"], 2, 0)).astype(jnp.uint8)
+
 
 FRAME_END = 0.025  # the bed frame's half length beyond the mattress's, metres
 
@@ -706,7 +717,6 @@ def _pattern(p, kind, period, angle):
     return jnp.where(kind == 0, 0.0, jnp.where(kind == 1, st1, st1 * st2 + (1 - st1) * (1 - st2)))
 
 
-_BODY_MATERIALS = np.array([_M[n] for n in ("skin", "gown", "pants", "hair", "mask")])
 
 
 def _albedo(v, scene, cover):

@@ -4,6 +4,8 @@
         RGB/{cover}/image_{frame:06d}.png      576 x 1024 (W x H) colour
         depth/{cover}/image_{frame:06d}.png    424 x 512 visualisation (8-bit)
         depthRaw/{cover}/{frame:06d}.npy       424 x 512 uint16 depth, millimetres
+        surface/{cover}/{frame:06d}.png        424 x 512 uint8: what each depth pixel sees (ours;
+                                               `slp_layout.SURFACES`: 0 other, 1 body, 2 cover)
         joints_gt_RGB.mat                      joints_gt [3, 14, M]: x, y (1-based px), visible flag
         joints_gt_depth.mat                    the same in the depth image (ours; SLP derives
                                                depth joints from RGB through the homographies)
@@ -131,7 +133,7 @@ def _render_covers(sdir: Path, model, cfg, scenes, k_render, frames: int, batch:
     returns the first cover's labels per frame (the pose is the same under every cover)."""
     labels = []
     for cover, cname in enumerate(COVERS):
-        for d in ("RGB", "depth", "depthRaw"):
+        for d in ("RGB", "depth", "depthRaw", "surface"):
             (sdir / d / cname).mkdir(parents=True, exist_ok=True)
         for b0 in range(0, frames, batch):
             idx = np.arange(b0, min(frames, b0 + batch))
@@ -149,6 +151,8 @@ def _render_covers(sdir: Path, model, cfg, scenes, k_render, frames: int, batch:
                 pending.append(pool.submit(cv2.imwrite, str(sdir / "depth" / cname / f"image_{fno:06d}.png"),
                                            depth_to_png(r["depth_mm"][n])))
                 np.save(sdir / "depthRaw" / cname / f"{fno:06d}.npy", r["depth_mm"][n])
+                pending.append(pool.submit(cv2.imwrite, str(sdir / "surface" / cname / f"{fno:06d}.png"),
+                                           np.asarray(S.surface_labels(r["material"][n]))))
                 if cover == 0:
                     labels.append({k: r[k][n] for k in ("kp_rgb", "kp_depth", "occluded", "keypoints3d")})
             bar.update(len(idx))

@@ -24,7 +24,8 @@ import numpy as np
 from smpl.model import SLP_KEYPOINT_NAMES
 
 __all__ = ["COVERS", "KEYPOINT_NAMES", "DEPTH_K", "DEPTH_FOCAL", "DEPTH_PRINCIPAL", "DEPTH_SIZE", "SPLITS", "LABS",
-           "split_subjects", "parse_subjects", "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS"]
+           "split_subjects", "parse_subjects", "subject_dir", "empty_depth_path", "table_to_camera", "frame_truth", "PER_SUBJECT_EXTRAS",
+           "SURFACES", "surface_path"]
 
 COVERS = ("uncover", "cover1", "cover2")
 KEYPOINT_NAMES = SLP_KEYPOINT_NAMES
@@ -39,6 +40,9 @@ DEPTH_SIZE = (424, 512)  # (W, H)
 # 91-102 test (the final figures only); simLab and heldoutLab are test only
 SPLITS = {("danaLab", "train"): range(1, 81), ("danaLab", "val"): range(81, 91), ("danaLab", "test"): range(91, 103),
           ("simLab", "test"): range(1, 8), ("heldoutLab", "test"): range(1, 8)}
+# what each depth pixel sees (`surface/{cover}/{frame:06d}.png`, uint8 indices into SURFACES): the
+# patient directly (skin, clothes, hair, a mask), a cover, or anything else (mattress, pillow, bed, room)
+SURFACES = ("other", "body", "cover")
 # synth.npz entries that are per subject, not per frame
 PER_SUBJECT_EXTRAS = ("betas", "depth_K", "rgb_K", "depth_R", "depth_t", "rgb_R", "rgb_t", "table_pose_depth")
 
@@ -85,6 +89,11 @@ def subject_dir(root, lab: str, subject: int) -> Path:
 def empty_depth_path(root, lab: str, subject: int) -> Path:
     """A rig's empty-table depth frame (`write_slp(..., empty=True)`), millimetres."""
     return subject_dir(root, lab, subject) / "depthRaw" / "empty" / f"{1:06d}.npy"
+
+
+def surface_path(root, lab: str, subject: int, cover: str, frame: int) -> Path:
+    """A frame's per-pixel surface labels (`SURFACES`; ours, written by `write_slp`): uint8 PNG."""
+    return subject_dir(root, lab, subject) / "surface" / cover / f"{int(frame):06d}.png"
 
 
 def table_to_camera(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -65,7 +65,8 @@ def cmd_synth_pairs(a) -> int:
 
 def cmd_synth_slp(a) -> int:
     from patient_jax.app.demo import synth_slp  # at the call: only the command run loads its modules
-    synth_slp(a.model, _writable_dir(a.out), a.subjects, a.frames, a.lab, a.seed, a.sheet_subjects, a.scenes)
+    synth_slp(a.model, _writable_dir(a.out), a.subjects, a.frames, a.lab, a.seed, a.sheet_subjects, a.scenes,
+              a.batch, a.empty)
     return 0
 
 
@@ -162,6 +163,8 @@ def _add_body_and_synthetic(sub) -> None:
     sl.add_argument("--lab", default="danaLab", choices=LABS)
     sl.add_argument("--seed", type=int, default=0)
     sl.add_argument("--sheet-subjects", type=int, default=4, help="rows of the contact sheet")
+    sl.add_argument("--batch", type=int, default=3, help="frames rendered at once (the noise keys follow it)")
+    sl.add_argument("--empty", action="store_true", help="also an empty-table frame per subject (calibration)")
     sl.add_argument("--scenes", default="lab", choices=("lab", "random"),
                     help="lab: the lab's fixed scenes; random: the randomised training domain")
     sl.set_defaults(fn=cmd_synth_slp)

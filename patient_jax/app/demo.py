@@ -123,11 +123,13 @@ def pair_grid(spec: str, out, n: int = 16, size: int = 192, seed: int = 0) -> Pa
 
 
 def synth_slp(spec: str, out, subjects="2", frames: int = 3, lab: str = "danaLab", seed: int = 0,
-              sheet_subjects: int = 4, scenes: str = "lab") -> dict:
+              sheet_subjects: int = 4, scenes: str = "lab", batch: int = 3, empty: bool = False) -> dict:
     """Synthetic RGB-D patient scenes in the SLP layout (`data_synth.slp.write_slp`), plus a
     contact sheet (`contact_sheet.png`). `subjects`: a count or ids/ranges (`parse_subjects`).
     `scenes`: "lab" renders the lab's fixed scenes (`data_synth.scene.LAB_CONFIGS`), "random"
-    the randomised training domain (`SceneConfig()`) into the lab's folder."""
+    the randomised training domain (`SceneConfig()`) into the lab's folder. `batch`: frames
+    rendered at once (the sensor noise's keys are split per batch, so the same seed and batch
+    give the same files); `empty`: an empty-table frame per subject (the calibration's)."""
     if scenes not in ("lab", "random"):
         raise ValueError(f"--scenes must be 'lab' or 'random', got {scenes!r}")
     ids = parse_subjects(str(subjects)) if isinstance(subjects, str) else [int(s) for s in subjects]
@@ -136,7 +138,7 @@ def synth_slp(spec: str, out, subjects="2", frames: int = 3, lab: str = "danaLab
     model, src = load_model(spec)
     out = Path(out)
     summary = write_slp(out, model, ids, frames, seed=seed, lab=lab,
-                        cfg=SceneConfig() if scenes == "random" else None, scenes=scenes)
+                        cfg=SceneConfig() if scenes == "random" else None, scenes=scenes, batch=batch, empty=empty)
     cv2.imwrite(str(out / "contact_sheet.png"), contact_sheet(out, lab, summary["subjects"][:sheet_subjects], frame=1))
     print(f"wrote {len(ids)} subjects ({ids[0]}..{ids[-1]}) x {frames} frames x {len(COVERS)} covers "
           f"({src}) to {out / lab}, and {out / 'contact_sheet.png'}")

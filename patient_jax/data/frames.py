@@ -20,10 +20,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from data_synth.slp_layout import COVERS, DEPTH_K, frame_truth
+from data_synth.slp_layout import COVERS, DEPTH_K, SURFACES, frame_truth, surface_path
 from patient_jax.data.readers import SLPDataset
 
-__all__ = ["read_rgbd", "read_depth", "read_intrinsics", "slp_rgbd", "example_rgbd", "load_frames", "stack_rows"]
+__all__ = ["read_rgbd", "read_depth", "read_intrinsics", "slp_rgbd", "example_rgbd", "load_frames", "stack_rows",
+           "read_surface"]
 
 
 def read_depth(path) -> np.ndarray:
@@ -52,6 +53,22 @@ def read_depth(path) -> np.ndarray:
             raise ValueError(f"depth {p}: expected a single-channel 16-bit PNG in millimetres")
         return d.astype(np.float32) / 1000.0
     raise ValueError(f"depth {p}: expected a .npy or a 16-bit .png, got {p.suffix!r}")
+
+
+def read_surface(path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """`[H, W]` uint8 surface labels (indices into `SURFACES`) from a `write_slp` PNG; `shape`
+    `(H, W)`, if given, must match."""
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"surface labels not found: {p}")
+    s = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if s is None or s.ndim != 2 or s.dtype != np.uint8:
+        raise ValueError(f"surface labels {p}: expected a single-channel 8-bit PNG")
+    if shape is not None and s.shape != tuple(shape):
+        raise ValueError(f"surface labels {p} are {s.shape[1]} x {s.shape[0]} px, the depth {shape[1]} x {shape[0]}")
+    if s.max() >= len(SURFACES):
+        raise ValueError(f"surface labels {p}: values must be < {len(SURFACES)} ({', '.join(SURFACES)}), got {s.max()}")
+    return s
 
 
 def read_intrinsics(path) -> np.ndarray:
@@ -108,7 +125,8 @@ def load_frames(root, lab: str = "danaLab", subjects=None) -> list[dict]:
     """Every frame of `subjects` (default all) under `root/lab`, each a dict: `rgbd [H, W, 4]`,
     `K [3, 3]`, `joints [K, 2]` (depth-frame px), `cover` (index into COVERS), `subject`,
     `frame`; with `synth.npz` also the truth (`data_synth.slp_layout.frame_truth`):
-    `keypoints3d [K, 3]` (camera frame), `betas`, `pose`, `transl`, `depth_R`, `depth_t`."""
+    `keypoints3d [K, 3]` (camera frame), `betas`, `pose`, `transl`, `depth_R`, `depth_t`; where
+    the frame has surface labels (`write_slp`'s `surface/`), `surface [H, W]` uint8."""
     ds = SLPDataset(root, split="all", lab=lab, subjects=subjects)
     rows = []
     for i in range(len(ds)):
@@ -121,6 +139,9 @@ def load_frames(root, lab: str = "danaLab", subjects=None) -> list[dict]:
             t = frame_truth(ext, None)
             row.update(keypoints3d=t["keypoints3d"], betas=t["betas"], pose=t["pose"], transl=t["transl"],
                        depth_R=t["R"], depth_t=t["t"])
+        sp = surface_path(root, lab, e["subject"], e["cover"], e["frame"])
+        if sp.is_file():
+            row["surface"] = read_surface(sp, rgbd.shape[:2])
         rows.append(row)
     return rows
 
