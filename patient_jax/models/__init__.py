@@ -18,13 +18,14 @@ from patient_jax.models.mesh_regressor import (REGRESSOR_ARCHS, MeshRegressor, M
 from patient_jax.models.resnet import PoseResNet, ResNet, ResNet18, ResNet34, ResNet50, ResNetTiny
 from patient_jax.data.augment import DepthAugConfig, augment_depth, augment_depth_batch  # SimSiam's views
 from patient_jax.models.simsiam import SimSiam, simsiam_loss
+from patient_jax.models.surface import NUM_SURFACES, SurfaceNet, SurfaceNetSmall, SurfaceNetTiny, surface_loss
 from patient_jax.models.transfer import TransferReport, flatten_variables, transfer_params
 
 __all__ = [
     "Attention", "AttentiveFusion", "AttentiveFusionTiny", "BatchNorm", "Conv", "DepthAugConfig", "HRNet",
     "HRNetTiny", "HRNetW18", "HRNetW18Small", "HRNET_ARCHS", "hrnet", "HRNetW32", "HRNetW48", "MeshRegressor",
     "MeshRegressorSmall", "MeshRegressorTiny", "PoseResNet", "REGRESSOR_ARCHS", "regressor",
-    "RGBDKeypointNet", "ResNet", "ResNet18", "ResNet34", "ResNet50", "ResNetTiny", "SimSiam", "TransferReport",
+    "RGBDKeypointNet", "NUM_SURFACES", "SurfaceNet", "SurfaceNetSmall", "SurfaceNetTiny", "surface_loss", "ResNet", "ResNet18", "ResNet34", "ResNet50", "ResNetTiny", "SimSiam", "TransferReport",
     "augment_depth", "augment_depth_batch", "conv2d", "decode_heatmaps", "decode_keypoints", "decode_to_frame", "default_init_pose", "flatten_variables",
     "fusion_labels", "fusion_loss", "gaussian_blur", "heatmap_to_image", "simsiam_loss", "transfer_params",
     "weak_perspective_to_translation",
