@@ -184,3 +184,19 @@ def test_refine_weights_are_swept_on_validation_subjects_only(tmp_path):
     with pytest.raises(ValueError, match="not RefineConfig fields"):
         run_refine_sweep(tmp_path, {})
     assert not (tmp_path / "slp").exists()  # refused before rendering anything
+
+
+def test_plane_coef_inverts_plane_in_camera():
+    from patient_jax.geometry.table import plane_coef, plane_in_camera
+
+    K = np.array([[367.8, 0, 208.1], [0, 367.8, 259.7], [0, 0, 1]], np.float32)
+    n = np.array([0.05, -0.3, -0.95], np.float32)
+    n /= np.linalg.norm(n)
+    coef = np.asarray(plane_coef(n, 2.1, K, (512, 424)))
+    # by hand: a pixel's ray meets the plane (n . P + 2.1 = 0) at 1 / Z = -(n . K^-1 [u, v, 1]) / 2.1
+    for u, v in ((0.0, 0.0), (300.0, 100.0), (423.0, 511.0)):
+        inv_z = -(n @ np.linalg.inv(K) @ np.array([u, v, 1.0])) / 2.1
+        assert coef[0] * u / 424 + coef[1] * v / 512 + coef[2] == pytest.approx(inv_z, rel=1e-5)
+    n2, o2 = plane_in_camera(coef, K, (512, 424))
+    np.testing.assert_allclose(n2, n, atol=1e-5)
+    assert float(o2) == pytest.approx(2.1, rel=1e-5)

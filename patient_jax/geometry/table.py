@@ -25,7 +25,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 __all__ = ["TablePlane", "table_plane", "table_height", "PLANE_STRIDE", "PLANE_BELOW", "table_from_extrinsics", "save_calibration", "load_calibration",
-           "mattress_plane", "plane_in_camera", "CALIBRATION_FORMAT"]
+           "mattress_plane", "plane_in_camera", "plane_coef", "CALIBRATION_FORMAT"]
 
 CALIBRATION_FORMAT = "patient-jax-table-1"
 
@@ -269,3 +269,16 @@ def plane_in_camera(coef: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> tu
     m = jnp.stack([a * K[0, 0] / W, b * K[1, 1] / H, a * K[0, 2] / W + b * K[1, 2] / H + c])
     n = jnp.linalg.norm(m)
     return -m / n, 1.0 / n
+
+
+def plane_coef(normal: ArrayLike, offset: ArrayLike, K: ArrayLike, shape: tuple[int, int]) -> jax.Array:
+    """`plane_in_camera`'s inverse: a camera-frame plane (`height = normal . P + offset`, e.g. a
+    calibration's `TablePlane`), `K [3, 3]` (no skew) and `(H, W)` -> the `coef [3]` of
+    `1 / Z = a u / W + b v / H + c` (`mattress_plane`'s form): `m = -normal / offset`."""
+    n = jnp.asarray(normal, jnp.float32)
+    K = jnp.asarray(K, jnp.float32)
+    H, W = shape
+    m = -n / jnp.asarray(offset, jnp.float32)
+    a = m[0] * W / K[0, 0]
+    b = m[1] * H / K[1, 1]
+    return jnp.stack([a, b, m[2] - a * K[0, 2] / W - b * K[1, 2] / H])

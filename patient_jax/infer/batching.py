@@ -44,17 +44,24 @@ def batched_apply(fn, arrays, batch: int = 64, progress: bool = False, desc: str
     return jax.tree.map(lambda *xs: np.concatenate(xs), *outs)
 
 
-def predict_all(params, rows, batch: int = 8, progress: bool = True) -> Prediction:
-    """`predict` over `rows` (`rgbd`, `K` each) in batches of `batch`: one `Prediction [N, ...]`."""
-    data = {"rgbd": stack_rows(rows, "rgbd"), "K": stack_rows(rows, "K")}
-    return batched_apply(lambda b: predict(params, b["rgbd"], b["K"]), data, batch, progress, "predict")
+def predict_all(params, rows, batch: int = 8, progress: bool = True, tables=None) -> Prediction:
+    """`predict` over `rows` (`rgbd`, `K` each) in batches of `batch`: one `Prediction [N, ...]`;
+    `tables`: one calibrated `TablePlane` per row (`predict`'s `table`), else each frame's own fit."""
+    data = {"rgbd": stack_rows(rows, "rgbd"), "K": stack_rows(rows, "K"), "index": np.arange(len(rows))}
+
+    def one(b):
+        tabs = None if tables is None else [tables[int(j)] for j in b["index"]]
+        return predict(params, b["rgbd"], b["K"], tabs)
+
+    return batched_apply(one, data, batch, progress, "predict")
 
 
 def refine_all(body, pred: Prediction, rows, config: RefineConfig | None = None, tables=None, batch: int = 8,
-               progress: bool = True):
+               progress: bool = True, keep: tuple = ()):
     """`refine` over `rows` in batches of `batch`; `tables` (one `TablePlane` per row) for the
     table term, else each frame's own fit. Returns `(refined, before, after)`: the refined
-    predictions and the loss terms `{name: [N]}` before and after."""
+    predictions and the loss terms `{name: [N]}` before and after; with `keep` (names of
+    `refine`'s aux entries, e.g. "quality"), `(refined, before, after, {name: [N, ...]})`."""
     config = RefineConfig() if config is None else config
     data = {"pred": pred, "rgbd": stack_rows(rows, "rgbd"), "K": stack_rows(rows, "K"),
             "index": np.arange(len(rows))}
@@ -62,6 +69,7 @@ def refine_all(body, pred: Prediction, rows, config: RefineConfig | None = None,
     def one(b):
         tabs = None if tables is None else [tables[int(j)] for j in b["index"]]
         r, aux = refine(body, b["pred"], b["rgbd"], b["K"], config, tabs)
-        return r, aux["before"], aux["after"]
+        return r, aux["before"], aux["after"], {k: aux[k] for k in keep}
 
-    return batched_apply(one, data, batch, progress, "refine")
+    r, before, after, kept = batched_apply(one, data, batch, progress, "refine")
+    return (r, before, after, kept) if keep else (r, before, after)

@@ -33,8 +33,11 @@ static inside `params`). Its steps:
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.typing import ArrayLike
 
 import smpl
@@ -42,7 +45,7 @@ from data_synth.pairs import confidence_amplitude, draw_heatmaps
 from patient_jax import models as M
 from patient_jax.data.inputs import network_depth, network_height, network_rgb
 from patient_jax.geometry.camera import crop_frames, keypoint_box
-from patient_jax.geometry.table import mattress_plane, table_height
+from patient_jax.geometry.table import TablePlane, mattress_plane, plane_coef, table_height
 from patient_jax.infer.networks import networks
 from patient_jax.infer.types import TORSO, PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
@@ -65,11 +68,12 @@ def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tupl
     return box, presence, height
 
 
-def _find_patient(depth, cfg):
-    """`find_patient`, and the mattress plane's `coef [3]` it fitted."""
+def _find_patient(depth, cfg, coef=None):
+    """`find_patient`, and the mattress plane's `coef [3]` it fitted (or was given: a calibration)."""
     d = jnp.asarray(depth, jnp.float32)
     H, W = d.shape
-    coef = mattress_plane(d, cfg.plane_stride, cfg.plane_below)
+    if coef is None:
+        coef = mattress_plane(d, cfg.plane_stride, cfg.plane_below)
     Y, X = jnp.meshgrid(jnp.arange(H, dtype=jnp.float32), jnp.arange(W, dtype=jnp.float32), indexing="ij")
     zp = 1.0 / jnp.maximum(coef[0] * X / W + coef[1] * Y / H + coef[2], 1e-3)
     height = jnp.where(d > 0, zp - d, 0.0)
@@ -178,11 +182,12 @@ def place_mesh(cfg: PredictConfig, kp, depth, K, verts, kp3d, cam, reg_box) -> j
     return jnp.where(jnp.sum(w) > 0, t_depth, t_weak)
 
 
-def _predict_one(params: PredictParams, rgbd, K):
+def _predict_one(params: PredictParams, rgbd, K, table=None):
     cfg = params.config
     nets = networks(cfg)
     rgb01, depth = rgbd[..., :3], rgbd[..., 3]
-    box0, presence, _, coef = _find_patient(depth, cfg)
+    coef = None if table is None else plane_coef(table[0], table[1], K, depth.shape)
+    box0, presence, _, coef = _find_patient(depth, cfg, coef)
     if cfg.depth_input == "table":
         h, valid = table_height(depth, K, coef)
         table = jnp.stack([h, valid.astype(jnp.float32)], -1)
@@ -215,26 +220,41 @@ def _predict_one(params: PredictParams, rgbd, K):
 TRACES = {"predict": 0}  # how often the jitted predict was traced (a test counts recompiles)
 
 
-def _predict_impl(params: PredictParams, rgbd: jax.Array, K: jax.Array) -> Prediction:
+def _predict_impl(params: PredictParams, rgbd: jax.Array, K: jax.Array, table=None) -> Prediction:
     TRACES["predict"] += 1
-    return Prediction(**jax.vmap(_predict_one, in_axes=(None, 0, 0))(params, rgbd, K))
+    return Prediction(**jax.vmap(_predict_one, in_axes=(None, 0, 0, None if table is None else (0, 0)))(
+        params, rgbd, K, table))
 
 
 # the project's CPU compiler options (patient_jax.xla): faster to compile and to run
 _predict_batch = jit(_predict_impl)
 
 
-def predict(params: PredictParams, rgbd: ArrayLike, intrinsics: ArrayLike | None = None) -> Prediction:
+def predict(params: PredictParams, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,
+            table: Any = None) -> Prediction:
     """Keypoints, the fusion score and a metric mesh from RGB-D frames.
 
     `rgbd [H, W, 4]` or `[B, H, W, 4]`: channels 0-2 RGB registered to the depth frame
     (floats in [0, 1], or 0-255 values, which are scaled), channel 3 depth in metres
     (0 = missing); what `SLPDataset` gives, stacked. `intrinsics [3, 3]` or `[B, 3, 3]`:
-    the depth camera's K (default SLP's, `data_synth.slp_layout.DEPTH_K`). Returns a `Prediction` with a
-    leading batch axis (kept for batched input, dropped for one frame)."""
+    the depth camera's K (default SLP's, `data_synth.slp_layout.DEPTH_K`). `table`: a calibrated
+    `geometry.TablePlane` (or one per frame) instead of each frame's own mattress fit, for the
+    patient finder and the depth branch's height (the isocentering workflow has one; a frame's
+    own fit can fail when a raised limb or a lateral patient stands far above the mattress).
+    Returns a `Prediction` with a leading batch axis (kept for batched input, dropped for one frame)."""
     if not isinstance(params, PredictParams):
         raise ValueError(f"predict: params must be a PredictParams (load_pretrained / load_bundle), got "
                          f"{type(params).__name__}")
     x, K, batched = check_input(rgbd, intrinsics)
-    out = _predict_batch(params, x, K)
+    tab = None
+    if table is not None:
+        tables = list(table) if isinstance(table, (list, tuple)) else [table] * x.shape[0]
+        if not all(isinstance(t, TablePlane) for t in tables):
+            raise ValueError(f"predict: table must be a geometry.TablePlane (a calibration) or one per frame, got "
+                             f"{type(table).__name__}")
+        if len(tables) != x.shape[0]:
+            raise ValueError(f"predict: {len(tables)} tables for {x.shape[0]} frame(s)")
+        tab = (jnp.asarray(np.stack([np.asarray(t.normal, np.float32) for t in tables])),
+               jnp.asarray(np.array([t.offset for t in tables], np.float32)))
+    out = _predict_batch(params, x, K, tab)
     return out if batched else jax.tree.map(lambda a: a[0], out)
