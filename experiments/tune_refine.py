@@ -16,6 +16,14 @@ from data_synth.slp_layout import parse_subjects
 from patient_jax.clinical.refine_tuning import run_refine_sweep
 
 
+def _value(v: str):
+    """A number, else the text (`surfaces=head,height`)."""
+    try:
+        return float(v)
+    except ValueError:
+        return v.strip()
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True)
@@ -28,6 +36,8 @@ def main(argv=None) -> int:
     ap.add_argument("--subjects", default="81-90")
     ap.add_argument("--frames", type=int, default=1)
     ap.add_argument("--seed", type=int, default=4343)
+    ap.add_argument("--tie", type=float, default=1.0, help="mm: the current value is kept unless beaten by more")
+    ap.add_argument("--criterion", default="iso_mm", choices=("iso_mm", "abs_mpjpe"))
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -36,15 +46,16 @@ def main(argv=None) -> int:
             name, _, vals = item.partition("=")
             if not vals:
                 raise ValueError(f"--sweep expects FIELD=V1,V2,..., got {item!r}")
-            fields[name.strip()] = [float(v) for v in vals.split(",")]
+            fields[name.strip()] = [_value(v) for v in vals.split(",")]
         base = {}
         for item in a.base:
             name, _, val = item.partition("=")
             if not val:
                 raise ValueError(f"--base expects FIELD=V, got {item!r}")
-            base[name.strip()] = float(val)
+            base[name.strip()] = _value(val)
         report = run_refine_sweep(a.out, fields, a.weights, a.data, parse_subjects(a.subjects), a.frames, a.seed,
-                                  progress=not a.no_progress, base=base)
+                                  progress=not a.no_progress, base=base, tie_mm=a.tie,
+                                  criterion=a.criterion)
     except (ValueError, FileNotFoundError) as e:
         print(f"tune_refine: error: {e}", file=sys.stderr)
         return 2

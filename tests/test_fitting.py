@@ -23,7 +23,7 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 H, W = 256, 212
 K = np.array([[183.9, 0, 104.0], [0, 183.9, 129.8], [0, 0, 1]], np.float32)
 CAM_HEIGHT = 2.0
-CFG = F.RefineConfig(steps=60, points=160, grid=40, vertex_stride=6)
+CFG = F.RefineConfig(steps=60, points=160, grid=40, vertex_stride=6, surfaces="height")
 
 
 def _camera_params(body, betas, pose_table, transl_table, R, t):
@@ -115,7 +115,9 @@ def test_refine_lowers_its_own_loss(fitted):
     assert float(aux["after"]["total"]) < 0.5 * float(aux["before"]["total"])
     assert float(aux["after"]["depth"]) < float(aux["before"]["depth"])
     curve = np.asarray(aux["curve"])
-    assert curve.shape == (CFG.steps,) and curve[-1] < curve[0]
+    # the kernel narrows over the first half (the total is not comparable across it), then holds: from
+    # there on the loss falls
+    assert curve.shape == (CFG.steps,) and curve[-1] < curve[CFG.steps // 2]
     # the total is the weighted sum of the reported terms
     total = sum(getattr(CFG, "w_" + k) * float(aux["after"][k]) for k in F.TERMS)
     assert total == pytest.approx(float(aux["after"]["total"]), rel=1e-5)
@@ -178,3 +180,72 @@ def test_refine_bad_inputs(scene, fitted):
         F.RefineConfig(steps=-1)
     with pytest.raises(ValueError, match="depth_sigma"):
         F.RefineConfig(depth_sigma=0.0)
+
+
+def test_the_kernel_is_annealed_as_documented(fitted):
+    # sigma: linear from depth_sigma_start at step 0 to depth_sigma at step (steps - 1) / 2, then held
+    sig = np.asarray(fitted[2]["sigma"])
+    i = np.arange(CFG.steps)
+    ref = np.where(i <= (CFG.steps - 1) / 2,
+                   CFG.depth_sigma_start + (CFG.depth_sigma - CFG.depth_sigma_start) * i / ((CFG.steps - 1) / 2),
+                   CFG.depth_sigma)
+    np.testing.assert_allclose(sig, ref, rtol=1e-5)
+    assert sig[0] > sig[-1]  # wide first, then narrow: never the reverse
+
+
+def test_the_keypoint_term_counts_only_confident_keypoints(scene, fitted):
+    body, rgbd, _ = scene
+    start = fitted[0]
+    conf = np.ones(14, np.float32)
+    conf[[0, 5, 6, 11]] = 0.0  # the ankles and wrists: no confidence
+    kp = np.asarray(start.keypoints).copy()
+    far = kp.copy()
+    far[conf == 0] += 400.0  # moved far away: must not count
+    a = dataclasses.replace(start, confidence=jnp.asarray(conf), keypoints=jnp.asarray(kp))
+    b = dataclasses.replace(start, confidence=jnp.asarray(conf), keypoints=jnp.asarray(far))
+    ka = float(F.refine(body, a, rgbd, K, CFG)[1]["before"]["keypoints"])
+    kb = float(F.refine(body, b, rgbd, K, CFG)[1]["before"]["keypoints"])
+    assert ka == pytest.approx(kb, abs=1e-7)
+    # a numpy Geman-McClure mean over the confident joints, at the start's own keypoints
+    k3 = np.asarray(start.keypoints3d)
+    uv = k3[:, :2] / k3[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    e2 = np.sum((uv - kp) ** 2, -1)
+    gm = e2 / (e2 + CFG.keypoint_sigma**2)
+    assert gm[conf > 0].max() > 0.01  # the start's keypoints are off: the check is not trivially 0
+    assert ka == pytest.approx(gm[conf > 0].mean(), rel=2e-3)
+
+
+def test_the_cover_bound_by_hand():
+    # a blanket at 15 cm above the table, 2.5 cm thick: the body may reach 12.5 cm
+    h = np.array([0.10, 0.125, 0.13, 0.20], np.float32)
+    np.testing.assert_allclose(F.cover_bound(h, 0.15, 0.025), [0.0, 0.0, 0.005, 0.075], atol=1e-7)
+    np.testing.assert_allclose(F.cover_bound(0.2, np.array([0.3, 0.1]), 0.0), [0.0, 0.1], atol=1e-7)
+
+
+def test_mirror_pose_swaps_the_sides_and_is_an_involution():
+    rng = np.random.default_rng(5)
+    p = rng.normal(0, 0.4, (24, 3)).astype(np.float32)
+    m = np.asarray(F.mirror_pose(p))
+    np.testing.assert_allclose(m[0], p[0])  # the root's orientation is kept
+    # L_Shoulder (16) takes R_Shoulder's (17) rotation, mirrored: (x, -y, -z)
+    np.testing.assert_allclose(m[16], p[17] * [1, -1, -1], atol=1e-7)
+    np.testing.assert_allclose(m[3], p[3] * [1, -1, -1], atol=1e-7)  # Spine1 has no partner
+    np.testing.assert_allclose(F.mirror_pose(m), p, atol=1e-7)
+
+
+def test_a_start_mirrored_left_right_is_recovered_by_the_hypotheses(scene, fitted):
+    body, rgbd, truth = scene
+    start = fitted[0]
+    pose = np.asarray(F.mirror_pose(start.pose))
+    o = smpl.forward(body, start.betas, pose, start.transl)
+    flipped = dataclasses.replace(start, pose=jnp.asarray(pose), vertices=o.vertices, joints3d=o.joints,
+                                  keypoints3d=smpl.keypoints(body, o))
+    out, aux = F.refine(body, flipped, rgbd, K, CFG)
+
+    def aligned(j):
+        return np.linalg.norm((j - j[:1]) - (truth["joints"] - truth["joints"][:1]), axis=-1).mean()
+
+    assert aligned(np.asarray(flipped.joints3d)) > 0.06  # the mirrored start is far off
+    assert int(aux["hypothesis"]) == CFG.orientations  # the mirrored hypothesis of the start, unrotated
+    assert aligned(np.asarray(out.joints3d)) < 0.03
+    assert float(aux["quality"]) > float(fitted[2]["quality"]) - 0.1

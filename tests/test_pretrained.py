@@ -42,6 +42,7 @@ def frames(tmp_path_factory):
         x = np.stack([np.concatenate([e["rgb"] / 255.0, e["depth"][..., None]], -1).astype(np.float32) for e in exs])
         K = np.stack([e["extras"]["depth_K"] for e in exs]).astype(np.float32)
         by_lab[lab] = (exs, x, K)
+    by_lab["root"] = out
     return by_lab
 
 
@@ -117,3 +118,64 @@ def test_procrustes_reference_is_invariant_to_a_similarity():
     q = p.copy()
     q[0, 0] += 0.5
     assert _procrustes_mpjpe(q, g)[0] > 1e-3
+
+
+# refine under covers: the danaLab frames, each with its scene's true table (a calibration)
+SURFACE_FLOOR = 0.93  # the head's accuracy on refine's grid; measured 0.986 on the validation split (MODEL_CARD.md)
+
+
+@pytest.fixture(scope="module")
+def refined(frames, shipped):
+    import smpl
+    from data_synth.slp_layout import surface_path
+    from patient_jax.data.frames import read_surface
+    from patient_jax.geometry.table import table_from_extrinsics
+
+    exs, x, K = frames["danaLab"]
+    tables = [table_from_extrinsics(e["extras"]["depth_R"], e["extras"]["depth_t"]) for e in exs]
+    p = I.predict(shipped, x, K)
+    r, aux = I.refine(shipped.body, p, x, K, table=tables)
+    surf = [read_surface(surface_path(frames["root"], "danaLab", e["subject"], e["cover"], e["frame"])) for e in exs]
+    body = shipped.body
+    truth = []
+    for e in exs:
+        ext = e["extras"]
+        o = smpl.forward(body, ext["betas"], ext["pose"], ext["transl"])
+        R, t = np.asarray(ext["depth_R"]), np.asarray(ext["depth_t"])
+        truth.append((np.asarray(o.vertices) @ R.T + t, np.asarray(o.joints) @ R.T + t))
+    return exs, p, r, aux, tables, surf, truth
+
+
+@pytest.mark.slow
+def test_the_surface_head_sees_body_cover_and_bed_on_fresh_frames(refined):
+    from patient_jax.infer.surfaces import grid_labels
+
+    exs, p, _, aux, _, surf, _ = refined
+    cls = np.asarray(aux["surface"])  # [B, G*G] refine's classes
+    lab = np.stack([np.asarray(grid_labels(s, b, 64)).reshape(-1) for s, b in zip(surf, np.asarray(p.box))])
+    acc = float(np.mean(cls == lab))
+    assert acc >= SURFACE_FLOOR, acc
+    covered = np.array([e["cover"] != "uncover" for e in exs])
+    # under a cover most samples over the body are the cover's, and refine sees them as such
+    assert float(np.mean(cls[covered][lab[covered] == 2] == 2)) > 0.9
+    assert float(np.mean(cls[~covered][lab[~covered] == 1] == 1)) > 0.8
+
+
+@pytest.mark.slow
+def test_refine_under_covers_centres_the_abdomen_better_than_predict(refined, shipped):
+    from patient_jax.clinical.isocentering import measure
+
+    exs, p, r, aux, tables, _, truth = refined
+    body = shipped.body
+    err = {"predict": [], "refine": []}
+    for i, e in enumerate(exs):
+        if e["cover"] == "uncover":
+            continue
+        true = float(measure(body, truth[i][0], truth[i][1], tables[i], "abdomen").centre_height)
+        for m, q in (("predict", p), ("refine", r)):
+            err[m].append(abs(float(measure(body, q.vertices[i], q.joints3d[i], tables[i], "abdomen").centre_height)
+                              - true))
+    assert len(err["refine"]) == 8
+    assert np.mean(err["refine"]) < np.mean(err["predict"]), err
+    q = np.asarray(aux["quality"])
+    assert np.all((q >= 0) & (q <= 1))

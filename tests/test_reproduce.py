@@ -1,7 +1,6 @@
 """experiments/reproduce.py: its plan runs in dependency order, and its driver skips finished
 steps, stops at a failing one, goes on from there when run again, and writes the report."""
 
-import sys
 from pathlib import Path
 
 from experiment_checks import script
@@ -133,3 +132,23 @@ def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monke
     assert "done" in capsys.readouterr().out
     assert rp.main(["--out", str(out), "--only", "nope"]) == 2
     assert rp.main(["--out", str(out), "--force"]) == 2
+
+
+def test_the_refine_plan_trains_the_head_tunes_on_validation_and_runs_the_study_last(tmp_path):
+    rp = script("reproduce")
+    steps = rp.plan_refine(tmp_path)
+    names = [s.name for s in steps]
+    assert names == ["surface_data_val", "surface_data_lab", "surface_data_random", "surface_head", "refine_tune",
+                     "refine_study"]
+    val = str(tmp_path / "surface" / "val")
+    a = list(steps[0].argv)
+    assert a[a.index("--out") + 1] == val and a[a.index("--subjects") + 1] == "81-90" and "--empty" in a
+    for s in steps[1:3]:  # the head's training frames: training subjects only, their own seed
+        lo, hi = (int(x) for x in s.argv[s.argv.index("--subjects") + 1].split("-"))
+        assert 1 <= lo <= hi <= 80 and s.argv[s.argv.index("--seed") + 1] != a[a.index("--seed") + 1]
+    head = dict(x.split("=", 1) for x in steps[3].argv if "=" in x)
+    assert head["val_root"] == val and head["data_root"] == str(tmp_path / "surface" / "train")
+    tune = list(steps[4].argv)
+    assert tune[tune.index("--data") + 1] == val  # chosen on the validation frames
+    assert [x.split("=")[0] for x in tune if "=" in x] == [f for f, _ in rp.REFINE_SWEEPS]
+    assert "--data" not in steps[5].argv  # the study renders its own held-out patients, once, last

@@ -13,6 +13,7 @@ Letters: H x W the depth frame, K = 14 keypoints, V vertices.
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import time
@@ -23,7 +24,7 @@ import numpy as np
 
 import smpl
 from data_synth.slp_layout import KEYPOINT_NAMES
-from patient_jax.clinical.isocentering import DEFAULT_ISOCENTER_HEIGHT, run_isocenter
+from patient_jax.clinical.isocentering import DEFAULT_ISOCENTER_HEIGHT, POOR_FIT, run_isocenter
 from patient_jax.data.frames import read_depth, read_intrinsics, read_rgbd, slp_rgbd
 from patient_jax.geometry.table import load_calibration, save_calibration, table_plane
 from patient_jax.infer.bundles import load_pretrained
@@ -85,6 +86,12 @@ def isocenter_frame(frame: dict, weights: str, protocol: str, out, empty_depth=N
     print(f"isocenter {protocol}: thickness {d['thickness_m'] * 1000:.0f} mm, centre {d['centre_height_m'] * 1000:.0f} "
           f"mm above the table; move the table {d['table_move_m'] * 1000:+.0f} mm; wrote {out}/isocenter.json, "
           f"side_view.png, mesh.ply")
+    if "fit_quality" in d:
+        print(f"refine fit quality {d['fit_quality']:.2f} (depth {d['fit_quality_parts']['depth']:.2f}, keypoints "
+              f"{d['fit_quality_parts']['keypoints']:.2f}; 1 = every body sample and keypoint agrees)")
+        if d["poor_fit"]:
+            print(f"warning: a poor fit (quality below {POOR_FIT}): check side_view.png before moving the table",
+                  file=sys.stderr)
     return d
 
 

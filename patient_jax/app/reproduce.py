@@ -174,6 +174,42 @@ def plan_shipped(out: Path) -> list[Step]:
     ]
 
 
+# refine's re-decision (issue 23), one field at a time on the validation split, by the isocentering error
+REFINE_SWEEPS = (("surfaces", "head,height"), ("orientations", "1,4"), ("w_contact", "0,0.02"),
+                 ("cover_window", "1,2,4"), ("estimate_thickness", "0,1"), ("steps", "60,100"))
+
+
+def plan_refine(out: Path) -> list[Step]:
+    """`refine` under covers with the shipped weights (`synthetic-small`): the surface head's
+    frames (their own seeds: training subjects in the fixed lab and the randomised domain, the
+    validation split with empty-table frames), the head (`train_surface.py`, copied into the
+    package by hand as `surface-small.npz`), `refine`'s settings swept on the validation frames
+    (`REFINE_SWEEPS`; the choices go into `RefineConfig`'s defaults by hand), then the study once
+    (`evaluate_isocenter.py`: 40 held-out patients x 3 covers)."""
+    _, runs, _, train = _helpers(out)
+    cli = ("-m", "patient_jax.app.cli", "synth-slp")
+    tr, val = out / "surface" / "train", out / "surface" / "val"
+    return [
+        Step("surface_data_val", (*cli, "--out", str(val), "--subjects", "81-90", "--frames", "2", "--seed", "7072",
+                                  "--batch", "2", "--empty"),
+             "validation frames for the head and refine (danaLab 81-90, 2 poses, empty-table frames): 60 frames", 2),
+        Step("surface_data_lab", (*cli, "--out", str(tr), "--subjects", "1-40", "--frames", "1", "--seed", "7071",
+                                  "--batch", "1"), "the head's training frames, fixed lab (subjects 1-40): 120", 3),
+        Step("surface_data_random", (*cli, "--out", str(tr), "--subjects", "41-80", "--frames", "1", "--seed", "7071",
+                                     "--batch", "1", "--scenes", "random"),
+             "the head's training frames, randomised scenes (subjects 41-80): 120", 3),
+        Step("surface_head", train("surface", "surface", f"data_root={tr}", f"val_root={val}", on_slp=False,
+                                   config="shipped"),
+             "the surface head (body, cover, other on refine's grid), evaluated on the validation frames", 5),
+        Step("refine_tune", ("experiments/tune_refine.py", "--out", str(out / "tune_refine"), "--data", str(val),
+                             "--frames", "2", "--tie", "0.5", "--no-progress",
+                             *[a for f, v in REFINE_SWEEPS for a in ("--sweep", f"{f}={v}")]),
+             "refine's settings on the validation frames, by the isocentering error", 15),
+        Step("refine_study", ("experiments/evaluate_isocenter.py", "--out", str(out / "isocenter"), "--no-progress"),
+             "the study, once: 40 held-out patients x 3 covers, predict against predict + refine", 8),
+    ]
+
+
 def plan(out: Path) -> list[Step]:
     slp, runs, cli, train = _helpers(out)
     steps = [
@@ -200,7 +236,7 @@ def plan(out: Path) -> list[Step]:
         steps.append(Step(f"scarce_{n}", train("keypoints", f"table3/scarce_{n}", "modality=depth",
                                                f"label_fraction={SCARCE_FRACTION}", f"steps={SCARCE_STEPS}",
                                                "eval_every=125", "checkpoint_every=125", *init),
-                          f"Table 3: depth detector on scarce labels, "
+                          "Table 3: depth detector on scarce labels, "
                           + ("from scratch" if n == 0 else f"from ssl_{n}"), 8))
     steps.append(Step("evaluate", ("-m", "patient_jax.evaluate.paper", "--runs", str(runs), "--data", slp, "--out",
                                    str(out / "eval")),
@@ -259,9 +295,9 @@ def _md_file(path: Path) -> str:
     return "\n".join(("#" + line) if line.startswith("#") else line for line in text) + "\n"
 
 
-PLANS = {"paper": "plan", "shipped": "plan_shipped"}  # by name: looked up when run (tests replace them)
-REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md"}
-TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": ()}
+PLANS = {"paper": "plan", "shipped": "plan_shipped", "refine": "plan_refine"}  # by name (tests replace them)
+REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md", "refine": "REPORT_refine.md"}
+TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": (), "refine": ()}
 
 
 def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
@@ -277,7 +313,7 @@ def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
              "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
              "synthetic pairs, not on real SLP or patients.**", "",
              f"Made by `python experiments/reproduce.py --out {out}"
-             + ("" if name == "REPORT.md" else " --plan shipped") + "`.", "",
+             + ("" if name == "REPORT.md" else f" --plan {name[len('REPORT_'):-3]}") + "`.", "",
              f"Machine: {info['platform']}, {info['cpus']} CPUs, Python {info['python']}, jax {info['jax']} "
              f"({info['backend']}).", "",
              "| step | what | wall time | commit | command |", "|---|---|---|---|---|"]
@@ -297,7 +333,8 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="out/repro", help="where the data, runs, evaluation and report go")
     p.add_argument("--plan", choices=sorted(PLANS), default="paper",
-                   help="paper: every experiment behind RESULTS.md; shipped: the weights inside the package")
+                   help="paper: every experiment behind RESULTS.md; shipped: the weights inside the package; "
+                        "refine: the surface head, refine's settings and the isocentering study")
     p.add_argument("--list", action="store_true", help="print the plan and what is done, run nothing")
     p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")

@@ -43,7 +43,7 @@ from patient_jax.infer.pipeline import predict
 from patient_jax.infer.types import PredictParams, Prediction
 
 __all__ = ["PARTS", "IsocenterResult", "part_vertices", "isocenter", "DEFAULT_ISOCENTER_HEIGHT", "measure",
-           "side_view", "run_isocenter", "check_part"]
+           "side_view", "run_isocenter", "check_part", "POOR_FIT"]
 
 DEFAULT_ISOCENTER_HEIGHT = 0.15  # metres above the table top: an example scanner geometry (set yours)
 
@@ -163,12 +163,20 @@ def isocenter(model: smpl.BodyModel, prediction, table: TablePlane, part: str,
     return measure(body, prediction.vertices, prediction.joints3d, table, part, isocenter_height)
 
 
+SURFACE_COLOURS = {1: (40, 170, 40), 2: (220, 120, 30)}  # BGR: body samples green, cover samples blue
+CONTACT_COLOUR = (200, 0, 200)  # magenta
+
+
 def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, table: TablePlane,
-              result: IsocenterResult, size: tuple[int, int] = (900, 360), truth: IsocenterResult | None = None
+              result: IsocenterResult, size: tuple[int, int] = (900, 360), truth: IsocenterResult | None = None,
+              samples: ArrayLike | None = None, surface: ArrayLike | None = None, contact: ArrayLike | None = None
               ) -> np.ndarray:
     """A side view (table-frame z across, height up) `[H, W, 3]` uint8 BGR of one frame: the
-    table, the mesh (grey; the part's vertices orange), the part's slab, its centre (red), the
-    isocentre line (green) and, if given, the true centre (cyan)."""
+    table, the mesh as a filled silhouette (grey; the part's faces orange), the part's slab, its
+    centre (red), the isocentre line (green) and, if given, the true centre (cyan). With
+    `refine`'s `aux`: the depth samples it relied on, `samples [N, 3]` (camera frame) with their
+    `surface [N]` classes (body green, cover blue; the rest not drawn), and the contact vertices'
+    indices `contact [C]` (magenta)."""
     W, H = size
     mask, vt = part_vertices(model, vertices, joints, table, result.part)
     vt, mask = np.asarray(vt), np.asarray(mask)
@@ -182,10 +190,26 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
     def px(z, y):
         return int(round(10 + (z - z_lo) * s)), int(round(H - 10 - (y - y_lo) * s))
 
+    def pts(zy):  # [N, 2] table (z, y) -> [N, 2] int32 pixels
+        return np.stack([np.round(10 + (zy[:, 0] - z_lo) * s), np.round(H - 10 - (zy[:, 1] - y_lo) * s)], -1
+                        ).astype(np.int32)
+
     cv2.rectangle(img, px(-0.975, 0.0), px(0.975, -0.1), (200, 200, 200), -1)  # the table / mattress
     cv2.line(img, px(z_lo, 0.0), px(z_hi, 0.0), (90, 90, 90), 1)
-    for (z, y), m in zip(vt[:, [2, 1]][::2], mask[::2]):
-        cv2.circle(img, px(z, y), 1, (0, 140, 255) if m else (150, 150, 150), -1)
+    faces = np.asarray(model.faces)
+    tri = pts(vt[:, [2, 1]])[faces]  # [F, 3, 2]
+    in_part = mask[faces].sum(1) >= 2
+    cv2.fillPoly(img, list(tri[~in_part]), (160, 160, 160))
+    cv2.fillPoly(img, list(tri[in_part]), (0, 140, 255))
+    if samples is not None and surface is not None:
+        st = np.asarray(table.to_table(np.asarray(samples, np.float32)))
+        cls = np.asarray(surface)
+        for c, colour in SURFACE_COLOURS.items():
+            for x, y in pts(st[cls == c][:, [2, 1]]):
+                cv2.circle(img, (int(x), int(y)), 1, colour, -1)
+    if contact is not None:
+        for x, y in pts(vt[np.asarray(contact)][:, [2, 1]]):
+            cv2.circle(img, (int(x), int(y)), 4, CONTACT_COLOUR, -1)
     e0, e1 = (float(a) for a in np.asarray(result.extent))
     c = np.asarray(result.centre)
     th = float(result.thickness)
@@ -198,9 +222,15 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
     txt = (f"{result.part}: thickness {th * 1000:.0f} mm, centre {float(result.centre_height) * 1000:.0f} mm, "
            f"move table {float(result.table_move) * 1000:+.0f} mm")
     cv2.putText(img, txt, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+    if samples is not None:
+        cv2.putText(img, "samples: body (green), cover (blue); contact (magenta)", (10, 42), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.4, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.putText(img, "isocentre", px(z_lo + 0.02, result.isocenter_height + 0.01), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                 (0, 130, 0), 1, cv2.LINE_AA)
     return img
+
+
+POOR_FIT = 0.5  # refine's quality below this: the fit is not to be trusted (warned)
 
 
 def run_isocenter(rgbd: np.ndarray, K: np.ndarray, params, table: TablePlane, part: str, out,
@@ -211,7 +241,7 @@ def run_isocenter(rgbd: np.ndarray, K: np.ndarray, params, table: TablePlane, pa
     check_part(part)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    pred = predict(params, rgbd, K)
+    pred = predict(params, rgbd, K, table=table)
     aux = None
     if refine_config is not False:
         pred, aux = refine(params.body, pred, rgbd, K, refine_config or RefineConfig(), table=table)
@@ -222,10 +252,17 @@ def run_isocenter(rgbd: np.ndarray, K: np.ndarray, params, table: TablePlane, pa
          "centre_table_m": np.asarray(res.centre).round(5).tolist(), "part_vertices": int(res.vertices),
          "refined": aux is not None, "calibration": table.to_dict(), "weights": weights,
          "note": "synthetic-data weights; not validated on patients; not a medical device"}
+    extra = {}
     if aux is not None:
         d["refine_loss"] = {"before": {k: float(v) for k, v in aux["before"].items()},
                             "after": {k: float(v) for k, v in aux["after"].items()}}
+        d["fit_quality"] = float(aux["quality"])
+        d["fit_quality_parts"] = {"depth": float(aux["quality_depth"]), "keypoints": float(aux["quality_keypoints"])}
+        d["poor_fit"] = bool(float(aux["quality"]) < POOR_FIT)
+        d["hypothesis"] = int(aux["hypothesis"])
+        d["cover_thickness_m"] = float(aux["thickness"])
+        extra = {"samples": aux["samples"], "surface": aux["surface"], "contact": aux["contact"]}
     (out / "isocenter.json").write_text(json.dumps(d, indent=2))
-    cv2.imwrite(str(out / "side_view.png"), side_view(params.body, pred.vertices, pred.joints3d, table, res))
+    cv2.imwrite(str(out / "side_view.png"), side_view(params.body, pred.vertices, pred.joints3d, table, res, **extra))
     smpl.save_mesh(out / "mesh.ply", pred.vertices, params.body)
     return d

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from data_synth.slp_layout import COVERS
-from patient_jax.clinical.study import calibrate_rigs
+from patient_jax.clinical.study import PROTOCOLS, calibrate_rigs, isocenter_errors
 from patient_jax.evaluate.meshes import mesh_errors, true_meshes
 from patient_jax.evaluate.report import md_table, write_markdown
 from patient_jax.evaluate.tuning import choose, validation_frames, validation_subjects
@@ -34,11 +34,13 @@ __all__ = ["run_refine_sweep"]
 
 def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
                      frames: int = 1, seed: int = 4343, batch: int = 8, progress: bool = True,
-                     tie_mm: float = 1.0, base: dict | None = None) -> Path:
+                     tie_mm: float = 1.0, base: dict | None = None, criterion: str = "iso_mm") -> Path:
     """Sweep each `fields[name]` (values of that `RefineConfig` field, the others at their
     defaults, or at `base`'s values) on `frames` poses of the validation `subjects` (rendered with empty-table frames,
     scene seed `seed`, or read from `data`). Returns `OUT/REPORT.md`."""
     subjects = validation_subjects(subjects, "run_refine_sweep")
+    if criterion not in ("iso_mm", "abs_mpjpe"):
+        raise ValueError(f"run_refine_sweep: criterion must be 'iso_mm' or 'abs_mpjpe', got {criterion!r}")
     known = {f.name for f in dataclasses.fields(RefineConfig)}
     base = dict(base or {})
     bad = sorted((set(fields) | set(base)) - known)
@@ -55,8 +57,21 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     params = load_pretrained(weights)
     body, cover = params.body, np.array([r["cover"] for r in rows])
     truth = true_meshes(rows, body)
-    pred = predict_all(params, rows, batch, progress)
+    pred = predict_all(params, rows, batch, progress, tables)  # as the study: the calibrated table
     alone = per_cover(mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d), cover)
+
+    def iso(p):
+        e = isocenter_errors(body, p, truth, tables)
+        out = {"all": {q: float(np.mean(e[q]["error"])) for q in PROTOCOLS}}
+        for i, c in enumerate(COVERS):
+            if (cover == i).any():
+                out[c] = {q: float(np.mean(e[q]["error"][cover == i])) for q in PROTOCOLS}
+        for g in out.values():
+            g["mean"] = float(np.mean([g[q] for q in PROTOCOLS]))
+            g["max"] = float(max(np.max(e[q]["error"]) for q in PROTOCOLS))
+        return out
+
+    alone_iso = iso(pred)
     start = dataclasses.replace(RefineConfig(), **{k: type(getattr(RefineConfig(), k))(v) for k, v in base.items()})
     res, choice = {}, {}
     for name, values in fields.items():
@@ -66,13 +81,15 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
             cfg = dataclasses.replace(start, **{name: type(getattr(start, name))(v)})
             ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
             me = per_cover(mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d), cover)
-            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me})
+            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me, "iso": iso(ref)})
         current = getattr(start, name)
-        best, chosen = choose({r["value"]: r["results"]["all"]["abs_mpjpe"] for r in res[name]}, current, tie_mm)
+        score = (lambda r: r["iso"]["all"]["mean"]) if criterion == "iso_mm" else (
+            lambda r: r["results"]["all"]["abs_mpjpe"])
+        best, chosen = choose({r["value"]: score(r) for r in res[name]}, current, tie_mm)
         choice[name] = {"lowest": best, "current": current, "chosen": chosen}
     info = {"weights": str(weights), "subjects": subjects, "frames": len(rows), "tie_mm": tie_mm, "base": base,
             "seed": seed if data is None else f"of {root}", "split": "validation (danaLab 81-90)", "data": "synthetic",
-            "predict": alone, "choice": choice}
+            "predict": alone, "predict_iso": alone_iso, "choice": choice, "criterion": criterion}
     (out / "sweep.json").write_text(json.dumps({"info": info, "sweep": res}, indent=2, default=float))
     covers = ["all", *[c for c in COVERS if c in alone]]
     with open(out / "sweep.csv", "w", newline="") as f:
@@ -85,15 +102,21 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
                                                                   ("abs_mpjpe", "mpjpe", "pa_mpjpe", "transl_err")]])
     lines = ["# `refine`'s weights on the validation split (synthetic data only)", "",
              f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full frames "
-             f"(scene seed {info['seed']}), each rig calibrated on its empty-table frame. The refined mesh's absolute "
-             f"(camera-frame) MPJPE, mm, 14 keypoints; one field at a time, the others at their defaults"
+             f"(scene seed {info['seed']}), each rig calibrated on its empty-table frame. Chosen by "
+             f"{'the isocentering error (mean over abdomen, thorax, head of the mean centre-height error, mm)' if criterion == 'iso_mm' else 'the absolute MPJPE'}"
+             f"; the tables give the refined mesh's absolute (camera-frame) MPJPE, mm, 14 keypoints, and the "
+             f"isocentering error per cover (mean of the three protocols, mm; max over them); one field at a "
+             f"time, the others at their defaults"
              f"{' but ' + ', '.join(f'{k} = {v}' for k, v in base.items()) if base else ''}. A field keeps its "
              f"current value unless another beats it by more than {tie_mm} mm.", "",
-             "`predict` alone: " + ", ".join(f"{c} {alone[c]['abs_mpjpe']:.1f}" for c in covers) + " mm.", ""]
+             "`predict` alone: abs MPJPE " + ", ".join(f"{c} {alone[c]['abs_mpjpe']:.1f}" for c in covers) +
+             " mm; isocentering " + ", ".join(f"{c} {alone_iso[c]['mean']:.1f}" for c in covers) + " mm.", ""]
     for name, rs in res.items():
         ch = choice[name]
         lines += [f"## {name}: default {ch['current']}, lowest {ch['lowest']}, chosen **{ch['chosen']}**", ""]
-        lines += md_table([name, *covers], [[r["value"], *[f"{r['results'][c]['abs_mpjpe']:.1f}" for c in covers]]
-                                            for r in rs])
+        lines += md_table([name, *[f"{c} MPJPE" for c in covers], *[f"{c} iso" for c in covers], "iso max", "s"],
+                          [[r["value"], *[f"{r['results'][c]['abs_mpjpe']:.1f}" for c in covers],
+                            *[f"{r['iso'][c]['mean']:.1f}" for c in covers], f"{r['iso']['all']['max']:.1f}",
+                            f"{r['seconds']:.0f}"] for r in rs])
         lines.append("")
     return write_markdown(out / "REPORT.md", lines)

@@ -31,7 +31,9 @@ from patient_jax.evaluate.report import md_table, write_markdown
 from patient_jax.geometry.table import save_calibration, table_from_extrinsics, table_plane
 from patient_jax.infer.batching import predict_all, refine_all
 from patient_jax.infer.bundles import load_pretrained
-from patient_jax.clinical.isocentering import measure, side_view
+from patient_jax.clinical.isocentering import POOR_FIT, measure, side_view
+from patient_jax.infer.fitting import RefineConfig
+from patient_jax.infer.surfaces import SURFACES, grid_labels
 from patient_jax.metrics import per_cover
 
 __all__ = ["isocenter_errors", "run_study", "calibrate_rigs", "write_study_report", "PROTOCOLS", "PAPER_TABLE5",
@@ -112,20 +114,63 @@ def _calibration(root: Path, rows: list[dict]) -> tuple[dict, dict]:
                    "angle_deg_mean": float(e[:, 0].mean()), "offset_mm_mean": float(e[:, 1].mean())}
 
 
-def _write_frames_csv(path: Path, rows, me: dict, iso: dict) -> None:
-    """`frames.csv`: per frame, each method's mesh errors and isocentering errors."""
+def _write_frames_csv(path: Path, rows, me: dict, iso: dict, kept: dict) -> None:
+    """`frames.csv`: per frame, each method's mesh errors and isocentering errors, refine's fit
+    quality, hypothesis and cover thickness."""
     with open(path, "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["subject", "frame", "cover", *[f"{m}_{k}" for m in me for k in me[m]],
-                    *[f"{m}_{p}_mm" for m in iso for p in PROTOCOLS]])
+                    *[f"{m}_{p}_mm" for m in iso for p in PROTOCOLS], "fit_quality", "hypothesis", "thickness_mm"])
         for i, r in enumerate(rows):
             w.writerow([r["subject"], r["frame"], COVERS[r["cover"]],
                         *[f"{v[i]:.1f}" for m in me for v in me[m].values()],
-                        *[f"{iso[m][p]['error'][i]:.1f}" for m in iso for p in PROTOCOLS]])
+                        *[f"{iso[m][p]['error'][i]:.1f}" for m in iso for p in PROTOCOLS],
+                        f"{kept['quality'][i]:.3f}", int(kept["hypothesis"][i]), f"{1000 * kept['thickness'][i]:.1f}"])
 
 
-def _write_views(folder: Path, body, rows, ref, truth: dict, tables, views: int) -> None:
-    """Side views of the first `views` frames' refined meshes, per protocol, with the truth."""
+def _fit_summary(kept: dict, cover: np.ndarray, me: dict, poor: float) -> dict:
+    """refine's fit quality per cover, how often it is poor, how it tracks the error, and the
+    hypotheses chosen."""
+    q, err = np.asarray(kept["quality"]), np.asarray(me["refine"]["abs_mpjpe"])
+    out = {"quality_mean": float(q.mean()), "poor_fraction": float(np.mean(q < poor)), "poor_threshold": poor,
+           "hypotheses": {str(int(k)): int(v) for k, v in zip(*np.unique(kept["hypothesis"], return_counts=True))},
+           "spearman_quality_vs_abs_mpjpe": float(_spearman(q, err)) if len(q) > 2 else float("nan")}
+    for i, c in enumerate(COVERS):
+        if (cover == i).any():
+            out[f"quality_{c}"] = float(q[cover == i].mean())
+    if (q < poor).any():
+        out["abs_mpjpe_poor"] = float(err[q < poor].mean())
+    if (q >= poor).any():
+        out["abs_mpjpe_good"] = float(err[q >= poor].mean())
+    return out
+
+
+def _spearman(a, b) -> float:
+    ra, rb = np.argsort(np.argsort(a)), np.argsort(np.argsort(b))
+    return float(np.corrcoef(ra, rb)[0, 1])
+
+
+def _surface_accuracy(rows, pred, surface: np.ndarray, cfg: RefineConfig) -> dict:
+    """The refine grid's classes against the frames' surface labels (where written): accuracy
+    and each class's recall, per cover."""
+    if not all("surface" in r for r in rows):
+        return {}
+    lab = np.stack([np.asarray(grid_labels(r["surface"], b, cfg.grid)).reshape(-1) for r, b in zip(rows, pred.box)])
+    ok = lab == np.asarray(surface)
+    out = {"mode": cfg.surfaces, "accuracy": float(ok.mean())}
+    for i, s in enumerate(SURFACES):
+        if (lab == i).any():
+            out[f"recall_{s}"] = float(ok[lab == i].mean())
+    cover = np.array([r["cover"] for r in rows])
+    for i, c in enumerate(COVERS):
+        if (cover == i).any():
+            out[f"accuracy_{c}"] = float(ok[cover == i].mean())
+    return out
+
+
+def _write_views(folder: Path, body, rows, ref, truth: dict, tables, views: int, kept: dict) -> None:
+    """Side views of the first `views` frames' refined meshes, per protocol, with the truth and
+    the samples and contact refine used."""
     folder.mkdir(exist_ok=True)
     for i in range(min(views, len(rows))):
         r = rows[i]
@@ -133,7 +178,8 @@ def _write_views(folder: Path, body, rows, ref, truth: dict, tables, views: int)
         for p in PROTOCOLS:
             res = measure(body, ref.vertices[i], ref.joints3d[i], tables[i], p)
             tru = measure(body, truth["vertices"][i], truth["joints"][i], tt, p)
-            img = side_view(body, ref.vertices[i], ref.joints3d[i], tables[i], res, truth=tru)
+            img = side_view(body, ref.vertices[i], ref.joints3d[i], tables[i], res, truth=tru,
+                            samples=kept["samples"][i], surface=kept["surface"][i], contact=kept["contact"][i])
             cv2.imwrite(str(folder / f"s{r['subject']:03d}_{COVERS[r['cover']]}_{p}.png"), img)
 
 
@@ -153,10 +199,11 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
     tables = [calib[r["subject"]] for r in rows]
     cover = np.array([r["cover"] for r in rows])
     t1 = time.perf_counter()
-    pred = predict_all(params, rows, batch, progress)
+    pred = predict_all(params, rows, batch, progress, tables)  # the finder on the calibrated table
     t_pred = time.perf_counter() - t1
     t1 = time.perf_counter()
-    ref, before, after = refine_all(body, pred, rows, refine_config, tables, batch, progress)
+    ref, before, after, kept = refine_all(body, pred, rows, refine_config, tables, batch, progress,
+                                          keep=("quality", "hypothesis", "samples", "surface", "contact", "thickness"))
     t_ref = time.perf_counter() - t1
     me = {m: mesh_errors(p.keypoints3d, p.betas, truth, body, p.joints3d) for m, p in (("predict", pred),
                                                                                         ("refine", ref))}
@@ -167,10 +214,12 @@ def run_study(out, weights: str = "synthetic-small", patients: int = 40, seed: i
     info = {"weights": str(weights), "patients": patients, "seed": seed if data is None else f"of {root}",
             "frames": len(rows), "predict_s": t_pred, "refine_s": t_ref, "wall_s": time.perf_counter() - t0,
             "calibration": calib_err, "loss_before": {k: float(np.mean(v)) for k, v in before.items()},
-            "loss_after": {k: float(np.mean(v)) for k, v in after.items()}, "data": "synthetic"}
+            "loss_after": {k: float(np.mean(v)) for k, v in after.items()}, "data": "synthetic",
+            "fit": _fit_summary(kept, cover, me, POOR_FIT),
+            "surfaces": _surface_accuracy(rows, pred, kept["surface"], refine_config or RefineConfig())}
     (out / "metrics.json").write_text(json.dumps({"info": info, "mesh": mesh, "table5": table5}, indent=2))
-    _write_frames_csv(out / "frames.csv", rows, me, iso)
-    _write_views(out / "views", body, rows, ref, truth, tables, views)
+    _write_frames_csv(out / "frames.csv", rows, me, iso, kept)
+    _write_views(out / "views", body, rows, ref, truth, tables, views, kept)
     return write_study_report(out, mesh, table5, info)
 
 
@@ -209,6 +258,22 @@ def write_study_report(out: Path, mesh: dict, table5: dict, info: dict) -> Path:
                                                                             "pve_t_sc", "transl_err")]])
     L += md_table(["cover", "frames", "method", "abs MPJPE", "root-aligned MPJPE", "PA-MPJPE", "PVE-T-SC",
                    "translation"], rows)
+    L += ["", "Maxima per cover (mm, predict -> predict + refine):", ""]
+    L += md_table(["protocol", *COVERS],
+                  [[p, *[f"{table5['predict'][p][c_]['max']:.1f} -> {table5['refine'][p][c_]['max']:.1f}"
+                         for c_ in COVERS]] for p in PROTOCOLS])
+    fit = info.get("fit") or {}
+    if fit:
+        L += ["", f"Refine's fit quality: mean {fit['quality_mean']:.2f} (" + ", ".join(
+            f"{c_} {fit.get('quality_' + c_, float('nan')):.2f}" for c_ in COVERS) + f"); below {fit['poor_threshold']} "
+            f"(warned) on {100 * fit['poor_fraction']:.0f}% of the frames; Spearman correlation with the refined "
+            f"absolute MPJPE {fit['spearman_quality_vs_abs_mpjpe']:.2f}. Hypotheses chosen (0 = predict's): "
+            + ", ".join(f"{k}: {v}" for k, v in fit["hypotheses"].items()) + "."]
+    su = info.get("surfaces") or {}
+    if su:
+        L += ["", f"What the samples see (refine's `surfaces={su['mode']}` against the scenes' labels on its grid): "
+              f"accuracy {100 * su['accuracy']:.1f}%; recall " + ", ".join(
+                  f"{s_} {100 * su['recall_' + s_]:.1f}%" for s_ in SURFACES if 'recall_' + s_ in su) + "."]
     lb, la = info["loss_before"], info["loss_after"]
     L += ["", "Refine's loss terms, mean before -> after: " + ", ".join(f"{k} {lb[k]:.3g} -> {la[k]:.3g}" for k in lb),
           "", "Definitions: `patient_jax/clinical/isocentering.py` (parts, thickness, centre = half the part's top "

@@ -12,26 +12,66 @@ convention, so that the lying-pose joint limits are boxes: after every step the 
 projected into them), and the betas. `steps` Adam steps, learning rates per group, a cosine
 decay; one jitted, vmapped function (one compile per batch shape and config).
 
+**What each depth sample sees** (`infer.surfaces`): a `grid x grid` sample grid over
+`predict`'s box is classified by the surface head (`surfaces="head"`: `models.SurfaceNet`, the
+shipped `surface-small`, from the RGB, the height above the table, the depth's validity and
+`predict`'s mesh silhouette) into the body seen directly, a cover, or other (mattress,
+pillow, bed, room). `surfaces="height"` is the rule it replaced: every sample more than
+`fg_height` above the table is the body. Each sample is used for what it is:
+- **body** samples attract the surface (the `depth` term);
+- **cover** samples bound it from above (the `cover` term): the body lies at or below the
+  cover, minus its thickness, and is not fitted to it;
+- **other** samples are dropped (the free-space term still keeps the mesh behind them).
+
 The objective, every term a mean weighted in `RefineConfig`:
-- **depth**: `points` depth pixels inside `predict`'s box that stand more than `fg_height`
-  above the table (not the table, not the mattress), back-projected, each against the tangent
-  plane of its nearest camera-facing mesh vertex, and each camera-facing vertex in the box
-  against its nearest point; Geman-McClure `r^2 / (r^2 + sigma^2)`, sigma annealed from
-  `depth_sigma_start` to `depth_sigma` over the first half of the steps.
+- **depth**: `points` body samples (more than `fg_height` above the table, below 1 m),
+  back-projected, each against the tangent plane of its nearest camera-facing mesh vertex,
+  and each camera-facing vertex that projects onto a body sample against its nearest point;
+  Geman-McClure `r^2 / (r^2 + sigma^2)`. Sigma is annealed linearly from `depth_sigma_start`
+  at step 0 to `depth_sigma` at step `(steps - 1) / 2`, then held (`aux["sigma"]`).
+- **cover**: `cover_bound`: a vertex projecting onto a cover sample may stand no higher above
+  the table than the cover there minus its thickness, `max(0, h - (h_cover - t))`, `h_cover`
+  the highest cover sample within `cover_window` grid cells (a mesh a few centimetres off
+  sideways is not pushed down where the cover falls away beside the body),
+  Charbonnier-penalised (`cover_sigma`), the mean over those vertices. `t` is the frame's own
+  estimate (`estimate_thickness`): the `thickness_quantile` of the heights of the cover
+  samples outside the mesh's silhouette and under 8 cm (where the cover lies on the mattress),
+  at least `cover_thickness`; else `cover_thickness`.
+- **cover_rest**: a weak pull the other way: each camera-facing vertex under a cover sample
+  that lies more than the thickness below it, Geman-McClure (`depth_sigma`) in the gap, so
+  that where the cover rests on the body it tells the body's top, and where it tents between
+  limbs or drapes to the mattress it lets go.
 - **free space**: no mesh vertex may be nearer to the camera than the depth measured at its
-  pixel: `max(0, d - z - free_margin)`, Charbonnier-penalised (`free_sigma`). Under a cover
-  the depth is the cover's and the body lies at or behind it, so the term still holds.
+  pixel: `max(0, d - z - free_margin)`, Charbonnier-penalised (`free_sigma`).
 - **keypoints**: the model's 14 keypoints projected, against `predict`'s fused 2D
-  keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`).
+  keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
+  confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
 - **pose**: the Euler angles' squared distance to the start's, in `pose_sigma` units (and
   the joint limits, by projection).
 - **betas**: the standard normal prior, the mean of `betas^2`.
 - **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
-- **contact**: the patient lies on the table: its lowest vertex no more than `contact_margin`
-  above the plane (squared, in cm; one-sided, so a table fit that lies too high, the top of
-  a blanket, pulls nothing up). Off by default: on 48 held-out frames it made every figure
-  worse (uncovered absolute MPJPE 78.7 -> 87.8 mm at weight 0.1; the single lowest vertex
-  drags the pose), though it lowered the cover2 abdomen error (46.2 -> 31.6 mm).
+- **contact**: the patient rests on the table: the mean height of the `contact_vertices`
+  lowest vertices of the current pose (whichever part lies lowest: the back of a supine
+  patient, the front of a prone one, the side of a lateral one, or a limb) may float no more
+  than `contact_margin` above the plane (Charbonnier, in cm: a bounded pull, as the lowest
+  part changes with the pose during the fit). Its gradient moves the translation
+  only: resting on the table lifts or lowers the body and never bends it (the single lowest
+  vertex, tried before, dragged the pose). Our scenes rest the body on its lowest vertex
+  (0-5 mm sunk), which is often not the trunk (`data_synth.scene`), so the trunk is not assumed.
+
+**Hypotheses** (gross failures): before the fit, `orientations` rotations of `predict`'s body
+about its long axis (0, 90, 180, 270 degrees: the other lying orientations), each also
+mirrored left-right if `flips`, are each aligned rigidly (root rotation and translation,
+`rigid_steps` Adam steps at `depth_sigma_start`, the pose held). `predict`'s start and the best
+of the others by that rigid objective are both fitted in full (one batched fit), and the lower
+final objective is kept (`aux["hypothesis"]`, `aux["hypothesis_loss"]` the rigid objectives,
+`aux["fit_loss"]` the two final ones). Choosing on the rigid objective alone picked wrong
+starts on the validation split (RESULTS.md).
+
+**Fit quality** (`aux["quality"]`, in [0, 1]): the mean of the fraction of body samples within
+`quality_depth` of the fitted surface and the confidence-weighted fraction of keypoints within
+`quality_px` of the detector's (the keypoints alone when no body sample is seen); the parts
+are `aux["quality_depth"]`, `aux["quality_keypoints"]`.
 
 The table plane is `predict`'s own mattress fit of the depth frame (`geometry.mattress_plane`)
 unless a calibrated `geometry.TablePlane` is given (`table=`); under a blanket that covers
@@ -41,6 +81,7 @@ the mattress the frame's own fit is the blanket's top.
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import Any
 
 import jax
@@ -52,34 +93,38 @@ from jax.typing import ArrayLike
 import smpl
 from data_synth.poses import joint_limits
 from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
+from patient_jax.infer.surfaces import SurfaceHead, load_surface_head, surface_inputs, surface_probs
 from patient_jax.infer.types import PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
-__all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS"]
+__all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
+           "cover_bound", "mirror_pose", "SURFACE_MODES"]
 
-TERMS = ("depth", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact")
+TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact")
+SURFACE_MODES = ("head", "height")
 
 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
-    """`refine`'s weights and settings. `w_keypoints` and `w_free_space` (and `w_pose`, kept)
-    were re-decided on the validation split (`experiments/tune_refine.py`, RESULTS.md); the
-    others are as first tuned, on the synthetic test split, until issue 23 re-decides them."""
+    """`refine`'s weights and settings (the module docstring). The values marked "validation"
+    were chosen on the validation split (`experiments/tune_refine.py`, RESULTS.md)."""
 
-    steps: int = 100
+    steps: int = 60  # validation (issue 23): 60 against 100
     lr_transl: float = 0.01  # metres per Adam step (before the cosine decay)
     lr_root: float = 0.01  # radians
     lr_pose: float = 0.02  # radians
     lr_betas: float = 0.05
     w_depth: float = 1.0
-    w_free_space: float = 0.005  # validation: 0.02 -> 0.005, with w_keypoints 133.5 -> 111.7 mm (abs MPJPE)
-    w_keypoints: float = 0.05  # validation: 0.2 -> 0.05
+    w_cover: float = 1.0
+    w_cover_rest: float = 0.0
+    w_free_space: float = 0.005  # validation (issue 21): 0.02 -> 0.005
+    w_keypoints: float = 0.05  # validation (issue 21): 0.2 -> 0.05
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
     w_betas: float = 0.01
     w_table: float = 0.05
-    w_contact: float = 0.0  # off: measured to hurt (see the module docstring)
+    w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
     depth_sigma: float = 0.02  # metres (the end of the fit)
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
@@ -87,27 +132,57 @@ class RefineConfig:
     keypoint_sigma: float = 8.0  # px
     pose_sigma: float = 0.5  # radians
     table_margin: float = 0.01  # metres a vertex may sink below the table plane
-    contact_margin: float = 0.005  # metres the lowest vertex may float above it
+    contact_margin: float = 0.01  # metres the lowest vertices' mean height may float above the table
+    contact_vertices: int = 4  # how many of the lowest vertices rest on the table
+    cover_sigma: float = 0.01  # metres
+    cover_window: int = 2  # validation (issue 23): 1, 2, 4; grid cells: the bound takes the highest cover sample this near
+    cover_thickness: float = 0.003  # metres: the thinnest cover (a sheet); the bound's thickness at least
+    estimate_thickness: bool = False  # validation (issue 23): off
+    thickness_quantile: float = 0.2
     fg_height: float = 0.02  # metres above the table that count as the patient's surface
-    points: int = 256  # P depth samples of the patient, drawn from a grid over the box
-    grid: int = 64  # the grid's side (grid^2 candidate pixels)
+    surfaces: str = "head"  # "head" (the learned surface head) or "height" (every sample above fg_height is body)
+    points: int = 256  # P body samples, drawn from the grid over the box
+    grid: int = 64  # the grid's side (grid^2 candidate pixels; the head's grid)
     vertex_stride: int = 4  # the fit uses every n-th vertex
     free_window: int = 2  # px: the free-space test uses the nearest depth within this radius (silhouette edges)
     fit_betas: bool = True
+    orientations: int = 4  # hypotheses: rotations about the long axis by k * 360 / orientations degrees
+    flips: bool = True  # and each mirrored left-right
+    rigid_steps: int = 10
+    quality_depth: float = 0.03  # metres
+    quality_px: float = 16.0
 
     def __post_init__(self):
-        if self.steps < 0:
-            raise ValueError(f"RefineConfig: steps must be >= 0, got {self.steps}")
-        if not (1 <= self.points <= self.grid**2) or self.grid < 2 or self.vertex_stride < 1:
-            raise ValueError(f"RefineConfig: need grid >= 2, 1 <= points <= grid^2 and vertex_stride >= 1, got "
-                             f"grid {self.grid}, points {self.points}, vertex_stride {self.vertex_stride}")
+        if self.steps < 0 or self.rigid_steps < 0:
+            raise ValueError(f"RefineConfig: steps and rigid_steps must be >= 0, got {self.steps}, {self.rigid_steps}")
+        if not (1 <= self.points <= self.grid**2) or self.grid < 4 or self.grid % 4 or self.vertex_stride < 1:
+            raise ValueError(f"RefineConfig: need grid >= 4 (a multiple of 4), 1 <= points <= grid^2 and "
+                             f"vertex_stride >= 1, got grid {self.grid}, points {self.points}, vertex_stride "
+                             f"{self.vertex_stride}")
+        if self.surfaces not in SURFACE_MODES:
+            raise ValueError(f"RefineConfig: surfaces must be one of {SURFACE_MODES}, got {self.surfaces!r}")
+        if self.orientations not in (1, 2, 4):
+            raise ValueError(f"RefineConfig: orientations must be 1, 2 or 4, got {self.orientations}")
+        if self.cover_window < 0:
+            raise ValueError(f"RefineConfig: cover_window must be >= 0, got {self.cover_window}")
+        if self.contact_vertices < 1:
+            raise ValueError(f"RefineConfig: contact_vertices must be >= 1, got {self.contact_vertices}")
+        if not 0 < self.thickness_quantile < 1:
+            raise ValueError(f"RefineConfig: thickness_quantile must be in (0, 1), got {self.thickness_quantile}")
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
             if f.name.startswith(("w_", "lr_")) and not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig: {f.name} must be finite and >= 0, got {v}")
-        for name in ("depth_sigma", "free_sigma", "keypoint_sigma", "pose_sigma"):
+        for name in ("depth_sigma", "depth_sigma_start", "free_sigma", "keypoint_sigma", "pose_sigma", "cover_sigma",
+                     "quality_depth", "quality_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefineConfig: {name} must be > 0, got {getattr(self, name)}")
+        if not self.cover_thickness >= 0:
+            raise ValueError(f"RefineConfig: cover_thickness must be >= 0, got {self.cover_thickness}")
+
+    @property
+    def hypotheses(self) -> int:
+        return self.orientations * (2 if self.flips else 1)
 
 
 # --------------------------------------------------------------------------- rotations
@@ -201,32 +276,6 @@ def _subset_normals(v, faces: np.ndarray, stride: int):
     return n / jnp.maximum(jnp.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
 
 
-def _depth_points(depth, K, box, normal, offset, cfg: RefineConfig):
-    """The depth samples -> `[P, 3]` camera-frame points, `[P]` valid: of a `grid` x `grid`
-    pixel grid over `box`, those that stand `fg_height` above the table (and below 1 m), `P =
-    points` of them taken in a fixed pseudo-random order (all, with the rest marked invalid,
-    when fewer are valid)."""
-    H, W = depth.shape
-    n = cfg.grid
-    g = (jnp.arange(n, dtype=jnp.float32) + 0.5) / n
-    xs = box[0] - 0.5 + g * box[2]
-    ys = box[1] - 0.5 + g * box[2]
-    Y, X = jnp.meshgrid(ys, xs, indexing="ij")
-    ix, iy = jnp.round(X).astype(jnp.int32).reshape(-1), jnp.round(Y).astype(jnp.int32).reshape(-1)
-    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-    z = jnp.where(inside, depth[jnp.clip(iy, 0, H - 1), jnp.clip(ix, 0, W - 1)], 0.0)
-    Kinv = jnp.linalg.inv(K)
-    rays = jnp.stack([ix.astype(jnp.float32), iy.astype(jnp.float32), jnp.ones_like(z)], -1) @ Kinv.T
-    pts = rays * z[:, None]
-    h = pts @ normal + offset
-    valid = inside & (z > 0) & (h > cfg.fg_height) & (h < 1.0)
-    perm = jnp.asarray(np.random.default_rng(0).permutation(n * n).astype(np.int32))  # static: no key needed
-    rank = jnp.where(valid[perm], jnp.arange(n * n), n * n)
-    take = perm[jnp.minimum(jnp.sort(rank)[:cfg.points], n * n - 1)]
-    ok = jnp.sort(rank)[:cfg.points] < n * n
-    return pts[take], ok
-
-
 def _argmin(d, axis):
     """`jnp.argmin` as a min and a masked sum of indices (XLA's CPU argmin, a variadic
     reduction, is 2-3x slower at [P, V']); ties take the smallest index."""
@@ -236,25 +285,56 @@ def _argmin(d, axis):
     return jnp.min(jnp.where(d <= m, iota, n), axis).clip(0, n - 1)
 
 
-def _unpack(x, start):
-    """Fitted variables -> (betas, rotation matrices [J, 3, 3], transl)."""
-    root = start["root"] @ axis_angle_to_matrix(x["root"])
-    rot = jnp.concatenate([root[None], _euler_to_matrix(x["euler"])], 0)
-    return x["betas"], rot, x["transl"]
+def cover_bound(height: ArrayLike, cover_height: ArrayLike, thickness: ArrayLike) -> jax.Array:
+    """How far (metres, >= 0) a vertex at `height` above the table stands above what a cover
+    at `cover_height` allows, the body lying at or below the cover less its `thickness`:
+    `max(0, height - (cover_height - thickness))` (broadcast)."""
+    return jnp.maximum(jnp.asarray(height) - (jnp.asarray(cover_height) - jnp.asarray(thickness)), 0.0)
 
 
-def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, anneal=None) -> dict:
-    betas, rot, transl = _unpack(x, start)
-    o = smpl.forward(body, betas, rot, transl)
-    verts = o.vertices
+_PAIRS = [(i, smpl.SMPL_JOINT_NAMES.index("R_" + n[2:])) for i, n in enumerate(smpl.SMPL_JOINT_NAMES)
+          if n.startswith("L_")]
+_MIRROR = np.arange(len(smpl.SMPL_JOINT_NAMES))
+for _a, _b in _PAIRS:
+    _MIRROR[_a], _MIRROR[_b] = _b, _a
+
+
+def mirror_pose(pose: ArrayLike) -> jax.Array:
+    """`pose [24, 3]` axis-angle -> the body mirrored left-right about its own sagittal plane,
+    in the same place: every left joint takes its right partner's rotation with the y and z
+    components negated (and the reverse); the root's orientation is kept."""
+    p = jnp.asarray(pose)
+    m = p[_MIRROR] * jnp.array([1.0, -1.0, -1.0], p.dtype)
+    return jnp.concatenate([p[:1], m[1:]], 0)
+
+
+def _cells(v, K, box, grid):
+    """Vertices `[N, 3]` -> their grid cell `[N]` (row-major) and whether they fall on the grid."""
+    z = jnp.maximum(v[:, 2], 1e-3)
+    u = K[0, 0] * v[:, 0] / z + K[0, 2]
+    w = K[1, 1] * v[:, 1] / z + K[1, 2]
+    cu = jnp.floor((u - (box[0] - 0.5)) / box[2] * grid).astype(jnp.int32)
+    cv = jnp.floor((w - (box[1] - 0.5)) / box[2] * grid).astype(jnp.int32)
+    ok = (cu >= 0) & (cu < grid) & (cv >= 0) & (cv < grid) & (v[:, 2] > 1e-3)
+    return jnp.where(ok, cv * grid + cu, 0), ok
+
+
+def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyModel, cfg: RefineConfig, sigma,
+                contact_verts, normals=None):
+    """The objective's terms on a posed mesh `verts [V, 3]` (camera frame) and its keypoints
+    `kp3 [K, 3]`; also the residuals `quality` and the contact vertices use. `contact_verts`:
+    `verts` with gradients through the translation only; `normals [V', 3]`: the fit vertices'
+    normals when known (the rigid stage rotates them), else computed."""
     K = data["K"]
+    sg = jax.lax.stop_gradient
     sub = verts[::cfg.vertex_stride]
-    normals = jax.lax.stop_gradient(_subset_normals(verts, np.asarray(body.faces), cfg.vertex_stride))
+    if normals is None:
+        normals = _subset_normals(verts, np.asarray(body.faces), cfg.vertex_stride)
+    normals = sg(normals)
     facing = jnp.sum(normals * sub, -1) < 0.0  # the normal points at the camera (at the origin)
     pts, valid = data["points"], data["valid"]
     # the correspondences (nearest neighbours) are found without gradients, then the residuals are
     # differentiated through small gathers: no [P, V'] array in the backward pass
-    sg = jax.lax.stop_gradient
     d2 = sg(jnp.sum(pts**2, -1)[:, None] + jnp.sum(sub**2, -1)[None, :] - 2.0 * pts @ sub.T)  # [P, V']
     nearest = _argmin(jnp.where(facing[None, :], d2, jnp.inf), -1)  # [P] camera-facing vertices only
     # point-to-plane: the residual along the nearest vertex's normal (its tangent plane), so that
@@ -265,33 +345,46 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, anneal=None)
     tang = diff - along[:, None] * nrm
     r2 = along**2 + 0.01 * jnp.sum(tang**2, -1)
     vw = valid.astype(jnp.float32)
-    sigma = cfg.depth_sigma if anneal is None else anneal
     to_mesh = jnp.sum(_gm(r2, sigma) * vw) / jnp.maximum(jnp.sum(vw), 1.0)
-    # and the mesh to the data: each camera-facing vertex inside the box to its nearest valid point
-    box = data["box"]
-    uvv = sub[:, :2] / jnp.maximum(sub[:, 2:], 1e-3) * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
-    in_box = sg(jnp.all((uvv >= box[:2] - 0.5) & (uvv <= box[:2] - 0.5 + box[2]), -1) & facing)
+    # and the mesh to the data: each camera-facing vertex that projects onto a body sample, to its nearest point
+    cell, on_grid = _cells(sub, K, data["box"], cfg.grid)
+    cls = jnp.where(on_grid, data["cell_class"][cell], 0)
     near_p = _argmin(jnp.where(valid[:, None], d2, jnp.inf), 0)  # [V']
-    mw = (in_box & jnp.any(valid)).astype(jnp.float32)
+    mw = sg((cls == 1) & facing & jnp.any(valid)).astype(jnp.float32)
     d2v = jnp.sum((sub - pts[near_p]) ** 2, -1)
     to_data = jnp.sum(_gm(d2v, sigma) * mw) / jnp.maximum(jnp.sum(mw), 1.0)
     depth = 0.5 * (to_mesh + to_data)
+    h = sub @ data["normal"] + data["offset"]
+    on_cover = (cls == 2).astype(jnp.float32)
+    below_cover = data["cover_height"][cell] - data["thickness"]
+    over = cover_bound(h, data["cover_height"][cell], data["thickness"])
+    cover = jnp.sum((jnp.sqrt(1.0 + (over / cfg.cover_sigma) ** 2) - 1.0) * on_cover) / jnp.maximum(
+        jnp.sum(on_cover), 1.0)
+    # and a weak, robust pull up to it from the camera-facing vertices under it: a cover rests on the
+    # body's top where it is over the body (where it tents between limbs, the kernel lets go)
+    top = on_cover * sg(facing).astype(jnp.float32)
+    gap = jnp.maximum(below_cover - h, 0.0)
+    rest = jnp.sum(_gm(gap**2, cfg.depth_sigma) * top) / jnp.maximum(jnp.sum(top), 1.0)
     ahead = free_space(sub, data["near_depth"], K, cfg.free_margin)
     free = jnp.mean(jnp.sqrt(1.0 + (ahead / cfg.free_sigma) ** 2) - 1.0)
-    kp3 = smpl.keypoints(body, o)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
     cw = data["confidence"]
     kps = jnp.sum(_gm(e2, cfg.keypoint_sigma) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
-    pose = jnp.mean(((x["euler"] - start["euler"]) / cfg.pose_sigma) ** 2)
-    limits = jnp.mean(_violation(x["euler"], _limits())) / 0.1**2
+    pose = jnp.mean(((euler - start_euler) / cfg.pose_sigma) ** 2)
+    limits = jnp.mean(_violation(euler, _limits())) / 0.1**2
     betas_p = jnp.mean(betas**2)
-    h = sub @ data["normal"] + data["offset"]
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
-    contact = (jnp.maximum(jnp.min(h) - cfg.contact_margin, 0.0) / 0.01) ** 2
-    return {"depth": depth, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits, "betas": betas_p,
-            "table": table, "contact": contact}
+    # contact: the lowest vertices of the current pose, their heights differentiated through the
+    # translation only (`contact_verts`), so that resting on the table lifts or lowers the body, never bends it
+    hc = contact_verts @ data["normal"] + data["offset"]  # every vertex: a subset misses the lowest
+    low, low_idx = jax.lax.top_k(-sg(hc), cfg.contact_vertices)
+    lowest = jnp.mean(hc[low_idx])
+    contact = jnp.sqrt(1.0 + (jnp.maximum(lowest - cfg.contact_margin, 0.0) / 0.01) ** 2) - 1.0
+    terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits,
+             "betas": betas_p, "table": table, "contact": contact}
+    return terms, {"r2": r2, "e2": e2, "contact": low_idx}
 
 
 def _total(terms: dict, cfg: RefineConfig) -> jax.Array:
@@ -302,100 +395,240 @@ def _violation(e, lim):
     return jnp.sum(jnp.maximum(lim[..., 0] - e, 0.0) ** 2 + jnp.maximum(e - lim[..., 1], 0.0) ** 2, -1)
 
 
-def _start(pred: dict):
-    R = axis_angle_to_matrix(pred["pose"])  # [J, 3, 3]
+def _euler_near_limits(R):
+    """Body joints' rotations `[23, 3, 3]` -> Euler angles `[23, 3]`: of the two decompositions
+    of each rotation, `(a, b, c)` and `(a + pi, pi - b, c + pi)`, the one nearer the joint limits."""
     lim = _limits()
-    e1 = euler_from_matrix(R[1:])
-    # the other decomposition of the same rotation, (a + pi, pi - b, c + pi): take the one nearer the limits
+    e1 = euler_from_matrix(R)
     wrap = lambda a: jnp.mod(a + jnp.pi, 2 * jnp.pi) - jnp.pi  # noqa: E731
     e2 = jnp.stack([wrap(e1[:, 0] + jnp.pi), wrap(jnp.pi - e1[:, 1]), wrap(e1[:, 2] + jnp.pi)], -1)
-    euler = jnp.where((_violation(e2, lim) < _violation(e1, lim))[:, None], e2, e1)
-    start = {"root": R[0], "euler": euler}
-    x = {"root": jnp.zeros(3), "euler": euler, "betas": pred["betas"], "transl": pred["transl"]}
-    return x, start
+    return jnp.where((_violation(e2, lim) < _violation(e1, lim))[:, None], e2, e1)
 
 
-def _data(pred: dict, rgbd, K, table, cfg: RefineConfig):
+def _hypotheses(pred: dict, cfg: RefineConfig):
+    """The starts: `root [Hn, 3, 3]`, `euler [Hn, 23, 3]`; the first is `predict`'s. Rotations
+    about the body's long axis (pelvis to head, in the table's plane) through the root joint,
+    then the same of the mirrored body."""
+    poses = [pred["pose"]] + ([mirror_pose(pred["pose"])] if cfg.flips else [])
+    j = pred["joints3d"]
+    axis = j[smpl.SMPL_JOINT_NAMES.index("Head")] - j[0]
+    n = pred["table_normal"]
+    axis = axis - jnp.dot(axis, n) * n
+    axis = axis / jnp.maximum(jnp.linalg.norm(axis), 1e-6)
+    roots, eulers = [], []
+    for p in poses:
+        R = axis_angle_to_matrix(p)
+        e = _euler_near_limits(R[1:])
+        for k in range(cfg.orientations):
+            roots.append(axis_angle_to_matrix(axis * (2 * jnp.pi * k / cfg.orientations)) @ R[0])
+            eulers.append(e)
+    return jnp.stack(roots), jnp.stack(eulers)
+
+
+def _posed(body, betas, root, euler, transl):
+    rot = jnp.concatenate([root[None], _euler_to_matrix(euler)], 0)
+    o = smpl.forward(body, betas, rot, transl)
+    return o, rot
+
+
+def _unpack(x, start):
+    """Fitted variables -> (betas, rotation matrices [J, 3, 3], transl)."""
+    root = start["root"] @ axis_angle_to_matrix(x["root"])
+    rot = jnp.concatenate([root[None], _euler_to_matrix(x["euler"])], 0)
+    return x["betas"], rot, x["transl"]
+
+
+def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
+    betas, rot, transl = _unpack(x, start)
+    o = smpl.forward(body, betas, rot, transl)
+    vc = jax.lax.stop_gradient(o.vertices - transl) + transl
+    return _mesh_terms(o.vertices, smpl.keypoints(body, o), x["euler"], start["euler"], betas, data, body, cfg, sigma,
+                       vc)
+
+
+def _data(pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     depth = rgbd[..., 3]
     if table is None:
         coef = mattress_plane(depth, PredictConfig().plane_stride)
         normal, offset = plane_in_camera(coef, K, depth.shape)
     else:
         normal, offset = table
-    pts, valid = _depth_points(depth, K, pred["box"], normal, offset, cfg)
-    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts,
-            "valid": valid, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
-            "confidence": pred["confidence"], "box": pred["box"]}
+    inputs, smp = surface_inputs(rgbd, K, pred["box"], normal, offset, pred["vertices"], cfg.grid)
+    pts, h, valid = smp["points"], smp["height"], smp["valid"]
+    fg = valid & (h > cfg.fg_height) & (h < 1.0)
+    if cfg.surfaces == "head":
+        cls = jnp.argmax(surface_probs(head, inputs).reshape(-1, 3), -1)
+    else:
+        cls = jnp.where(fg, 1, 0)
+    body_s = fg & (cls == 1)
+    cover_s = valid & (cls == 2)
+    cell_class = jnp.where(body_s, 1, jnp.where(cover_s, 2, 0))
+    n = cfg.grid**2
+    perm = jnp.asarray(np.random.default_rng(0).permutation(n).astype(np.int32))  # static: no key needed
+    rank = jnp.sort(jnp.where(body_s[perm], jnp.arange(n), n))[:cfg.points]
+    take = perm[jnp.minimum(rank, n - 1)]
+    # the cover's thickness: where it lies on the mattress (outside the mesh, low)
+    sil = inputs[..., 5].reshape(-1) > 0
+    flat = cover_s & ~sil & (h > -0.02) & (h < 0.08)
+    nf = jnp.sum(flat)
+    hs = jnp.sort(jnp.where(flat, h, jnp.inf))
+    t_est = hs[jnp.clip(jnp.floor(cfg.thickness_quantile * (nf - 1)).astype(jnp.int32), 0, n - 1)]
+    thick = jnp.where(cfg.estimate_thickness & (nf >= 16), jnp.maximum(t_est, cfg.cover_thickness),
+                      cfg.cover_thickness)
+    # the bound's cover height: the highest cover sample within `cover_window` cells, so that a mesh a
+    # few centimetres off sideways is not pushed down where the cover falls away beside the body
+    k = 2 * cfg.cover_window + 1
+    ch = jnp.where(cover_s, h, -jnp.inf).reshape(cfg.grid, cfg.grid)
+    ch = jax.lax.reduce_window(ch, -jnp.inf, jax.lax.max, (k, k), (1, 1), "SAME").reshape(-1)
+    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts[take],
+            "cover_height": jnp.where(cover_s, ch, h),
+            "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
+            "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
+            "thickness": thick, "grid_points": pts}
 
 
-def _fit_one(body, pred: dict, rgbd, K, table, cfg: RefineConfig):
-    data = _data(pred, rgbd, K, table, cfg)
-    x0, start = _start(pred)
+def _sigma(i, cfg: RefineConfig):
+    frac = i / max(cfg.steps - 1, 1)
+    return cfg.depth_sigma_start + (cfg.depth_sigma - cfg.depth_sigma_start) * jnp.minimum(2.0 * frac, 1.0)
+
+
+def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
+    """One hypothesis aligned rigidly: `(root', transl', loss)`."""
+    o, _ = _posed(body, betas, root, euler, transl)
+    v0, k0, j0 = o.vertices, smpl.keypoints(body, o), o.joints[0]
+    n0 = _subset_normals(v0, np.asarray(body.faces), cfg.vertex_stride)
+    tx = optax.scale_by_adam()
+    lrs = {"r": cfg.lr_root * 2.0, "t": cfg.lr_transl * 2.0}
+
+    def loss(x):
+        Rr = axis_angle_to_matrix(x["r"])
+        v, k = (v0 - j0) @ Rr.T + j0 + x["t"], (k0 - j0) @ Rr.T + j0 + x["t"]
+        vc = jax.lax.stop_gradient(v - x["t"]) + x["t"]
+        t, _ = _mesh_terms(v, k, euler, euler, betas, data, body, cfg, cfg.depth_sigma_start, vc, n0 @ Rr.T)
+        return _total(t, cfg)
+
+    def step(carry, _):
+        x, opt = carry
+        g = jax.grad(loss)(x)
+        u, opt = tx.update(g, opt, x)
+        return (jax.tree.map(lambda p, d, lr: p - lr * d, x, u, lrs), opt), None
+
+    x0 = {"r": jnp.zeros(3), "t": jnp.zeros(3)}
+    (x, _), _ = jax.lax.scan(step, (x0, tx.init(x0)), None, length=cfg.rigid_steps)
+    return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
+
+
+def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
+    data = _data(pred, rgbd, K, table, head, cfg)
+    roots, eulers = _hypotheses(dict(pred, table_normal=data["normal"]), cfg)
+    x_pred = {"root": jnp.zeros(3), "euler": eulers[0], "betas": pred["betas"], "transl": pred["transl"]}
+    start_pred = {"root": roots[0], "euler": eulers[0]}
     lrs = {"root": cfg.lr_root, "euler": cfg.lr_pose, "betas": cfg.lr_betas if cfg.fit_betas else 0.0,
            "transl": cfg.lr_transl}
     tx = optax.chain(optax.scale_by_adam(), optax.scale_by_schedule(
         optax.cosine_decay_schedule(1.0, max(cfg.steps, 1), alpha=0.1)))
 
-    def loss(x, sigma):
-        t = _terms(x, start, data, body, cfg, sigma)
-        return _total(t, cfg), t
+    def fit(x0, start):
+        def loss(x, sigma):
+            t, _ = _terms(x, start, data, body, cfg, sigma)
+            return _total(t, cfg), t
 
-    def step(carry, i):
-        x, opt = carry
-        frac = i / max(cfg.steps - 1, 1)
-        sigma = cfg.depth_sigma_start + (cfg.depth_sigma - cfg.depth_sigma_start) * jnp.minimum(2.0 * frac, 1.0)
-        (l, t), g = jax.value_and_grad(loss, has_aux=True)(x, sigma)
-        u, opt = tx.update(g, opt, x)
-        x = jax.tree.map(lambda p, d, lr: p - lr * d, x, u, lrs)
-        return (x, opt), l
+        def step(carry, i):
+            x, opt = carry
+            sigma = _sigma(i, cfg)
+            (l, t), g = jax.value_and_grad(loss, has_aux=True)(x, sigma)
+            u, opt = tx.update(g, opt, x)
+            x = jax.tree.map(lambda p, d, lr: p - lr * d, x, u, lrs)
+            return (x, opt), (l, sigma)
 
-    before = _terms(x0, start, data, body, cfg)
-    (x, _), curve = jax.lax.scan(step, (x0, tx.init(x0)), jnp.arange(cfg.steps, dtype=jnp.float32))
-    after = _terms(x, start, data, body, cfg)
+        (x, _), (curve, sigmas) = jax.lax.scan(step, (x0, tx.init(x0)), jnp.arange(cfg.steps, dtype=jnp.float32))
+        after, _ = _terms(x, start, data, body, cfg, cfg.depth_sigma)
+        return x, curve, sigmas, _total(after, cfg)
+
+    if cfg.hypotheses > 1:
+        # every hypothesis aligned rigidly; predict's start and the best of the others are then fitted
+        # in full, and the lower final objective wins
+        r_h, t_h, l_h = jax.vmap(lambda r, e: _rigid(body, pred["betas"], pred["transl"], r, e, data, cfg))(roots,
+                                                                                                          eulers)
+        alt = 1 + jnp.argmin(l_h[1:])
+        x0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), x_pred,
+                           {"root": jnp.zeros(3), "euler": eulers[alt], "betas": pred["betas"], "transl": t_h[alt]})
+        starts = jax.tree.map(lambda a, b: jnp.stack([a, b]), start_pred, {"root": r_h[alt], "euler": eulers[alt]})
+        xs, curves, sigmass, finals = jax.vmap(fit)(x0s, starts)
+        k = jnp.argmin(finals)
+        best = jnp.where(k == 0, 0, alt)
+        x, curve, sigmas = jax.tree.map(lambda a: a[k], (xs, curves, sigmass))
+        start = jax.tree.map(lambda a: a[k], starts)
+    else:
+        l_h, best, finals = jnp.zeros(1), jnp.int32(0), jnp.zeros(1)
+        start = start_pred
+        x, curve, sigmas, _ = fit(x_pred, start_pred)
+    before, _ = _terms(x_pred, start_pred, data, body, cfg, cfg.depth_sigma)
+    after, res = _terms(x, start, data, body, cfg, cfg.depth_sigma)
     betas, rot, transl = _unpack(x, start)
     o = smpl.forward(body, betas, rot, transl)
     out = dict(pred)
     out.update(pose=matrix_to_axis_angle(rot), betas=betas, transl=transl, vertices=o.vertices,
                joints3d=o.joints, keypoints3d=smpl.keypoints(body, o))
+    vw = data["valid"].astype(jnp.float32)
+    nb = jnp.sum(vw)
+    q_depth = jnp.sum((res["r2"] < cfg.quality_depth**2) * vw) / jnp.maximum(nb, 1.0)
+    cw = pred["confidence"]
+    q_kp = jnp.sum((res["e2"] < cfg.quality_px**2) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
+    quality = jnp.where(nb > 0, 0.5 * (q_depth + q_kp), q_kp)
     aux = {"before": {**before, "total": _total(before, cfg)}, "after": {**after, "total": _total(after, cfg)},
-           "curve": curve, "points": jnp.sum(data["valid"])}
+           "curve": curve, "sigma": sigmas, "points": nb, "hypothesis": best, "hypothesis_loss": l_h,
+           "fit_loss": finals,
+           "quality": quality, "quality_depth": q_depth, "quality_keypoints": q_kp, "thickness": data["thickness"],
+           "surface": data["cell_class"], "samples": data["grid_points"], "contact": res["contact"],
+           "table_normal": data["normal"], "table_offset": data["offset"]}
     return out, aux
 
 
 TRACES = {"refine": 0}
 
 
-def _refine_impl(body, pred: dict, rgbd, K, table, cfg: RefineConfig):
+def _refine_impl(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     TRACES["refine"] += 1
     tab_axis = None if table is None else (0, 0)
-    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None))(body, pred, rgbd, K, table, cfg)
+    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, None))(body, pred, rgbd, K, table, head, cfg)
 
 
-_refine_batch = jit(_refine_impl, static_argnums=(5,))
+_refine_batch = jit(_refine_impl, static_argnums=(6,))
 
 
 def refine_loss(model: smpl.BodyModel, prediction: Prediction, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,
-                config: RefineConfig = RefineConfig(), table: Any = None) -> dict:
+                config: RefineConfig = RefineConfig(), table: Any = None, surface_head: Any = None) -> dict:
     """The objective's terms `{name: [B]}` (and `total`) at `prediction`, without fitting."""
-    _, aux = refine(model, prediction, rgbd, intrinsics, dataclasses.replace(config, steps=0), table)
+    _, aux = refine(model, prediction, rgbd, intrinsics, dataclasses.replace(config, steps=0, orientations=1,
+                                                                             flips=False), table, surface_head)
     return aux["before"]
 
 
 def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: ArrayLike,
            intrinsics: ArrayLike | None = None, config: RefineConfig = RefineConfig(),
-           table: Any = None) -> tuple[Prediction, dict]:
+           table: Any = None, surface_head: Any = None) -> tuple[Prediction, dict]:
     """Fit SMPL to the depth (module docstring), starting from `prediction`.
 
     `model`: the body model `predict` used (`params.body`; a `PredictParams` is accepted).
     `prediction`: `predict`'s output, one frame or a batch. `rgbd [H, W, 4]` / `[B, H, W, 4]`
     and `intrinsics [3, 3]` / `[B, 3, 3]` as `predict` takes them (default SLP's K). `table`:
     a `geometry.TablePlane` (a calibration), or a list of one per frame, for the table
-    term and the depth's table cut; default: each frame's own mattress fit.
+    term and the depth's table cut; default: each frame's own mattress fit. `surface_head`:
+    an `infer.surfaces.SurfaceHead` or the name or path of one (default the shipped
+    `surface-small`), used when `config.surfaces == "head"`.
 
     Returns `(refined, aux)`: a `Prediction` with pose, betas, transl, vertices, joints3d and
     keypoints3d refitted (the 2D keypoints, score, box are `predict`'s), and `aux` with the
     loss terms `before` and `after` (`{name: [B]}`, plus `total`), the total per step
-    `curve [B, steps]` and the number of depth samples used `points [B]`."""
+    `curve [B, steps]`, the kernel's `sigma [B, steps]`, the number of body samples used
+    `points [B]`, the hypotheses' rigid losses `hypothesis_loss [B, Hn]` and the chosen
+    `hypothesis [B]` (0 is `predict`'s; `k + orientations * m`: rotated by k quarter turns (for
+    4), mirrored if m = 1), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
+    the cover `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
+    2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
+    `contact [B, contact_vertices]` and the table plane `table_normal [B, 3]`,
+    `table_offset [B]`."""
     body = model.body if isinstance(model, PredictParams) else model
     if not isinstance(body, smpl.BodyModel):
         raise ValueError(f"refine: model must be an smpl.BodyModel (params.body) or PredictParams, got "
@@ -428,8 +661,20 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
             raise ValueError(f"refine: {len(tables)} tables for {B} frame(s)")
         tab = (jnp.asarray(np.stack([np.asarray(t.normal, np.float32) for t in tables])),
                jnp.asarray(np.array([t.offset for t in tables], np.float32)))
+    head = None
+    if config.surfaces == "head":
+        if surface_head is None or isinstance(surface_head, (str, Path)):
+            head = load_surface_head(surface_head or "surface-small")
+        elif isinstance(surface_head, SurfaceHead):
+            head = surface_head
+        else:
+            raise ValueError(f"refine: surface_head must be a SurfaceHead, a name or a path, got "
+                             f"{type(surface_head).__name__}")
+        if head.grid != config.grid:
+            raise ValueError(f"refine: the surface head was trained on a {head.grid} x {head.grid} grid, the config's "
+                             f"grid is {config.grid}")
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
-    out, aux = _refine_batch(body, pred, x, K, tab, config)
+    out, aux = _refine_batch(body, pred, x, K, tab, head, config)
     res = Prediction(**out)
     if not batched:
         res = jax.tree.map(lambda a: a[0], res)
