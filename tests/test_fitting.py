@@ -233,19 +233,36 @@ def test_mirror_pose_swaps_the_sides_and_is_an_involution():
     np.testing.assert_allclose(F.mirror_pose(m), p, atol=1e-7)
 
 
-def test_a_start_mirrored_left_right_is_recovered_by_the_hypotheses(scene, fitted):
+def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
+    """predict's body turned half a turn about its long axis (prone for a supine patient: left and
+    right swap sides in the image), which a local fit cannot undo; and its mirror image."""
     body, rgbd, truth = scene
     start = fitted[0]
-    pose = np.asarray(F.mirror_pose(start.pose))
-    o = smpl.forward(body, start.betas, pose, start.transl)
-    flipped = dataclasses.replace(start, pose=jnp.asarray(pose), vertices=o.vertices, joints3d=o.joints,
-                                  keypoints3d=smpl.keypoints(body, o))
-    out, aux = F.refine(body, flipped, rgbd, K, CFG)
 
     def aligned(j):
         return np.linalg.norm((j - j[:1]) - (truth["joints"] - truth["joints"][:1]), axis=-1).mean()
 
-    assert aligned(np.asarray(flipped.joints3d)) > 0.06  # the mirrored start is far off
-    assert int(aux["hypothesis"]) == CFG.orientations  # the mirrored hypothesis of the start, unrotated
+    j = np.asarray(start.joints3d)
+    axis = j[15] - j[0]
+    axis[2] = 0.0  # in the table's plane (the camera looks straight down its normal)
+    axis /= np.linalg.norm(axis)
+    pose = np.asarray(start.pose).copy()
+    pose[0] = np.asarray(matrix_to_axis_angle(axis_angle_to_matrix(jnp.asarray(axis * np.pi))
+                                              @ axis_angle_to_matrix(jnp.asarray(pose[0]))))
+    o = smpl.forward(body, start.betas, pose, start.transl)
+    turned = dataclasses.replace(start, pose=jnp.asarray(pose), vertices=o.vertices, joints3d=o.joints,
+                                 keypoints3d=smpl.keypoints(body, o))
+    assert aligned(np.asarray(turned.joints3d)) > 0.15  # far off
+    out, aux = F.refine(body, turned, rgbd, K, CFG)
+    # kept: the hypothesis turned back (2 of 4 quarter turns), mirrored or not
+    assert int(aux["hypothesis"]) % CFG.orientations == 2, np.asarray(aux["hypothesis_loss"])
     assert aligned(np.asarray(out.joints3d)) < 0.03
-    assert float(aux["quality"]) > float(fitted[2]["quality"]) - 0.1
+    # without the hypotheses the local fit stays turned over
+    solo, _ = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, orientations=1, flips=False))
+    assert aligned(np.asarray(solo.joints3d)) > 0.1
+    # a start mirrored left-right (the arms' and legs' poses swapped) ends near the truth too
+    m = np.asarray(F.mirror_pose(start.pose))
+    om = smpl.forward(body, start.betas, m, start.transl)
+    mirrored = dataclasses.replace(start, pose=jnp.asarray(m), vertices=om.vertices, joints3d=om.joints,
+                                   keypoints3d=smpl.keypoints(body, om))
+    assert aligned(np.asarray(F.refine(body, mirrored, rgbd, K, CFG)[0].joints3d)) < 0.03
