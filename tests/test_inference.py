@@ -139,25 +139,6 @@ def frame(patient=True):
     return np.concatenate([rgb, d[..., None]], -1)
 
 
-def test_predict_with_its_own_table_fit_as_a_calibration_is_unchanged(tiny):
-    from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
-
-    f = frame()
-    cfg = tiny.config
-    n, off = plane_in_camera(mattress_plane(f[..., 3], cfg.plane_stride, cfg.plane_below), K, (H, W))
-    tab = TablePlane(normal=np.asarray(n), offset=float(off), R=np.eye(3), t=np.zeros(3))
-    a, b = I.predict(tiny, f), I.predict(tiny, f, table=tab)
-    np.testing.assert_allclose(b.box, a.box, atol=1e-2)
-    np.testing.assert_allclose(b.keypoints, a.keypoints, atol=1e-2)
-    # a table 30 cm higher (the patient "under" it) leaves nobody on it
-    high = TablePlane(normal=np.asarray(n), offset=float(off) - 0.3, R=np.eye(3), t=np.zeros(3))
-    assert float(I.predict(tiny, f, table=high).presence) < float(a.presence)
-    with pytest.raises(ValueError, match="TablePlane"):
-        I.predict(tiny, f, table=(n, off))
-    with pytest.raises(ValueError, match="2 tables for 1 frame"):
-        I.predict(tiny, f, table=[tab, tab])
-
-
 def test_predict_rejects_bad_input(tiny):
     f = frame()
     bad = [
@@ -230,6 +211,24 @@ def test_predict_batch_agrees_with_single_frames_and_compiles_once(tiny):
     o = smpl.forward(tiny.body, np.asarray(one.betas), np.asarray(one.pose), np.asarray(one.transl))
     np.testing.assert_allclose(np.asarray(o.vertices), np.asarray(one.vertices), atol=2e-4)
 
+
+def test_predict_with_its_own_table_fit_as_a_calibration_is_unchanged(tiny):
+    from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
+
+    f = frame()
+    cfg = tiny.config
+    n, off = plane_in_camera(mattress_plane(f[..., 3], cfg.plane_stride, cfg.plane_below), K, (H, W))
+    tab = TablePlane(normal=np.asarray(n), offset=float(off), R=np.eye(3), t=np.zeros(3))
+    a, b = I.predict(tiny, f), I.predict(tiny, f, table=tab)
+    np.testing.assert_allclose(b.box, a.box, atol=1e-2)
+    np.testing.assert_allclose(b.keypoints, a.keypoints, atol=1e-2)
+    # a table 30 cm higher (the patient "under" it) leaves nobody on it
+    high = TablePlane(normal=np.asarray(n), offset=float(off) - 0.3, R=np.eye(3), t=np.zeros(3))
+    assert float(I.predict(tiny, f, table=high).presence) < float(a.presence)
+    with pytest.raises(ValueError, match="TablePlane"):
+        I.predict(tiny, f, table=(n, off))
+    with pytest.raises(ValueError, match="2 tables for 1 frame"):
+        I.predict(tiny, f, table=[tab, tab])
 
 def test_bundle_round_trip_and_errors(tiny, tmp_path):
     p = I.save_bundle(tiny, tmp_path / "b.npz", meta={"what": "test"})
