@@ -229,6 +229,8 @@ def test_predict_with_its_own_table_fit_as_a_calibration_is_unchanged(tiny):
         I.predict(tiny, f, table=(n, off))
     with pytest.raises(ValueError, match="2 tables for 1 frame"):
         I.predict(tiny, f, table=[tab, tab])
+    with pytest.raises(ValueError, match="finite"):
+        I.predict(tiny, f, table=TablePlane(normal=np.asarray(n), offset=float("nan"), R=np.eye(3), t=np.zeros(3)))
 
 def test_bundle_round_trip_and_errors(tiny, tmp_path):
     p = I.save_bundle(tiny, tmp_path / "b.npz", meta={"what": "test"})

@@ -199,8 +199,9 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
     faces = np.asarray(model.faces)
     tri = pts(vt[:, [2, 1]])[faces]  # [F, 3, 2]
     in_part = mask[faces].sum(1) >= 2
-    cv2.fillPoly(img, list(tri[~in_part]), (160, 160, 160))
-    cv2.fillPoly(img, list(tri[in_part]), (0, 140, 255))
+    for sel, colour in ((~in_part, (160, 160, 160)), (in_part, (0, 140, 255))):
+        for t in tri[sel]:  # one triangle a call: fillPoly over many polygons cancels where they overlap
+            cv2.fillConvexPoly(img, t, colour)
     if samples is not None and surface is not None:
         st = np.asarray(table.to_table(np.asarray(samples, np.float32)))
         cls = np.asarray(surface)

@@ -93,7 +93,7 @@ from jax.typing import ArrayLike
 import smpl
 from data_synth.poses import joint_limits
 from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
-from patient_jax.infer.surfaces import SurfaceHead, load_surface_head, surface_inputs, surface_probs
+from patient_jax.infer.surfaces import SurfaceHead, grid_cells, load_surface_head, surface_inputs, surface_probs
 from patient_jax.infer.types import PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
@@ -308,17 +308,6 @@ def mirror_pose(pose: ArrayLike) -> jax.Array:
     return jnp.concatenate([p[:1], m[1:]], 0)
 
 
-def _cells(v, K, box, grid):
-    """Vertices `[N, 3]` -> their grid cell `[N]` (row-major) and whether they fall on the grid."""
-    z = jnp.maximum(v[:, 2], 1e-3)
-    u = K[0, 0] * v[:, 0] / z + K[0, 2]
-    w = K[1, 1] * v[:, 1] / z + K[1, 2]
-    cu = jnp.floor((u - (box[0] - 0.5)) / box[2] * grid).astype(jnp.int32)
-    cv = jnp.floor((w - (box[1] - 0.5)) / box[2] * grid).astype(jnp.int32)
-    ok = (cu >= 0) & (cu < grid) & (cv >= 0) & (cv < grid) & (v[:, 2] > 1e-3)
-    return jnp.where(ok, cv * grid + cu, 0), ok
-
-
 def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyModel, cfg: RefineConfig, sigma,
                 contact_verts, normals=None):
     """The objective's terms on a posed mesh `verts [V, 3]` (camera frame) and its keypoints
@@ -347,7 +336,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     vw = valid.astype(jnp.float32)
     to_mesh = jnp.sum(_gm(r2, sigma) * vw) / jnp.maximum(jnp.sum(vw), 1.0)
     # and the mesh to the data: each camera-facing vertex that projects onto a body sample, to its nearest point
-    cell, on_grid = _cells(sub, K, data["box"], cfg.grid)
+    cell, on_grid = grid_cells(sub, K, data["box"], cfg.grid)
     cls = jnp.where(on_grid, data["cell_class"][cell], 0)
     near_p = _argmin(jnp.where(valid[:, None], d2, jnp.inf), 0)  # [V']
     mw = sg((cls == 1) & facing & jnp.any(valid)).astype(jnp.float32)

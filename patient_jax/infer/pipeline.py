@@ -254,7 +254,11 @@ def predict(params: PredictParams, rgbd: ArrayLike, intrinsics: ArrayLike | None
                              f"{type(table).__name__}")
         if len(tables) != x.shape[0]:
             raise ValueError(f"predict: {len(tables)} tables for {x.shape[0]} frame(s)")
-        tab = (jnp.asarray(np.stack([np.asarray(t.normal, np.float32) for t in tables])),
-               jnp.asarray(np.array([t.offset for t in tables], np.float32)))
+        normals = np.stack([np.asarray(t.normal, np.float32).reshape(-1) for t in tables])
+        offsets = np.array([t.offset for t in tables], np.float32)
+        if normals.shape[1] != 3 or not (np.all(np.isfinite(normals)) and np.all(np.isfinite(offsets))):
+            raise ValueError(f"predict: a table's normal must be 3 finite numbers and its offset finite, got normals "
+                             f"of shape {normals.shape[1:]}, offsets {offsets.tolist()}")
+        tab = (jnp.asarray(normals), jnp.asarray(offsets))
     out = _predict_batch(params, x, K, tab)
     return out if batched else jax.tree.map(lambda a: a[0], out)

@@ -9,7 +9,8 @@ surfaces (`SURFACES`: 0 other, 1 body, 2 cover), V mesh vertices.
   sample the RGB (minus 0.5), the height above the table plane (x 5, metres; 0 where the
   depth is missing), the depth's validity, and the mesh's silhouette (its vertices splatted
   on the grid, dilated by one cell; 0 without a mesh).
-- `grid_labels(surface, box, grid)`: a `write_slp` label map sampled on the same grid.
+- `grid_labels(surface, box, grid)`: a `write_slp` label map sampled on the same grid;
+  `grid_cells(points, K, box, grid)`: the grid cell each camera-frame point projects into.
 - `SurfaceHead`: a trained `models.SurfaceNet` (its width and grid) and its parameters, a
   pytree; `load_surface_head(name_or_path)` reads one (the shipped `surface-small`, in
   `patient_jax/pretrained/`), `save_surface_head(path, head, meta)` writes one (npz, no
@@ -31,7 +32,7 @@ from data_synth.slp_layout import SURFACES
 from patient_jax.models.surface import SurfaceNet
 from patient_jax.models.transfer import flatten_variables
 
-__all__ = ["SURFACES", "SurfaceHead", "box_grid", "surface_inputs", "grid_labels", "surface_probs",
+__all__ = ["SURFACES", "SurfaceHead", "box_grid", "grid_cells", "surface_inputs", "grid_labels", "surface_probs",
            "load_surface_head", "save_surface_head", "SURFACE_HEADS", "NUM_CHANNELS", "HEIGHT_SCALE"]
 
 NUM_CHANNELS = 6
@@ -53,8 +54,9 @@ def box_grid(box: ArrayLike, grid: int, shape: tuple[int, int]) -> tuple[jax.Arr
     return ix, iy, inside
 
 
-def _splat(vertices, K, box, grid):
-    """The mesh's silhouette on the grid `[G, G]` in {0, 1}: cells holding a vertex, dilated by one."""
+def grid_cells(vertices: ArrayLike, K: ArrayLike, box: ArrayLike, grid: int) -> tuple[jax.Array, jax.Array]:
+    """Camera-frame points `[N, 3]` -> the grid cell each projects into `[N]` (row-major, 0 where
+    off the grid) and whether it falls on the grid `[N]`."""
     v = jnp.asarray(vertices, jnp.float32)
     z = jnp.maximum(v[:, 2], 1e-3)
     u = K[0, 0] * v[:, 0] / z + K[0, 2]
@@ -62,7 +64,13 @@ def _splat(vertices, K, box, grid):
     cu = jnp.floor((u - (box[0] - 0.5)) / box[2] * grid).astype(jnp.int32)
     cv = jnp.floor((w - (box[1] - 0.5)) / box[2] * grid).astype(jnp.int32)
     ok = (cu >= 0) & (cu < grid) & (cv >= 0) & (cv < grid) & (v[:, 2] > 1e-3)
-    occ = jnp.zeros(grid * grid, jnp.float32).at[jnp.where(ok, cv * grid + cu, grid * grid)].add(1.0, mode="drop")
+    return jnp.where(ok, cv * grid + cu, 0), ok
+
+
+def _splat(vertices, K, box, grid):
+    """The mesh's silhouette on the grid `[G, G]` in {0, 1}: cells holding a vertex, dilated by one."""
+    cell, ok = grid_cells(vertices, K, box, grid)
+    occ = jnp.zeros(grid * grid, jnp.float32).at[jnp.where(ok, cell, grid * grid)].add(1.0, mode="drop")
     occ = jnp.minimum(occ.reshape(grid, grid), 1.0)
     return jax.lax.reduce_window(occ, 0.0, jax.lax.max, (3, 3), (1, 1), "SAME")
 
