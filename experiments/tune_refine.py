@@ -38,6 +38,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=4343)
     ap.add_argument("--tie", type=float, default=1.0, help="mm: the current value is kept unless beaten by more")
     ap.add_argument("--criterion", default="iso_mm", choices=("iso_mm", "abs_mpjpe"))
+    ap.add_argument("--allow-worse", action="store_true",
+                    help="let a value be chosen that leaves refine worse than predict on a mesh metric under a cover")
     ap.add_argument("--no-progress", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -55,7 +57,7 @@ def main(argv=None) -> int:
             base[name.strip()] = _value(val)
         report = run_refine_sweep(a.out, fields, a.weights, a.data, parse_subjects(a.subjects), a.frames, a.seed,
                                   progress=not a.no_progress, base=base, tie_mm=a.tie,
-                                  criterion=a.criterion)
+                                  criterion=a.criterion, no_worse=not a.allow_worse)
     except (ValueError, FileNotFoundError) as e:
         print(f"tune_refine: error: {e}", file=sys.stderr)
         return 2

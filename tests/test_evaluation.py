@@ -129,3 +129,18 @@ def test_choices_are_swept_on_validation_subjects_only(tmp_path):
         sweep(params, [], "passes", [1.0, 1.5])
     assert sweep(params, [], "passes", []) == []
     assert not (tmp_path / "slp").exists()  # refused before rendering anything
+
+
+def test_choose_keeps_the_current_value_within_the_tie_and_only_eligible_values():
+    from patient_jax.evaluate.tuning import choose
+
+    err = {0.0: 6.4, 4.0: 6.3, 20.0: 6.2, 100.0: 6.1}
+    assert choose(err, 0.0, 0.5) == (100.0, 0.0)  # within the tie: kept
+    assert choose(err, 0.0, 0.2) == (100.0, 100.0)  # beaten by more than the tie
+    # the current value not eligible: the first eligible within the tie of the lowest eligible
+    assert choose(err, 0.0, 0.5, {20.0, 100.0}) == (100.0, 20.0)
+    assert choose(err, 0.0, 0.05, {20.0, 100.0}) == (100.0, 100.0)
+    assert choose(err, 20.0, 0.5, {20.0, 100.0}) == (100.0, 20.0)
+    # none eligible: every value is
+    assert choose(err, 0.0, 0.5, set()) == (100.0, 0.0)
+    assert choose({1: 5.0, 2: 4.0}, 1, 0.1, {1}) == (1, 1)  # the lowest reported among the eligible

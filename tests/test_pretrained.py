@@ -179,3 +179,33 @@ def test_refine_under_covers_centres_the_abdomen_better_than_predict(refined, sh
     assert np.mean(err["refine"]) < np.mean(err["predict"]), err
     q = np.asarray(aux["quality"])
     assert np.all((q >= 0) & (q <= 1))
+
+
+@pytest.mark.slow
+def test_the_covered_fraction_of_each_part_against_numpy(refined, shipped, frames):
+    """`aux["covered"] [B, J]`: of predict's vertices skinned to each joint that project onto a body or
+    cover cell of refine's grid over the box, the skinning-weighted share on cover cells."""
+    exs, p, _, aux, _, _, _ = refined
+    _, _, K = frames["danaLab"]
+    w = np.asarray(shipped.body.lbs_weights, np.float64)  # [V, J]
+    cls = np.asarray(aux["surface"])
+    got = np.asarray(aux["covered"])
+    G = 64
+    for i in range(len(exs)):
+        v = np.asarray(p.vertices[i], np.float64)
+        k = np.asarray(K[i], np.float64)
+        u = k[0, 0] * v[:, 0] / v[:, 2] + k[0, 2]
+        q = k[1, 1] * v[:, 1] / v[:, 2] + k[1, 2]
+        x0, y0, side = np.asarray(p.box[i], np.float64)
+        cu = np.floor((u - x0 + 0.5) / side * G).astype(int)
+        cv = np.floor((q - y0 + 0.5) / side * G).astype(int)
+        on = (cu >= 0) & (cu < G) & (cv >= 0) & (cv < G)
+        c = np.zeros(len(v), int)
+        c[on] = cls[i][cv[on] * G + cu[on]]
+        seen = w.T @ (c > 0)
+        ref = np.where(seen > 1e-6, (w.T @ (c == 2)) / np.maximum(seen, 1e-6), 0.0)
+        np.testing.assert_allclose(got[i], ref, atol=1e-2)  # a few vertices on a cell edge (float32)
+    blanket = np.array([e["cover"] == "cover2" for e in exs])
+    bare = np.array([e["cover"] == "uncover" for e in exs])
+    # under the blanket the pelvis's part is mostly covered; uncovered, hardly anything is
+    assert got[blanket][:, 0].mean() > 0.5 and got[bare].mean() < 0.1, (got[blanket][:, 0], got[bare].mean())

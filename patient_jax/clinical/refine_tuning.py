@@ -6,7 +6,8 @@ frame (as the study and the quickstart run it), judged by the refined mesh's abs
     run_refine_sweep("out/tune_refine", {"w_keypoints": (0.05, 0.2, 0.8), "w_pose": (0.01, 0.05, 0.2)})
 
 Only validation subjects (danaLab 81-90) are accepted. A field keeps its current value unless
-another beats it by more than `tie_mm`. Writes `sweep.json`, `sweep.csv` and `REPORT.md`.
+another beats it by more than `tie_mm`. Writes `sweep.json`, `sweep.csv`,
+`frames.csv` (every frame under every value, and `predict` alone) and `REPORT.md`.
 """
 
 from __future__ import annotations
@@ -31,13 +32,19 @@ from patient_jax.metrics import per_cover
 
 __all__ = ["run_refine_sweep"]
 
+FRAME_METRICS = ("abs_mpjpe", "mpjpe", "pa_mpjpe", "pve_t_sc", "transl_err")
+NO_WORSE = ("abs_mpjpe", "mpjpe", "pa_mpjpe", "pve_t_sc")  # refine against predict, under every cover
+
 
 def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
                      frames: int = 1, seed: int = 4343, batch: int = 8, progress: bool = True,
-                     tie_mm: float = 1.0, base: dict | None = None, criterion: str = "iso_mm") -> Path:
+                     tie_mm: float = 1.0, base: dict | None = None, criterion: str = "iso_mm",
+                     no_worse: bool = True) -> Path:
     """Sweep each `fields[name]` (values of that `RefineConfig` field, the others at their
     defaults, or at `base`'s values) on `frames` poses of the validation `subjects` (rendered with empty-table frames,
-    scene seed `seed`, or read from `data`). Returns `OUT/REPORT.md`."""
+    scene seed `seed`, or read from `data`). With `no_worse`, a value is eligible only where the
+    refined mesh is no worse than `predict`'s on every mesh metric (`NO_WORSE`) under every cover
+    (`evaluate.tuning.choose`'s `eligible`; when no value is, every one is). Returns `OUT/REPORT.md`."""
     subjects = validation_subjects(subjects, "run_refine_sweep")
     if criterion not in ("iso_mm", "abs_mpjpe"):
         raise ValueError(f"run_refine_sweep: criterion must be 'iso_mm' or 'abs_mpjpe', got {criterion!r}")
@@ -60,8 +67,17 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     pred = predict_all(params, rows, batch, progress, tables)  # as the study: the calibrated table
     alone = per_cover(mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d), cover)
 
-    def iso(p):
+    per_frame = []  # (field, value, frame, mesh errors, isocentering errors): frames.csv
+
+    def frame_rows(name, value, me, e):
+        for i, r in enumerate(rows):
+            per_frame.append([name, value, r["subject"], COVERS[r["cover"]], r["frame"],
+                              *[f"{me[k][i]:.1f}" for k in FRAME_METRICS], *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS]])
+
+    def iso(p, name=None, value=None, me=None):
         e = isocenter_errors(body, p, truth, tables)
+        if me is not None:
+            frame_rows(name, value, me, e)
         out = {"all": {q: float(np.mean(e[q]["error"])) for q in PROTOCOLS}}
         for i, c in enumerate(COVERS):
             if (cover == i).any():
@@ -71,7 +87,7 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
             g["max"] = float(max(np.max(e[q]["error"]) for q in PROTOCOLS))
         return out
 
-    alone_iso = iso(pred)
+    alone_iso = iso(pred, "predict", "", mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d))
     start = dataclasses.replace(RefineConfig(), **{k: type(getattr(RefineConfig(), k))(v) for k, v in base.items()})
     res, choice = {}, {}
     for name, values in fields.items():
@@ -80,16 +96,22 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
             t0 = time.perf_counter()
             cfg = dataclasses.replace(start, **{name: type(getattr(start, name))(v)})
             ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
-            me = per_cover(mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d), cover)
-            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me, "iso": iso(ref)})
+            fe = mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d)
+            me = per_cover(fe, cover)
+            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me,
+                              "iso": iso(ref, name, v, fe)})
         current = getattr(start, name)
         score = (lambda r: r["iso"]["all"]["mean"]) if criterion == "iso_mm" else (
             lambda r: r["results"]["all"]["abs_mpjpe"])
-        best, chosen = choose({r["value"]: score(r) for r in res[name]}, current, tie_mm)
+        for r in res[name]:
+            r["no_worse"] = all(r["results"][c][m] <= alone[c][m] for c in alone if c != "all" for m in NO_WORSE)
+        eligible = {r["value"] for r in res[name] if r["no_worse"]} if no_worse else None
+        best, chosen = choose({r["value"]: score(r) for r in res[name]}, current, tie_mm, eligible)
         choice[name] = {"lowest": best, "current": current, "chosen": chosen}
     info = {"weights": str(weights), "subjects": subjects, "frames": len(rows), "tie_mm": tie_mm, "base": base,
             "seed": seed if data is None else f"of {root}", "split": "validation (danaLab 81-90)", "data": "synthetic",
-            "predict": alone, "predict_iso": alone_iso, "choice": choice, "criterion": criterion}
+            "predict": alone, "predict_iso": alone_iso, "choice": choice, "criterion": criterion,
+            "no_worse": list(NO_WORSE) if no_worse else []}
     (out / "sweep.json").write_text(json.dumps({"info": info, "sweep": res}, indent=2, default=float))
     covers = ["all", *[c for c in COVERS if c in alone]]
     with open(out / "sweep.csv", "w", newline="") as f:
@@ -100,6 +122,10 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
                 for c, g in r["results"].items():
                     w.writerow([name, r["value"], c, g["frames"], *[f"{g[k]:.1f}" for k in
                                                                   ("abs_mpjpe", "mpjpe", "pa_mpjpe", "transl_err")]])
+    with open(out / "frames.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["field", "value", "subject", "cover", "frame", *FRAME_METRICS, *[f"iso_{q}" for q in PROTOCOLS]])
+        w.writerows(per_frame)
     lines = ["# `refine`'s weights on the validation split (synthetic data only)", "",
              f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full frames "
              f"(scene seed {info['seed']}), each rig calibrated on its empty-table frame. Chosen by "
@@ -108,15 +134,20 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
              f"isocentering error per cover (mean of the three protocols, mm; max over them); one field at a "
              f"time, the others at their defaults"
              f"{' but ' + ', '.join(f'{k} = {v}' for k, v in base.items()) if base else ''}. A field keeps its "
-             f"current value unless another beats it by more than {tie_mm} mm.", "",
+             f"current value unless another beats it by more than {tie_mm} mm"
+             f"{'; only values no worse than predict on every mesh metric (' + ', '.join(NO_WORSE) + ') under every cover are eligible (column no worse; if none is, all are)' if no_worse else ''}.",
+             "",
              "`predict` alone: abs MPJPE " + ", ".join(f"{c} {alone[c]['abs_mpjpe']:.1f}" for c in covers) +
-             " mm; isocentering " + ", ".join(f"{c} {alone_iso[c]['mean']:.1f}" for c in covers) + " mm.", ""]
+             " mm; isocentering " + ", ".join(f"{c} {alone_iso[c]['mean']:.1f}" for c in covers) + " mm; PA-MPJPE " +
+             ", ".join(f"{c} {alone[c]['pa_mpjpe']:.1f}" for c in covers) + " mm. Per frame: `frames.csv`.", ""]
     for name, rs in res.items():
         ch = choice[name]
         lines += [f"## {name}: default {ch['current']}, lowest {ch['lowest']}, chosen **{ch['chosen']}**", ""]
-        lines += md_table([name, *[f"{c} MPJPE" for c in covers], *[f"{c} iso" for c in covers], "iso max", "s"],
+        lines += md_table([name, *[f"{c} MPJPE" for c in covers], *[f"{c} iso" for c in covers], "iso max",
+                           "PA-MPJPE " + " / ".join(covers[1:]), "no worse", "s"],
                           [[r["value"], *[f"{r['results'][c]['abs_mpjpe']:.1f}" for c in covers],
                             *[f"{r['iso'][c]['mean']:.1f}" for c in covers], f"{r['iso']['all']['max']:.1f}",
-                            f"{r['seconds']:.0f}"] for r in rs])
+                            " / ".join(f"{r['results'][c]['pa_mpjpe']:.1f}" for c in covers[1:]),
+                            "yes" if r["no_worse"] else "no", f"{r['seconds']:.0f}"] for r in rs])
         lines.append("")
     return write_markdown(out / "REPORT.md", lines)

@@ -51,10 +51,17 @@ def validation_frames(out: Path, data, subjects: list[int], frames: int, seed: i
     return root, rows
 
 
-def choose(err: dict, current, tie: float):
-    """`(lowest, chosen)` of `{value: error}`: the lowest, but `current` is kept when within `tie` of it."""
-    best = min(err, key=err.get)
-    return best, (current if current in err and err[current] <= err[best] + tie else best)
+def choose(err: dict, current, tie: float, eligible=None):
+    """`(lowest, chosen)` of `{value: error}`: the lowest, but `current` is kept when within `tie` of it.
+    With `eligible` (a set of values; when it holds none of `err`'s, every value is): the choice
+    is among those only, the lowest reported among them too; when `current` is not eligible, the
+    first eligible value in `err`'s order (the sweep's: the smallest departure first) stands in
+    for it."""
+    pool = [v for v in err if eligible is None or v in eligible] or list(err)
+    best = min(pool, key=err.get)
+    if current not in pool and eligible is not None:
+        current = pool[0]
+    return best, (current if current in pool and err[current] <= err[best] + tie else best)
 
 
 def read_choice(path) -> tuple[str, float]:

@@ -47,7 +47,12 @@ The objective, every term a mean weighted in `RefineConfig`:
   keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
   confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
 - **pose**: the Euler angles' squared distance to the start's, in `pose_sigma` units (and
-  the joint limits, by projection).
+  the joint limits, by projection). Each joint's share is multiplied by
+  `1 + pose_cover * c_j`, `c_j` the covered fraction of its part: of `predict`'s vertices
+  skinned to joint j (`lbs_weights`) that project onto a body or cover sample, the weighted
+  share on cover samples (`aux["covered"] [J]`). Under a cover the depth only bounds the body,
+  so a covered limb keeps `predict`'s articulation (from the 2D keypoints and the regressor's
+  prior) unless the keypoints move it.
 - **betas**: the standard normal prior, the mean of `betas^2`.
 - **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
 - **contact**: the patient rests on the table: the mean height of the `contact_vertices`
@@ -131,6 +136,7 @@ class RefineConfig:
     free_margin: float = 0.005  # metres a vertex may stand in front of the measured depth
     keypoint_sigma: float = 8.0  # px
     pose_sigma: float = 0.5  # radians
+    pose_cover: float = 20.0  # validation (issue 23): 0, 4, 20, 100; the pose prior on a covered part is (1 + pose_cover) x
     table_margin: float = 0.01  # metres a vertex may sink below the table plane
     contact_margin: float = 0.01  # metres the lowest vertices' mean height may float above the table
     contact_vertices: int = 4  # how many of the lowest vertices rest on the table
@@ -361,7 +367,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
     cw = data["confidence"]
     kps = jnp.sum(_gm(e2, cfg.keypoint_sigma) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
-    pose = jnp.mean(((euler - start_euler) / cfg.pose_sigma) ** 2)
+    pose = jnp.mean(((euler - start_euler) / cfg.pose_sigma) ** 2 * (1.0 + cfg.pose_cover * data["covered"][1:, None]))
     limits = jnp.mean(_violation(euler, _limits())) / 0.1**2
     betas_p = jnp.mean(betas**2)
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
@@ -435,7 +441,7 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
                        vc)
 
 
-def _data(pred: dict, rgbd, K, table, head, cfg: RefineConfig):
+def _data(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     depth = rgbd[..., 3]
     if table is None:
         coef = mattress_plane(depth, PredictConfig().plane_stride)
@@ -458,6 +464,12 @@ def _data(pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     take = perm[jnp.minimum(rank, n - 1)]
     # the cover's thickness: where it lies on the mattress (outside the mesh, low)
     sil = inputs[..., 5].reshape(-1) > 0
+    # each part's covered fraction under predict's mesh: the pose prior holds covered parts harder
+    vcell, von = grid_cells(pred["vertices"], K, pred["box"], cfg.grid)
+    vcls = jnp.where(von, cell_class[vcell], 0)
+    lw = body.lbs_weights  # [V, J]
+    seen = lw.T @ (vcls > 0).astype(lw.dtype)
+    covered = jnp.where(seen > 1e-6, (lw.T @ (vcls == 2).astype(lw.dtype)) / jnp.maximum(seen, 1e-6), 0.0)
     flat = cover_s & ~sil & (h > -0.02) & (h < 0.08)
     nf = jnp.sum(flat)
     hs = jnp.sort(jnp.where(flat, h, jnp.inf))
@@ -473,7 +485,7 @@ def _data(pred: dict, rgbd, K, table, head, cfg: RefineConfig):
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
-            "thickness": thick, "grid_points": pts}
+            "thickness": thick, "grid_points": pts, "covered": covered}
 
 
 def _sigma(i, cfg: RefineConfig):
@@ -508,7 +520,7 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
 
 
 def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
-    data = _data(pred, rgbd, K, table, head, cfg)
+    data = _data(body, pred, rgbd, K, table, head, cfg)
     roots, eulers = _hypotheses(dict(pred, table_normal=data["normal"]), cfg)
     x_pred = {"root": jnp.zeros(3), "euler": eulers[0], "betas": pred["betas"], "transl": pred["transl"]}
     start_pred = {"root": roots[0], "euler": eulers[0]}
@@ -568,7 +580,7 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     aux = {"before": {**before, "total": _total(before, cfg)}, "after": {**after, "total": _total(after, cfg)},
            "curve": curve, "sigma": sigmas, "points": nb, "hypothesis": best, "hypothesis_loss": l_h,
            "fit_loss": finals,
-           "quality": quality, "quality_depth": q_depth, "quality_keypoints": q_kp, "thickness": data["thickness"],
+           "quality": quality, "quality_depth": q_depth, "covered": data["covered"], "quality_keypoints": q_kp, "thickness": data["thickness"],
            "surface": data["cell_class"], "samples": data["grid_points"], "contact": res["contact"],
            "table_normal": data["normal"], "table_offset": data["offset"]}
     return out, aux
