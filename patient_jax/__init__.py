@@ -10,9 +10,10 @@ The body model lives in the top-level package `smpl`; synthetic data in
 app -> clinical -> evaluate -> infer (train beside it) -> models -> data -> geometry.
 """
 
-__version__ = "0.1.0"
+from patient_jax.version import __version__
 
-__all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "refine", "RefineConfig", "__version__"]
+__all__ = ["Prediction", "PredictParams", "load_pretrained", "predict", "refine", "RefineConfig", "load_exported",
+           "enable_compilation_cache", "__version__"]
 
 
 def __getattr__(name):
@@ -22,4 +23,12 @@ def __getattr__(name):
         from patient_jax import infer
 
         return getattr(infer, name)
+    if name == "load_exported":  # an exported predict runs without the model code (patient_jax.exported)
+        from patient_jax.exported import load_exported
+
+        return load_exported
+    if name == "enable_compilation_cache":  # the persistent XLA cache (patient_jax.xla)
+        from patient_jax.xla import enable_compilation_cache
+
+        return enable_compilation_cache
     raise AttributeError(f"module 'patient_jax' has no attribute {name!r}")

@@ -15,6 +15,15 @@ computation in the process):
 `experiments/benchmarks/bench_models.py --xla-options default` measures the
 difference. `compiler_options()` returns the dict for a given backend.
 
+**A persistent compilation cache** (`enable_compilation_cache`): compiled executables are
+kept on disk, so that a second run of the same command on the same machine loads them instead
+of compiling again (`patient-jax predict` on one frame: README, "Warm start"). The `patient-jax`
+CLI turns it on for every command; library callers call `patient_jax.enable_compilation_cache()`
+(or set JAX's own `jax_compilation_cache_dir`, which is then left alone). The folder is
+`$PATIENT_JAX_CACHE_DIR`, else `$XDG_CACHE_HOME/patient-jax/xla`, else
+`~/.cache/patient-jax/xla`; `PATIENT_JAX_CACHE_DIR=off` (or `--no-cache`) disables it, and then
+nothing is written.
+
 `init_variables(model, rngs, *args)` is `model.init` under one such jit, with the
 initialisers' random numbers drawn by the classic (non-partitionable) threefry:
 Flax's many small draws lower to a graph that otherwise compiles 3-4x slower
@@ -24,16 +33,55 @@ partitionable stream's, and are as random.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
 from typing import Any, Callable
 
 import jax
 
-__all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "init_variables", "jit"]
+__all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "init_variables", "jit", "enable_compilation_cache",
+           "default_cache_dir", "CACHE_ENV"]
+
+CACHE_ENV = "PATIENT_JAX_CACHE_DIR"
+_OFF = ("off", "0", "none", "false", "no")
 
 CPU_COMPILER_OPTIONS: dict[str, Any] = {
     "xla_cpu_experimental_ynn_fusion_type": "",
     "xla_cpu_opt_preset": "CPU_OPT_PRESET_FAST_COMPILE",
 }
+
+
+def default_cache_dir() -> Path | None:
+    """The cache folder from the environment (module docstring); None when it is switched off."""
+    env = os.environ.get(CACHE_ENV)
+    if env is not None:
+        return None if env.strip().lower() in _OFF or not env.strip() else Path(env).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "patient-jax" / "xla"
+
+
+def enable_compilation_cache(path=None, enabled: bool = True, min_compile_s: float = 0.5) -> Path | None:
+    """Turn on JAX's persistent compilation cache in `path` (default `default_cache_dir()`) for
+    every computation that takes at least `min_compile_s` to compile. Returns the folder, or
+    None when disabled (`enabled=False` or the environment says off: nothing is written then).
+    A folder the user set in JAX's own `jax_compilation_cache_dir` is kept."""
+    if not enabled:
+        return None
+    current = jax.config.jax_compilation_cache_dir
+    if current and path is None:
+        return Path(current)
+    folder = Path(path).expanduser() if path is not None else default_cache_dir()
+    if folder is None:
+        return None
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise OSError(e.errno, f"cannot create the compilation cache folder (set {CACHE_ENV} to move it, or "
+                      f"to 'off'): {e.strerror}", str(folder)) from None
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", float(min_compile_s))
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return folder
 
 
 def compiler_options(backend: str | None = None) -> dict[str, Any] | None:

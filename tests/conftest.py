@@ -4,6 +4,9 @@ import os
 
 # Tests run on the CPU; keep XLA from grabbing more threads than the machine has.
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# the CLI's persistent compilation cache stays out of the user's home during tests (test_serving
+# turns it on in its own folders)
+os.environ.setdefault("PATIENT_JAX_CACHE_DIR", "off")
 
 import numpy as np
 import pytest

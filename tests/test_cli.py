@@ -58,7 +58,8 @@ def test_every_command_exits_2_with_one_line_for_an_output_it_cannot_write(tmp_p
                       "demo": ["--out", bad], "predict": [*frame, "--out", bad],
                       "isocenter": [*frame, "--protocol", "head", "--calibration", "c.json", "--out", bad],
                       "bundle": ["--runs", str(tmp_path), "--out", bad + "/b.npz"],
-                      "quickstart": ["--out", bad]}.items():
+                      "quickstart": ["--out", bad], "predict-all": ["--folder", str(tmp_path), "--out", bad],
+                      "export": ["--out", bad + "/p.jaxexport"]}.items():
         assert main([cmd, *argv]) == 2, cmd
         _one_line_error(capsys, cmd, "/dev/null/x")
     # a folder where a file is to be written
@@ -95,6 +96,9 @@ def test_every_command_exits_2_with_one_line_for_missing_or_corrupt_inputs(tmp_p
         ("isocenter", [*frame, "--protocol", "head", "--empty-depth", str(tmp_path / "none.npy"), *out], "none.npy"),
         ("bundle", ["--runs", str(tmp_path / "none"), "--out", str(tmp_path / "b.npz")], "none"),
         ("quickstart", ["--data", str(tmp_path / "none"), "--subjects", "91", *out], "none"),
+        ("predict-all", ["--folder", str(tmp_path / "none"), *out], "none"),
+        ("predict-all", ["--slp", str(tmp_path / "none"), *out], "none"),
+        ("export", ["--weights", str(tmp_path / "junk.npz"), "--out", str(tmp_path / "p.jaxexport")], "junk.npz"),
     ]
     for cmd, argv, name in cases:
         assert main([cmd, *argv]) == 2, (cmd, argv)

@@ -2,8 +2,8 @@
 no import cycle, no arrow against the stage order, no private name across modules, no script
 loaded by path, and a reason beside every import inside a function.
 
-The stage order (README, "Layout"): app -> clinical -> evaluate -> infer -> models -> data ->
-geometry -> the leaves (xla, viz, metrics) -> smpl / data_synth; train sits beside infer (it
+The stage order (README, "Layout"): app -> serve -> clinical -> evaluate -> infer -> models -> data ->
+geometry -> the leaves (xla, viz, metrics, exported, devices) -> smpl / data_synth; train sits beside infer (it
 may read infer's run and bundle formats) and only app imports it. The aliases the README
 documents (patient_jax.isocenter, .datasets, .training, .cli) may import anything and are
 imported by nothing in the package.
@@ -17,7 +17,7 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PACKAGES = ("patient_jax", "smpl", "data_synth")
-LEAVES = {"xla", "viz", "metrics"}
+LEAVES = {"xla", "viz", "metrics", "exported", "devices", "version"}
 ALIASES = {"patient_jax.isocenter", "patient_jax.datasets", "patient_jax.training", "patient_jax.cli",
            "patient_jax.fitting", "patient_jax.__main__"}
 # stage -> the stages it may import (besides itself, the leaves, smpl and data_synth)
@@ -29,7 +29,8 @@ ALLOWED = {
     "train": {"infer", "models", "data", "geometry"},
     "evaluate": {"infer", "models", "data", "geometry"},
     "clinical": {"evaluate", "infer", "models", "data", "geometry"},
-    "app": {"clinical", "evaluate", "train", "infer", "models", "data", "geometry"},
+    "serve": {"clinical", "evaluate", "infer", "models", "data", "geometry"},
+    "app": {"serve", "clinical", "evaluate", "train", "infer", "models", "data", "geometry"},
 }
 LOADERS = ("spec_from_file_location", "run_path", "SourceFileLoader", "load_source")
 
@@ -100,7 +101,7 @@ def arrow_ok(src: str, dst: str) -> bool:
     if b in ("alias", "root"):
         return False
     if a == "root":
-        return b == "infer"  # the lazy public API
+        return b == "infer" or dst in ("patient_jax.exported", "patient_jax.xla", "patient_jax.version")  # the lazy public API
     if a == "leaf":
         return False  # the leaves import no other part of the package
     return b == "leaf" or a == b or b in ALLOWED[a]

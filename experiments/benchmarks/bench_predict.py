@@ -19,6 +19,12 @@ plus timm `resnet18(in_chans=14)` at 64 x 64, channels_last, `no_grad`, as many 
 as cores: only the networks, no pre- or post-processing. The ratio printed is our
 `predict` time / that sum (<= 1.0: predict is no slower than the PyTorch networks alone).
 Results go to --out/results.json.
+
+`--cases serving`: `predict-all` (`patient_jax.serve.run_dataset`, the shipped weights, batch 8)
+over 64 frames written as PNG pairs to a folder, end to end from the files (reading on its
+thread, the records written and fsynced), against `predict` in a loop over the same frames
+already in memory (8 calls of 8), in the same run, both after their compile; the data
+overhead is `predict-all / loop - 1` (the serving issue's floor: at most 15%).
 """
 
 from __future__ import annotations
@@ -82,7 +88,57 @@ def frames(batch: int):
     return np.repeat(f[None], batch, 0)
 
 
-CASES = ("shipped", "paper", "paper_2pass")
+CASES = ("shipped", "paper", "paper_2pass", "serving")
+
+
+def serving_case(reps: int) -> dict:
+    """predict-all from files against predict in a loop in memory (module docstring)."""
+    import tempfile
+
+    import cv2
+    import jax
+    import numpy as np
+
+    from data_synth.slp_layout import DEPTH_K
+    from patient_jax import infer as I
+    from patient_jax.serve.batch import run_dataset
+    from patient_jax.serve.sources import FolderSource
+
+    params = I.load_pretrained()
+    rng = np.random.default_rng(1)
+    base = frames(1)[0]
+    xs = []
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        (tmp / "rgb").mkdir()
+        (tmp / "depth").mkdir()
+        np.savetxt(tmp / "intrinsics.txt", DEPTH_K)
+        for i in range(64):
+            f = base.copy()
+            f[..., 3] = np.roll(f[..., 3], int(rng.integers(-30, 30)), axis=0)
+            rgb = np.round(f[..., :3] * 255).astype(np.uint8)
+            depth = np.round(f[..., 3] * 1000).astype(np.uint16)
+            cv2.imwrite(str(tmp / "rgb" / f"{i:03d}.png"), rgb[..., ::-1])
+            cv2.imwrite(str(tmp / "depth" / f"{i:03d}.png"), depth)
+            xs.append(np.concatenate([rgb.astype(np.float32) / 255, depth[..., None].astype(np.float32) / 1000], -1))
+        x = np.stack(xs)
+        src = FolderSource(tmp)
+        run_dataset(src, params, tmp / "warm", batch=8, progress=False)  # the compile
+        loop, full = [], []
+        for r in range(max(1, reps // 5)):
+            t0 = time.perf_counter()
+            for b in range(8):
+                jax.block_until_ready(I.predict(params, x[8 * b:8 * b + 8], DEPTH_K))
+            loop.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            run_dataset(src, params, tmp / f"run{r}", batch=8, progress=False)
+            full.append(time.perf_counter() - t0)
+    t_loop, t_all = statistics.median(loop), statistics.median(full)
+    print(f"[jax] predict-all over 64 frames from files: {t_all:.2f} s ({64 / t_all:.2f} frames/s); predict in a "
+          f"loop in memory: {t_loop:.2f} s ({64 / t_loop:.2f} frames/s); data overhead {100 * (t_all / t_loop - 1):+.1f}% "
+          f"(floor: <= 15%)", flush=True)
+    return {"serving_predict_all_s": t_all, "serving_loop_s": t_loop, "serving_overhead": t_all / t_loop - 1,
+            "serving_frames": 64}
 
 
 def jax_cases(reps: int, which=CASES) -> dict:
@@ -102,6 +158,8 @@ def jax_cases(reps: int, which=CASES) -> dict:
     cases.append(("paper_2pass", I.PredictParams(rgb=p1.rgb, depth=p1.depth, fusion=p1.fusion, regressor=p1.regressor,
                                                  body=p1.body, config=I.PredictConfig(
                                                      **{**paper.__dict__, "passes": 2}))))
+    if "serving" in which:
+        out.update(serving_case(reps))
     for name, params in cases:
         if name not in which:
             continue

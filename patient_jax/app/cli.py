@@ -13,6 +13,13 @@
     patient-jax bundle --from BUNDLE [--regressor G] [--tuned SWEEP.json ...] --out FILE.npz
                                                   a bundle's detectors with another regressor run or settings
     patient-jax quickstart [--out DIR] [--train]  render held-out scenes, predict, evaluate, REPORT.md
+    patient-jax predict-all (--slp ROOT | --folder DIR) --out DIR [--batch 8] [--refine]
+                                                  every frame of a dataset: predictions.jsonl, resumable
+    patient-jax export --weights NAME --batch B --out predict.jaxexport   predict serialised (jax.export)
+
+Every command keeps XLA's compiled code in a persistent cache (`--no-cache`, or
+PATIENT_JAX_CACHE_DIR=off, turns it off; PATIENT_JAX_CACHE_DIR=DIR moves it; default
+~/.cache/patient-jax/xla), so a second run of a command does not compile again.
 
 Bad input (a missing or corrupt file, a bad value, an output that cannot be written) exits
 with status 2 and one line naming it.
@@ -112,6 +119,20 @@ def cmd_quickstart(a) -> int:
                             seed=a.seed, train=a.train, batch=a.batch, lab=a.lab, data=a.data,
                             refine=not a.no_refine)
     print(f"quickstart: the report is {report}")
+    return 0
+
+
+def cmd_predict_all(a) -> int:
+    from patient_jax.app.serving import predict_all_command  # at the call: only the command run loads its modules
+    predict_all_command(_writable_dir(a.out), a.slp, a.folder, a.lab, a.subjects, a.covers, a.intrinsics, a.weights,
+                        a.batch, a.refine, a.refine_steps, a.calibration, a.meshes, a.merge, not a.no_progress,
+                        a.coordinator, a.num_processes, a.process_id)
+    return 0
+
+
+def cmd_export(a) -> int:
+    from patient_jax.app.serving import export_command  # at the call: only the command run loads its modules
+    export_command(a.weights, _writable_file(a.out), a.batch, a.height, a.width, a.platforms)
     return 0
 
 
@@ -229,20 +250,59 @@ def _add_pipeline(sub) -> None:
     q.add_argument("--no-refine", action="store_true", help="skip the depth refinement and the isocentering")
     q.set_defaults(fn=cmd_quickstart)
 
+    pa = sub.add_parser("predict-all", help="predict every frame of a dataset (resumable): predictions.jsonl")
+    pa.add_argument("--slp", help="an SLP-layout root (real SLP or patient-jax synth-slp)")
+    pa.add_argument("--folder", help="a folder with rgb/NAME.png and depth/NAME.png|npy pairs (and intrinsics.txt)")
+    pa.add_argument("--lab", default="danaLab", choices=LABS)
+    pa.add_argument("--subjects", help="SLP subject ids or ranges (default all), e.g. 91-102")
+    pa.add_argument("--covers", help="comma-separated covers (default all three)")
+    pa.add_argument("--intrinsics", help="the depth camera's K (.npy or 9 numbers); --folder's default: "
+                    "FOLDER/intrinsics.txt")
+    pa.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    pa.add_argument("--batch", type=int, default=8, help="frames per predict call (divisible by the device count)")
+    pa.add_argument("--out", default="out/predict_all", help="output folder (a run there resumes)")
+    pa.add_argument("--refine", action="store_true", help="also refine each frame's mesh to its depth")
+    pa.add_argument("--refine-steps", type=int, help="refine's Adam steps (default RefineConfig's)")
+    pa.add_argument("--calibration", help="a table calibration (.json) for refine, for every frame")
+    pa.add_argument("--meshes", action="store_true", help="also write meshes/<frame>.ply")
+    pa.add_argument("--merge", action="store_true", help="merge a multi-process run's part files and stop")
+    pa.add_argument("--coordinator", help="jax.distributed: the coordinator's host:port (or JAX_COORDINATOR_ADDRESS)")
+    pa.add_argument("--num-processes", type=int, help="jax.distributed: the process count")
+    pa.add_argument("--process-id", type=int, help="jax.distributed: this process's id")
+    pa.add_argument("--no-progress", action="store_true")
+    pa.set_defaults(fn=cmd_predict_all)
+
+    ex = sub.add_parser("export", help="predict and its weights serialised with jax.export (StableHLO)")
+    ex.add_argument("--weights", default="synthetic-small", help="'synthetic-small' (shipped) or a bundle .npz")
+    ex.add_argument("--batch", type=int, default=1, help="frames per call (the export's fixed batch)")
+    ex.add_argument("--height", type=int, help="the depth frame's height, px (default SLP's 512)")
+    ex.add_argument("--width", type=int, help="the depth frame's width, px (default SLP's 424)")
+    ex.add_argument("--platforms", help="comma-separated, e.g. cpu,cuda (default this machine's backend)")
+    ex.add_argument("--out", required=True, help="the file to write, e.g. predict.jaxexport")
+    ex.set_defaults(fn=cmd_export)
+
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="patient-jax", description="3D patient modeling in JAX")
+    p.add_argument("--no-cache", action="store_true",
+                   help="no persistent compilation cache (also PATIENT_JAX_CACHE_DIR=off)")
     sub = p.add_subparsers(dest="cmd", required=True)
     _add_body_and_synthetic(sub)
     _add_frame_commands(sub)
     _add_pipeline(sub)
+    for c in sub.choices.values():  # also after the command's name (SUPPRESS: the top level's value otherwise)
+        c.add_argument("--no-cache", action="store_true", default=argparse.SUPPRESS,
+                       help="no persistent compilation cache (also PATIENT_JAX_CACHE_DIR=off)")
     return p
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        from patient_jax.xla import enable_compilation_cache  # here: --help and argparse errors import no JAX
+
+        enable_compilation_cache(enabled=not args.no_cache)
         return args.fn(args)
     except ValueError as e:
         print(f"patient-jax {args.cmd}: error: {e}", file=sys.stderr)

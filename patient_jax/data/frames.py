@@ -24,7 +24,7 @@ from data_synth.slp_layout import COVERS, DEPTH_K, SURFACES, frame_truth, surfac
 from patient_jax.data.readers import SLPDataset
 
 __all__ = ["read_rgbd", "read_depth", "read_intrinsics", "slp_rgbd", "example_rgbd", "load_frames", "stack_rows",
-           "read_surface"]
+           "read_surface", "label_row"]
 
 
 def read_depth(path) -> np.ndarray:
@@ -132,18 +132,24 @@ def load_frames(root, lab: str = "danaLab", subjects=None) -> list[dict]:
     for i in range(len(ds)):
         e = ds[i]
         rgbd, K = example_rgbd(e)
-        row = {"rgbd": rgbd, "K": K, "joints": e["joints"], "cover": COVERS.index(e["cover"]),
-               "subject": e["subject"], "frame": e["frame"]}
-        ext = e.get("extras") or {}
-        if "keypoints3d" in ext:
-            t = frame_truth(ext, None)
-            row.update(keypoints3d=t["keypoints3d"], betas=t["betas"], pose=t["pose"], transl=t["transl"],
-                       depth_R=t["R"], depth_t=t["t"])
+        row = {"rgbd": rgbd, "K": K, **label_row(e)}
         sp = surface_path(root, lab, e["subject"], e["cover"], e["frame"])
         if sp.is_file():
             row["surface"] = read_surface(sp, rgbd.shape[:2])
         rows.append(row)
     return rows
+
+
+def label_row(ex: dict) -> dict:
+    """An `SLPDataset` example (or its `labels(i)`) -> `load_frames`' row without the images:
+    `joints`, `cover` (index), `subject`, `frame`, and the 3D truth where `synth.npz` has it."""
+    row = {"joints": ex["joints"], "cover": COVERS.index(ex["cover"]), "subject": ex["subject"], "frame": ex["frame"]}
+    ext = ex.get("extras") or {}
+    if "keypoints3d" in ext:
+        t = frame_truth(ext, None)
+        row.update(keypoints3d=t["keypoints3d"], betas=t["betas"], pose=t["pose"], transl=t["transl"],
+                   depth_R=t["R"], depth_t=t["t"])
+    return row
 
 
 def stack_rows(rows: list[dict], key: str) -> np.ndarray:

@@ -141,17 +141,29 @@ class SLPDataset:
     def subjects(self) -> list[int]:
         return sorted(self._subj)
 
-    def __getitem__(self, i: int) -> dict:
+    def labels(self, i: int) -> dict:
+        """`ds[i]` without the images (nothing is read from disk): `subject`, `cover`, `frame`,
+        `visible`, `joints_rgb`, `joints`, and `extras` where the subject has `synth.npz`."""
         if not -len(self) <= i < len(self):
             raise IndexError(f"SLPDataset index {i} out of range ({len(self)} examples)")
         s, c, f = self.index[i]
         info = self._subj[s]
-        d = info["dir"]
         j = info["joints"][:, :, f - 1]
         joints_rgb = j[:2].T - 1.0  # 1-based -> 0-based
         vis = (j[2] != 0) if self.visible_value else (j[2] == 0)
         out = dict(subject=s, cover=c, frame=f, visible=vis.astype(np.float32), joints_rgb=joints_rgb,
                    joints=apply_homography(info["rgb2depth"], joints_rgb).astype(np.float32))
+        if info["extras"] is not None:
+            e = info["extras"]
+            out["extras"] = {k: (v[f - 1] if v.ndim >= 1 and v.shape[0] == info["joints"].shape[2] and k not in
+                                 PER_SUBJECT_EXTRAS else v) for k, v in e.items()}
+        return out
+
+    def __getitem__(self, i: int) -> dict:
+        out = self.labels(i)
+        s, c, f = self.index[i]
+        info = self._subj[s]
+        d = info["dir"]
         if "depth" in self.modalities:
             raw = load_npy(d / "depthRaw" / c / f"{f:06d}.npy", "depth image")
             if raw.ndim != 2:
@@ -167,10 +179,6 @@ class SLPDataset:
             size = out["depth"].shape[::-1] if "depth" in out else DEPTH_SIZE
             out["rgb"] = cv2.warpPerspective(img[..., ::-1], info["rgb2depth"], tuple(int(x) for x in size),
                                              flags=cv2.INTER_LINEAR)
-        if info["extras"] is not None:
-            e = info["extras"]
-            out["extras"] = {k: (v[f - 1] if v.ndim >= 1 and v.shape[0] == info["joints"].shape[2] and k not in
-                                 PER_SUBJECT_EXTRAS else v) for k, v in e.items()}
         return out
 
     def batches(self, batch_size: int, key: jax.Array, size: int = 256, shuffle: bool = True,

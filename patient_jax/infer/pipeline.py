@@ -50,7 +50,7 @@ from patient_jax.infer.networks import networks
 from patient_jax.infer.types import TORSO, PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
 
-__all__ = ["predict", "find_patient", "place_mesh", "TRACES"]
+__all__ = ["predict", "predict_core", "find_patient", "place_mesh", "TRACES"]
 
 
 def find_patient(depth: ArrayLike, cfg: PredictConfig = PredictConfig()) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -228,6 +228,13 @@ def _predict_impl(params: PredictParams, rgbd: jax.Array, K: jax.Array, table=No
 
 # the project's CPU compiler options (patient_jax.xla): faster to compile and to run
 _predict_batch = jit(_predict_impl)
+
+
+def predict_core(params: PredictParams, rgbd: jax.Array, K: jax.Array) -> Prediction:
+    """`predict`'s traceable core, for callers that trace it themselves (`jax.export`, their own
+    `jit`): `rgbd [B, H, W, 4]` float32 with RGB in [0, 1] and depth in metres, `K [B, 3, 3]`;
+    no input checks (`predict` makes them) and no calibrated table."""
+    return _predict_impl(params, rgbd, K)
 
 
 def predict(params: PredictParams, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,

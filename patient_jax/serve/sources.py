@@ -1,0 +1,99 @@
+"""Where `predict-all` reads its frames: an SLP-layout root, or a folder of RGB and depth pairs.
+
+A source has `ids` (one string per frame, in a fixed order), `load(i) -> (rgbd [H, W, 4], K
+[3, 3])` (which raises `FileNotFoundError` or `ValueError` for a missing or corrupt frame: the
+run reports it and goes on), and `truth(i)`: the frame's labels as `data.frames.label_row`
+gives them (2D joints, cover, and the 3D truth of synthetic frames), or None.
+
+- `SLPSource(root, lab, subjects, covers)`: real SLP or `patient-jax synth-slp`; ids
+  `danaLab/00001/uncover/000001`.
+- `FolderSource(folder, intrinsics)`: `FOLDER/rgb/NAME.(png|jpg)` and
+  `FOLDER/depth/NAME.(png|npy)` (16-bit PNG in mm, or `.npy` in metres or mm: `read_depth`),
+  RGB registered to the depth frame; the depth camera's K from `intrinsics` or
+  `FOLDER/intrinsics.(txt|npy)`. Every name in either folder is a frame: one without its
+  partner fails with the missing file named. Ids are the names.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from data_synth.slp_layout import COVERS
+from patient_jax.data.frames import example_rgbd, label_row, read_intrinsics, read_rgbd
+from patient_jax.data.readers import SLPDataset
+
+__all__ = ["SLPSource", "FolderSource", "open_source"]
+
+RGB_EXT = (".png", ".jpg", ".jpeg")
+DEPTH_EXT = (".png", ".npy")
+
+
+class SLPSource:
+    """The frames of an SLP-layout root (module docstring)."""
+
+    def __init__(self, root, lab: str = "danaLab", subjects=None, covers=COVERS):
+        self.ds = SLPDataset(root, split="all", covers=tuple(covers), lab=lab, subjects=subjects)
+        if len(self.ds) == 0:
+            raise FileNotFoundError(f"predict-all: no frames under {root}/{lab} (subjects {subjects or 'all'})")
+        self.ids = [f"{lab}/{s:05d}/{c}/{f:06d}" for s, c, f in self.ds.index]
+        self.description = f"SLP layout {root} ({lab}, {len(self.ds.subjects)} subjects, covers {', '.join(covers)})"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        return example_rgbd(self.ds[i])
+
+    def truth(self, i: int) -> dict | None:
+        return label_row(self.ds.labels(i))
+
+
+class FolderSource:
+    """RGB and depth pairs in a folder (module docstring)."""
+
+    def __init__(self, folder, intrinsics=None):
+        folder = Path(folder)
+        rgb_dir, depth_dir = folder / "rgb", folder / "depth"
+        if not (rgb_dir.is_dir() and depth_dir.is_dir()):
+            raise FileNotFoundError(f"predict-all: {folder} needs rgb/ and depth/ folders (NAME.png in each)")
+        if intrinsics is None:
+            found = [folder / f"intrinsics{e}" for e in (".txt", ".npy") if (folder / f"intrinsics{e}").is_file()]
+            if not found:
+                raise FileNotFoundError(f"predict-all: no intrinsics for {folder}: give --intrinsics FILE or put "
+                                        f"the depth camera's 3 x 3 K in {folder}/intrinsics.txt (9 numbers)")
+            intrinsics = found[0]
+        self.K = read_intrinsics(intrinsics)
+        self.rgb = {p.stem: p for p in sorted(rgb_dir.iterdir()) if p.suffix.lower() in RGB_EXT}
+        self.depth = {p.stem: p for p in sorted(depth_dir.iterdir()) if p.suffix.lower() in DEPTH_EXT}
+        self.ids = sorted(set(self.rgb) | set(self.depth))
+        if not self.ids:
+            raise FileNotFoundError(f"predict-all: no images in {rgb_dir} or {depth_dir} "
+                                    f"(RGB {', '.join(RGB_EXT)}; depth {', '.join(DEPTH_EXT)})")
+        self.folder = folder
+        self.description = f"folder {folder} ({len(self.ids)} frames)"
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        name = self.ids[i]
+        if name not in self.depth:
+            raise FileNotFoundError(f"no depth for {name}: expected {self.folder}/depth/{name}.png or .npy")
+        if name not in self.rgb:
+            raise FileNotFoundError(f"no RGB for {name}: expected {self.folder}/rgb/{name}.png")
+        rgbd, _ = read_rgbd(self.rgb[name], self.depth[name])
+        return rgbd, self.K.copy()
+
+    def truth(self, i: int) -> dict | None:
+        return None
+
+
+def open_source(slp=None, folder=None, lab: str = "danaLab", subjects=None, covers=COVERS, intrinsics=None):
+    """`SLPSource` for `slp`, `FolderSource` for `folder` (exactly one)."""
+    if bool(slp) == bool(folder):
+        raise ValueError("predict-all: give either --slp ROOT (an SLP layout) or --folder DIR (rgb/ and depth/ pairs)")
+    if slp:
+        return SLPSource(slp, lab, subjects, covers)
+    return FolderSource(folder, intrinsics)
