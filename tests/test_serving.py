@@ -175,9 +175,15 @@ def _close(a, b):
 
 
 def test_two_devices_and_two_processes_equal_one(setup, reference):
-    _run(setup, setup / "dev2", env=_env(setup / "cache", XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    # with --refine too: its fields come beside predict's, which must not change
+    _run(setup, setup / "dev2", "--refine", "--refine-steps", "2",
+         env=_env(setup / "cache", XLA_FLAGS="--xla_force_host_platform_device_count=2"))
     assert json.loads((setup / "dev2" / "summary.json").read_text())["devices"] == 2
-    _close(_records(setup / "dev2" / "predictions.jsonl"), reference[0])
+    dev2 = _records(setup / "dev2" / "predictions.jsonl")
+    _close(dev2, reference[0])
+    for r in dev2:
+        q = r["refined"]["fit_quality"]
+        assert 0.0 <= q <= 1.0 and np.shape(r["refined"]["pose_axis_angle"]) == (24, 3)
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]

@@ -251,7 +251,9 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
                 pr_np = jax.tree.map(np.asarray, jax.device_get(pr))
                 ref_np = None
                 if refine_cfg is not None:
-                    r, aux = refine(body, pr, x, K, refine_cfg, None if table is None else [table] * batch)
+                    # on the host's arrays: refine runs on the default device, whatever the batch's sharding
+                    r, aux = refine(body, pr_np, np.asarray(x), np.asarray(K), refine_cfg,
+                                    None if table is None else [table] * batch)
                     ref_np = {**{k: np.asarray(getattr(r, k)) for k in ("betas", "pose", "transl", "keypoints3d",
                                                                          "joints3d", "vertices")},
                               "quality": np.asarray(aux["quality"]), "hypothesis": np.asarray(aux["hypothesis"])}
