@@ -60,7 +60,7 @@ def default_cache_dir() -> Path | None:
     return Path(base) / "patient-jax" / "xla"
 
 
-def enable_compilation_cache(path=None, enabled: bool = True, min_compile_s: float = 0.5) -> Path | None:
+def enable_compilation_cache(path=None, enabled: bool = True, min_compile_s: float = 0.0) -> Path | None:
     """Turn on JAX's persistent compilation cache in `path` (default `default_cache_dir()`) for
     every computation that takes at least `min_compile_s` to compile. Returns the folder, or
     None when disabled (`enabled=False` or the environment says off: nothing is written then).

@@ -123,9 +123,10 @@ def serving_case(reps: int) -> dict:
             xs.append(np.concatenate([rgb.astype(np.float32) / 255, depth[..., None].astype(np.float32) / 1000], -1))
         x = np.stack(xs)
         src = FolderSource(tmp)
-        run_dataset(src, params, tmp / "warm", batch=8, progress=False)  # the compile
+        run_dataset(src, params, tmp / "warm", batch=8, progress=False)  # the compiles: predict-all's ...
+        jax.block_until_ready(I.predict(params, x[:8], DEPTH_K))  # ... and predict's (another jitted function)
         loop, full = [], []
-        for r in range(max(1, reps // 5)):
+        for r in range(max(3, reps // 3)):
             t0 = time.perf_counter()
             for b in range(8):
                 jax.block_until_ready(I.predict(params, x[8 * b:8 * b + 8], DEPTH_K))

@@ -5,7 +5,9 @@ Letters: H x W the depth frame, K = 14 keypoints, V vertices.
 - `read_frame(rgb=, depth=, intrinsics=, slp=, subject=, frame=, cover=, lab=)`: the two
   ways to give a frame (files, or an SLP-layout folder) -> `(rgbd [H, W, 4], K [3, 3])`.
 - `predict_frame(frame, weights, out)`: `predict` on it; `prediction.json`, `mesh.ply`
-  (camera coordinates, metres) and `overlay.png`.
+  (camera coordinates, metres) and `overlay.png`. With the compilation cache on (the CLI's
+  default), `predict` is exported into the cache once (`serve.export.cached_predict`) and
+  loaded from there: a second run neither traces nor compiles it.
 - `isocenter_frame(frame, weights, protocol, out, ...)`: calibrate (or load the
   calibration), `predict`, `refine`, `isocenter`; `isocenter.json`, `side_view.png`, `mesh.ply`.
 """
@@ -28,6 +30,8 @@ from patient_jax.clinical.isocentering import DEFAULT_ISOCENTER_HEIGHT, POOR_FIT
 from patient_jax.data.frames import read_depth, read_intrinsics, read_rgbd, slp_rgbd
 from patient_jax.geometry.table import load_calibration, save_calibration, table_plane
 from patient_jax.infer.bundles import load_pretrained
+from patient_jax.infer.types import Prediction, check_input
+from patient_jax.serve.export import cached_predict
 from patient_jax.infer.fitting import RefineConfig
 from patient_jax.infer.pipeline import predict
 from patient_jax.viz import depth_image, draw_keypoints, label, render_mesh_camera
@@ -55,10 +59,18 @@ def predict_frame(frame: dict, weights: str, out) -> dict:
     """`patient-jax predict`: `predict` with `weights` on `read_frame(**frame)`; writes
     `write_prediction`'s files to `out` and prints where."""
     rgbd, K = read_frame(**frame)
-    params = load_pretrained(weights)
     t0 = time.perf_counter()
-    pred = jax.block_until_ready(predict(params, rgbd, K))
-    files = write_prediction(out, pred, rgbd, K, params.body, str(weights))
+    run = cached_predict(weights, rgbd.shape[:2])  # with the compilation cache on (the CLI's default)
+    if run is not None:
+        check_input(rgbd, K, "predict")  # predict's checks, as without the cache
+        o = run(rgbd[None], K[None])
+        pred = Prediction(**{k: np.asarray(v)[0] for k, v in o.items()})
+        body = smpl.load(run.meta["body_model"])
+    else:
+        params = load_pretrained(weights)
+        pred = jax.block_until_ready(predict(params, rgbd, K))
+        body = params.body
+    files = write_prediction(out, pred, rgbd, K, body, str(weights))
     print(f"predict ({time.perf_counter() - t0:.1f} s with the compile): score P(RGB more reliable) = "
           f"{float(pred.score):.2f}; wrote {files['json']}, {files['mesh']}, {files['overlay']}")
     return files

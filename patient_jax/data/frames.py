@@ -97,9 +97,12 @@ def read_rgbd(rgb, depth, intrinsics=None) -> tuple[np.ndarray, np.ndarray]:
         raise ValueError(f"the RGB image {p} is {img.shape[1]} x {img.shape[0]} px but the depth is "
                          f"{d.shape[1]} x {d.shape[0]}: predict needs RGB registered to the depth frame "
                          f"(SLPDataset warps SLP's RGB with its homography)")
-    rgb01 = img[..., ::-1].astype(np.float32) / 255.0
+    # into one preallocated array (a reversed-stride astype and a concatenate cost 3x the PNG decode)
+    out = np.empty(d.shape + (4,), np.float32)
+    np.divide(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), np.float32(255.0), out=out[..., :3], casting="unsafe")
+    out[..., 3] = d
     K = DEPTH_K.copy() if intrinsics is None else read_intrinsics(intrinsics)
-    return np.concatenate([rgb01, d[..., None]], -1), K
+    return out, K
 
 
 def slp_rgbd(root, subject: int, frame: int, cover: str = "uncover", lab: str = "danaLab"):

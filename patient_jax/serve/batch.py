@@ -7,8 +7,9 @@ batches, resumable, losing nothing.
 **Records.** One JSON line per frame in `OUT/predictions.jsonl` (`record` lists the fields:
 the frame's id and index, keypoints, confidence, the fusion score, the box, presence, betas,
 pose, translation, 3D keypoints, the pelvis, the timing, and with `refine` the refined fit).
-Each line is written whole, flushed and fsynced before the next frame's, so a run killed at
-any moment loses at most the line it was writing.
+Each line is written whole and flushed before the next frame's, so a run killed at any moment
+loses at most the line it was writing; the file is fsynced after every batch (a power loss
+costs at most that batch).
 
 **Resume.** A run starts by reading the file: every complete line is a finished frame and is
 skipped; a last line without its newline, or one that does not parse, is cut off and its
@@ -131,7 +132,8 @@ def record(frame_id: str, index: int, pred: dict, timing: dict, refined: dict | 
 
 
 class _Writer:
-    """Appends lines to a file, each flushed and fsynced before the call returns."""
+    """Appends lines to a file, each flushed to the OS before the call returns (a killed process
+    loses nothing written); `sync` (after each batch) fsyncs them to the disk as well."""
 
     def __init__(self, path: Path):
         self.f = open(path, "ab")
@@ -139,9 +141,12 @@ class _Writer:
     def write(self, rec: dict) -> None:
         self.f.write((json.dumps(rec, separators=(",", ":")) + "\n").encode())
         self.f.flush()
+
+    def sync(self) -> None:
         os.fsync(self.f.fileno())
 
     def close(self) -> None:
+        self.sync()
         self.f.close()
 
 
@@ -247,7 +252,9 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
                 xs = np.stack([f[1] for f in frames] + [frames[-1][1]] * (batch - len(frames)))
                 Ks = np.stack([f[2] for f in frames] + [frames[-1][2]] * (batch - len(frames)))
                 x, K, _ = check_input(xs, Ks, "predict-all")
-                pr = run(params_d, jax.device_put(x, shard), jax.device_put(K, shard))
+                if len(devs) > 1:  # one device: check_input's arrays are already there (no second copy)
+                    x, K = jax.device_put(x, shard), jax.device_put(K, shard)
+                pr = run(params_d, x, K)
                 pr_np = jax.tree.map(np.asarray, jax.device_get(pr))
                 ref_np = None
                 if refine_cfg is not None:
@@ -273,6 +280,7 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
                     writer.write(record(source.ids[i], i, one, per, refd))
                     done.add(i)
                     new += 1
+            writer.sync()  # once a batch: a machine that loses power loses at most this batch's records
             bar.update(len(g) - pre_done)
             bar.set_postfix(fps=f"{new / max(time.perf_counter() - t_start, 1e-9):.2f}")
     finally:

@@ -7,6 +7,9 @@ Letters: B the exported batch, H x W the depth frame.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
+import os
 import time
 from pathlib import Path
 
@@ -15,14 +18,14 @@ import jax.numpy as jnp
 from jax import export
 
 from data_synth.slp_layout import DEPTH_SIZE
-from patient_jax.exported import write_exported
-from patient_jax.infer.bundles import load_pretrained
+from patient_jax.exported import ExportedPredict, load_exported, write_exported
+from patient_jax.infer.bundles import PRETRAINED, load_pretrained
 from patient_jax.infer.pipeline import predict_core
 from patient_jax.infer.types import Prediction, PredictParams
 from patient_jax.version import __version__
 from patient_jax.xla import compiler_options
 
-__all__ = ["export_predict", "OUTPUTS"]
+__all__ = ["export_predict", "OUTPUTS", "cached_predict"]
 
 OUTPUTS = tuple(f.name for f in dataclasses.fields(Prediction))
 
@@ -55,7 +58,7 @@ def export_predict(weights, out, batch: int = 1, size: tuple[int, int] | None = 
             "inputs": {"rgbd": {"shape": [batch, H, W, 4], "dtype": "float32",
                                 "what": "RGB registered to the depth frame in [0, 1] (or 0-255), depth in metres"},
                        "K": {"shape": [batch, 3, 3], "dtype": "float32", "what": "the depth camera's intrinsics"}},
-            "outputs": list(OUTPUTS), "config": repr(params.config),
+            "outputs": list(OUTPUTS), "config": repr(params.config), "body_model": params.config.body_model,
             "compiler_options": {b: compiler_options(b) for b in platforms if compiler_options(b)},
             "note": "trained on synthetic data only; not validated on patients; not a medical device",
             "export_s": round(time.perf_counter() - t0, 1)}
@@ -63,3 +66,27 @@ def export_predict(weights, out, batch: int = 1, size: tuple[int, int] | None = 
     meta["bytes"] = path.stat().st_size
     return meta
 
+
+
+def cached_predict(weights, size: tuple[int, int], batch: int = 1) -> ExportedPredict | None:
+    """The warm start of the CLI's one-frame commands: `predict` with `weights` (a name or a
+    bundle path) for `batch` frames of `size` `(H, W)`, exported once into the persistent
+    compilation cache's folder (`exports/`, keyed by the weights file's bytes, the shapes, the
+    backend and the versions) and loaded from there afterwards, so that a second run neither
+    traces `predict` nor (XLA's cache) compiles it. None when the cache is off."""
+    folder = jax.config.jax_compilation_cache_dir
+    if not folder:
+        return None
+    key = str(weights)
+    src = PRETRAINED[key] if key in PRETRAINED else Path(weights)
+    if not src.is_file():
+        raise FileNotFoundError(f"no weights named {key!r}: choose one of {sorted(PRETRAINED)} or give a bundle path")
+    h = hashlib.sha256(src.read_bytes())
+    h.update(json.dumps([batch, list(size), jax.default_backend(), jax.__version__, __version__]).encode())
+    path = Path(folder) / "exports" / f"predict-{h.hexdigest()[:24]}.jaxexport"
+    if not path.is_file():
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".tmp{os.getpid()}")
+        export_predict(weights, tmp, batch, size)
+        os.replace(tmp, path)  # whole or not at all: a killed run leaves no half file behind
+    return load_exported(path)
