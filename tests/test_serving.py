@@ -120,11 +120,22 @@ def test_a_second_process_loads_the_compiled_predict_from_the_cache(setup, refer
     assert _records(setup / "again" / "predictions.jsonl") == reference[0]
 
 
-def test_a_disabled_cache_writes_nothing(setup, tmp_path):
+def test_a_disabled_cache_writes_nothing(setup, tmp_path, monkeypatch):
+    from patient_jax.xla import default_cache_dir
+
     home = tmp_path / "home"
-    env = _env("off", HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"))
+    env = _env("x", HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"))
+    del env["PATIENT_JAX_CACHE_DIR"]  # the default folder, under this HOME, but --no-cache
     _run(setup, tmp_path / "o", "--no-cache", env=env)
-    _run(setup, tmp_path / "o2", env=env)  # PATIENT_JAX_CACHE_DIR=off alone
+    # the environment's switch and folders, by hand
+    for off in ("off", "0", "none", ""):
+        monkeypatch.setenv("PATIENT_JAX_CACHE_DIR", off)
+        assert default_cache_dir() is None
+    monkeypatch.setenv("PATIENT_JAX_CACHE_DIR", str(tmp_path / "c"))
+    assert default_cache_dir() == tmp_path / "c"
+    monkeypatch.delenv("PATIENT_JAX_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    assert default_cache_dir() == tmp_path / "xdg" / "patient-jax" / "xla"
     assert not (home / ".cache" / "patient-jax").exists()
     assert not any(p.name.endswith("-cache") for p in home.rglob("*")) if home.exists() else True
 
