@@ -113,10 +113,10 @@ def test_bad_frames_are_reported_and_the_rest_predicted(setup, reference):
 
 
 def test_a_second_process_loads_the_compiled_predict_from_the_cache(setup, reference):
-    assert any(p.name.startswith("jit_predict_core") for p in (setup / "cache").iterdir())
+    assert any(p.name.startswith("jit__predict_frames") for p in (setup / "cache").iterdir())
     # JAX logs its cache hits at WARNING with log_compiles (a flag outside the cache key)
     r = _run(setup, setup / "again", env=_env(setup / "cache", JAX_LOG_COMPILES="true"))
-    assert "Persistent compilation cache hit for 'jit_predict_core'" in r.stderr, r.stderr[-2000:]
+    assert "Persistent compilation cache hit for 'jit__predict_frames'" in r.stderr, r.stderr[-2000:]
     assert _records(setup / "again" / "predictions.jsonl") == reference[0]
 
 

@@ -24,7 +24,7 @@ from data_synth.slp_layout import COVERS, DEPTH_K, SURFACES, frame_truth, surfac
 from patient_jax.data.readers import SLPDataset
 
 __all__ = ["read_rgbd", "read_depth", "read_intrinsics", "slp_rgbd", "example_rgbd", "load_frames", "stack_rows",
-           "read_surface", "label_row"]
+           "read_surface", "label_row", "example_K"]
 
 
 def read_depth(path) -> np.ndarray:
@@ -116,12 +116,16 @@ def slp_rgbd(root, subject: int, frame: int, cover: str = "uncover", lab: str = 
     return (*example_rgbd(ex), ex)
 
 
+def example_K(ex: dict) -> np.ndarray:
+    """An `SLPDataset` example's depth camera `K [3, 3]`: `synth.npz`'s, else SLP's."""
+    ext = ex.get("extras") or {}
+    return np.asarray(ext["depth_K"], np.float32) if "depth_K" in ext else DEPTH_K.copy()
+
+
 def example_rgbd(ex: dict) -> tuple[np.ndarray, np.ndarray]:
     """An `SLPDataset` example -> `(rgbd [H, W, 4], K [3, 3])` (`synth.npz`'s K, else SLP's)."""
     rgbd = np.concatenate([ex["rgb"].astype(np.float32) / 255.0, ex["depth"][..., None]], -1)
-    ext = ex.get("extras") or {}
-    K = np.asarray(ext["depth_K"], np.float32) if "depth_K" in ext else DEPTH_K.copy()
-    return rgbd, K
+    return rgbd, example_K(ex)
 
 
 def load_frames(root, lab: str = "danaLab", subjects=None) -> list[dict]:

@@ -22,7 +22,10 @@ bit for bit.
 reported in `OUT/failed.jsonl` and the summary, with the reason, and the run goes on; it is
 retried on the next run. A batch computes only on the frames that loaded.
 
-**Reading ahead.** A thread reads the next batch's files while the device computes.
+**Reading ahead.** A thread reads the next batch's files while the device computes. Frames
+reach the device as read (`source.load_raw`: uint8 RGB, depth in its file's units) and are
+converted there with the readers' own float32 operations (`rgb / 255`, `depth / divisor`), so
+the host does no float pass over them and `predict` sees the same inputs as from `load`.
 
 **Devices and processes.** A batch is sharded over this process's devices (a 1-D `data`
 mesh: the batch must divide by their count). With several `jax.distributed` processes, each
@@ -50,6 +53,7 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
 from tqdm import tqdm
@@ -63,13 +67,12 @@ from patient_jax.geometry.table import TablePlane
 from patient_jax.infer.bundles import load_pretrained
 from patient_jax.infer.fitting import RefineConfig, refine
 from patient_jax.infer.pipeline import predict_core
-from patient_jax.infer.types import PredictParams, check_input
+from patient_jax.infer.types import PredictParams
 from patient_jax.version import __version__
 from patient_jax.xla import jit
 
 __all__ = ["run_dataset", "merge_parts", "read_records", "record", "part_name", "FLOAT_DIGITS"]
 
-_predict = jit(predict_core)  # one jitted function for every run in the process (one compile a shape)
 
 # decimals kept in the records, per quantity: px to a thousandth, metres to 10 microns
 FLOAT_DIGITS = {"px": 3, "m": 5, "rad": 5, "unit": 4}
@@ -159,8 +162,8 @@ def _reader(source, groups, out_q: queue.Queue, stop: threading.Event) -> None:
             frames, errors, t0 = [], [], time.perf_counter()
             for i in g:
                 try:
-                    rgbd, K = source.load(i)
-                    frames.append((i, rgbd, K))
+                    rgb, depth, div, K = source.load_raw(i)
+                    frames.append((i, (rgb, depth, div), K))
                 except (OSError, ValueError) as e:
                     errors.append((i, f"{type(e).__name__}: {e}"))
             out_q.put((g, frames, errors, time.perf_counter() - t0))
@@ -171,14 +174,46 @@ def _reader(source, groups, out_q: queue.Queue, stop: threading.Event) -> None:
 
 
 def _fixed_shape(frames, shape_of_first):
-    """Frames whose rgbd shape differs from the batch's first are failures (one compile a shape)."""
+    """Frames whose size differs from the run's first are failures (one compile a shape), as are
+    frames `predict` would refuse (`_check_raw`)."""
     good, bad = [], []
-    for i, x, K in frames:
-        if x.shape != shape_of_first:
-            bad.append((i, f"ValueError: rgbd {x.shape[:2]} differs from the run's frame size {shape_of_first[:2]}"))
+    for i, raw, K in frames:
+        if raw[0].shape[:2] != shape_of_first:
+            bad.append((i, f"ValueError: the frame is {raw[0].shape[:2]}, the run's frame size {shape_of_first}"))
+            continue
+        why = _check_raw(*raw, K)
+        if why:
+            bad.append((i, f"ValueError: {why}"))
         else:
-            good.append((i, x, K))
+            good.append((i, raw, K))
     return good, bad
+
+
+def _check_raw(rgb, depth, div, K) -> str:
+    """`predict`'s input rules (`infer.types.check_input`) on one frame before its conversion:
+    the reason it would be refused, or ''."""
+    if rgb.dtype != np.uint8 or rgb.ndim != 3 or rgb.shape[-1] != 3 or depth.shape != rgb.shape[:2]:
+        return f"expected RGB [H, W, 3] uint8 and depth [H, W], got {rgb.shape} {rgb.dtype} and {depth.shape}"
+    if min(depth.shape) < 32:
+        return f"the frame must be at least 32 x 32 px, got {depth.shape}"
+    if np.issubdtype(depth.dtype, np.floating) and (not np.all(np.isfinite(depth)) or np.any(depth < 0)):
+        return "depth has non-finite or negative values (mark missing depth with 0)"
+    if not np.any(depth > 0):
+        return "all depth is missing (0)"
+    K = np.asarray(K)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        return f"intrinsics must be a finite 3 x 3 matrix with positive focal lengths, got {K.shape}"
+    return ""
+
+
+def _predict_frames(params, rgb, depth, div, K):
+    """`predict_core` on frames before their conversion: `rgb [B, H, W, 3]` uint8, `depth [B, H, W]`
+    (metres x `div`); the same float32 operations as the readers' (`rgb / 255`, `depth / div`)."""
+    x = jnp.concatenate([rgb.astype(jnp.float32) / 255.0, (depth.astype(jnp.float32) / div)[..., None]], -1)
+    return predict_core(params, x, K)
+
+
+_predict_raw = jit(_predict_frames)
 
 
 def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig | None = None,
@@ -206,7 +241,7 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
     mesh = make_mesh(devs)
     shard, repl = NamedSharding(mesh, P("data")), NamedSharding(mesh, P())
     params_d = jax.device_put(params, repl)
-    run = _predict
+    run = _predict_raw
 
     pred_path = out / part_name("predictions", p, n_proc, "jsonl")
     fail_path = out / part_name("failed", p, n_proc, "jsonl")
@@ -240,7 +275,7 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
             pre_done = sum(1 for i in g if i in done)
             read_s += t_read
             if frames and shape is None:
-                shape = frames[0][1].shape
+                shape = frames[0][1][0].shape[:2]
             if frames:
                 frames, wrong = _fixed_shape(frames, shape)
                 errors = errors + wrong
@@ -249,17 +284,27 @@ def run_dataset(source, weights, out, batch: int = 8, refine_cfg: RefineConfig |
                 fails.write(failed[-1])
             if frames:
                 t0 = time.perf_counter()
-                xs = np.stack([f[1] for f in frames] + [frames[-1][1]] * (batch - len(frames)))
-                Ks = np.stack([f[2] for f in frames] + [frames[-1][2]] * (batch - len(frames)))
-                x, K, _ = check_input(xs, Ks, "predict-all")
-                if len(devs) > 1:  # one device: check_input's arrays are already there (no second copy)
-                    x, K = jax.device_put(x, shard), jax.device_put(K, shard)
-                pr = run(params_d, x, K)
+                full = frames + [frames[-1]] * (batch - len(frames))
+                rgb = np.stack([f[1][0] for f in full])
+                divs = {f[1][2] for f in full}
+                dtypes = {f[1][1].dtype for f in full}
+                if len(divs) == 1 and len(dtypes) == 1:  # as read: the conversion runs on the device
+                    depth, div = np.stack([f[1][1] for f in full]), np.float32(divs.pop())
+                else:
+                    depth = np.stack([f[1][1].astype(np.float32) / np.float32(f[1][2]) for f in full])
+                    div = np.float32(1.0)
+                K = np.stack([np.asarray(f[2], np.float32) for f in full])
+                args = (rgb, depth, div, K)
+                if len(devs) > 1:
+                    args = (jax.device_put(rgb, shard), jax.device_put(depth, shard), div, jax.device_put(K, shard))
+                pr = run(params_d, *args)
                 pr_np = jax.tree.map(np.asarray, jax.device_get(pr))
                 ref_np = None
                 if refine_cfg is not None:
                     # on the host's arrays: refine runs on the default device, whatever the batch's sharding
-                    r, aux = refine(body, pr_np, np.asarray(x), np.asarray(K), refine_cfg,
+                    x = np.concatenate([rgb.astype(np.float32) / np.float32(255.0),
+                                        (depth.astype(np.float32) / div)[..., None]], -1)
+                    r, aux = refine(body, pr_np, x, K, refine_cfg,
                                     None if table is None else [table] * batch)
                     ref_np = {**{k: np.asarray(getattr(r, k)) for k in ("betas", "pose", "transl", "keypoints3d",
                                                                          "joints3d", "vertices")},

@@ -2,7 +2,9 @@
 
 A source has `ids` (one string per frame, in a fixed order), `load(i) -> (rgbd [H, W, 4], K
 [3, 3])` (which raises `FileNotFoundError` or `ValueError` for a missing or corrupt frame: the
-run reports it and goes on), and `truth(i)`: the frame's labels as `data.frames.label_row`
+run reports it and goes on), `load_raw(i) -> (rgb [H, W, 3] uint8, depth [H, W], divisor, K)`
+(the same frame before its conversion to floats: `rgbd` is `rgb / 255` and `depth / divisor`
+metres, so that `predict-all` converts on the device), and `truth(i)`: the frame's labels as `data.frames.label_row`
 gives them (2D joints, cover, and the 3D truth of synthetic frames), or None.
 
 - `SLPSource(root, lab, subjects, covers)`: real SLP or `patient-jax synth-slp`; ids
@@ -21,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 from data_synth.slp_layout import COVERS
-from patient_jax.data.frames import example_rgbd, label_row, read_intrinsics, read_rgbd
+import cv2
+
+from patient_jax.data.frames import example_K, example_rgbd, label_row, read_depth, read_intrinsics, read_rgbd
 from patient_jax.data.readers import SLPDataset
 
 __all__ = ["SLPSource", "FolderSource", "open_source"]
@@ -45,6 +49,10 @@ class SLPSource:
 
     def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
         return example_rgbd(self.ds[i])
+
+    def load_raw(self, i: int):
+        ex = self.ds[i]
+        return ex["rgb"], ex["depth"], 1.0, example_K(ex)
 
     def truth(self, i: int) -> dict | None:
         return label_row(self.ds.labels(i))
@@ -85,6 +93,27 @@ class FolderSource:
             raise FileNotFoundError(f"no RGB for {name}: expected {self.folder}/rgb/{name}.png")
         rgbd, _ = read_rgbd(self.rgb[name], self.depth[name])
         return rgbd, self.K.copy()
+
+    def load_raw(self, i: int):
+        name = self.ids[i]
+        if name not in self.depth:
+            raise FileNotFoundError(f"no depth for {name}: expected {self.folder}/depth/{name}.png or .npy")
+        if name not in self.rgb:
+            raise FileNotFoundError(f"no RGB for {name}: expected {self.folder}/rgb/{name}.png")
+        dp = self.depth[name]
+        if dp.suffix.lower() == ".png":  # 16-bit millimetres, as read_depth reads them
+            depth, div = cv2.imread(str(dp), cv2.IMREAD_UNCHANGED), 1000.0
+            if depth is None or depth.ndim != 2 or depth.dtype != np.uint16:
+                raise ValueError(f"depth {dp}: expected a single-channel 16-bit PNG in millimetres")
+        else:
+            depth, div = read_depth(dp), 1.0
+        img = cv2.imread(str(self.rgb[name]), cv2.IMREAD_COLOR)
+        if img is None:
+            raise ValueError(f"cannot read the RGB image {self.rgb[name]}")
+        if img.shape[:2] != depth.shape:
+            raise ValueError(f"the RGB image {self.rgb[name]} is {img.shape[1]} x {img.shape[0]} px but the depth is "
+                             f"{depth.shape[1]} x {depth.shape[0]}: predict needs RGB registered to the depth frame")
+        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), depth, div, self.K.copy()
 
     def truth(self, i: int) -> dict | None:
         return None
