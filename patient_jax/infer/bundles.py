@@ -19,7 +19,7 @@ import numpy as np
 import smpl
 from patient_jax.infer.networks import variable_shapes
 from patient_jax.infer.types import PredictConfig, PredictParams
-from patient_jax.models.transfer import flatten_variables
+from patient_jax.models.transfer import flatten_variables, nest_paths
 
 __all__ = ["save_bundle", "load_bundle", "load_pretrained", "is_bundle", "PRETRAINED", "BUNDLE_FORMAT",
            "BUNDLE_PARTS"]
@@ -55,17 +55,6 @@ def save_bundle(params: PredictParams, path, dtype: str = "float16", meta: dict 
     np.savez_compressed(tmp, **flat)
     tmp.rename(path)
     return path
-
-
-def _nest(flat: dict) -> dict:
-    out: dict = {}
-    for k, v in flat.items():
-        d = out
-        parts = k.split("/")
-        for p in parts[:-1]:
-            d = d.setdefault(p, {})
-        d[parts[-1]] = v
-    return out
 
 
 _BUNDLES: dict = {}  # (path, mtime, size, body) -> PredictParams: params are immutable, reading costs seconds
@@ -121,7 +110,7 @@ def _read_bundle(path: Path, body) -> PredictParams:
             if not np.all(np.isfinite(have[k])):
                 raise ValueError(f"{path}: {k} has non-finite values")
         parts[part] = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32),
-                                   _nest({k[len(part) + 1:]: v for k, v in have.items()}))
+                                   nest_paths({k[len(part) + 1:]: v for k, v in have.items()}))
     return PredictParams(**parts, body=body, config=cfg)
 
 

@@ -30,7 +30,7 @@ from jax.typing import ArrayLike
 
 from data_synth.slp_layout import SURFACES
 from patient_jax.models.surface import SurfaceNet
-from patient_jax.models.transfer import flatten_variables
+from patient_jax.models.transfer import flatten_variables, nest_paths
 
 __all__ = ["SURFACES", "SurfaceHead", "box_grid", "grid_cells", "surface_inputs", "grid_labels", "surface_probs",
            "load_surface_head", "save_surface_head", "SURFACE_HEADS", "NUM_CHANNELS", "HEIGHT_SCALE"]
@@ -183,13 +183,7 @@ def load_surface_head(name_or_path="surface-small") -> SurfaceHead:
     for k, shape in want.items():
         if got[k].shape != shape or not np.all(np.isfinite(got[k])):
             raise ValueError(f"{p}: params/{k} has shape {got[k].shape} (expected {shape}) or non-finite values")
-    params: dict = {}
-    for k, v in got.items():
-        d = params
-        parts = k.split("/")
-        for q in parts[:-1]:
-            d = d.setdefault(q, {})
-        d[parts[-1]] = jnp.asarray(v, jnp.float32)
+    params = nest_paths({k: jnp.asarray(v, jnp.float32) for k, v in got.items()})
     head = SurfaceHead(params=params, width=width, grid=grid)
     _HEADS[key] = head
     return head

@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-__all__ = ["TransferReport", "transfer_params", "flatten_variables"]
+__all__ = ["TransferReport", "transfer_params", "flatten_variables", "nest_paths"]
 
 
 @dataclasses.dataclass
@@ -62,6 +62,18 @@ def flatten_variables(tree: Mapping) -> dict[tuple[str, str], Any]:
     for col, sub in tree.items():
         for path, leaf in jax.tree_util.tree_flatten_with_path(sub)[0]:
             out[(col, "/".join(str(getattr(k, "key", k)) for k in path))] = leaf
+    return out
+
+
+def nest_paths(flat: Mapping[str, Any]) -> dict:
+    """`{"a/b/c": leaf}` -> `{"a": {"b": {"c": leaf}}}`: "/"-joined paths (the npz files' keys) as a nested tree."""
+    out: dict = {}
+    for k, v in flat.items():
+        d = out
+        parts = k.split("/")
+        for q in parts[:-1]:
+            d = d.setdefault(q, {})
+        d[parts[-1]] = v
     return out
 
 

@@ -85,33 +85,31 @@ class FolderSource:
     def __len__(self) -> int:
         return len(self.ids)
 
-    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+    def _pair(self, i: int) -> tuple[Path, Path]:
         name = self.ids[i]
         if name not in self.depth:
             raise FileNotFoundError(f"no depth for {name}: expected {self.folder}/depth/{name}.png or .npy")
         if name not in self.rgb:
             raise FileNotFoundError(f"no RGB for {name}: expected {self.folder}/rgb/{name}.png")
-        rgbd, _ = read_rgbd(self.rgb[name], self.depth[name])
+        return self.rgb[name], self.depth[name]
+
+    def load(self, i: int) -> tuple[np.ndarray, np.ndarray]:
+        rgbd, _ = read_rgbd(*self._pair(i))
         return rgbd, self.K.copy()
 
     def load_raw(self, i: int):
-        name = self.ids[i]
-        if name not in self.depth:
-            raise FileNotFoundError(f"no depth for {name}: expected {self.folder}/depth/{name}.png or .npy")
-        if name not in self.rgb:
-            raise FileNotFoundError(f"no RGB for {name}: expected {self.folder}/rgb/{name}.png")
-        dp = self.depth[name]
+        rp, dp = self._pair(i)
         if dp.suffix.lower() == ".png":  # 16-bit millimetres, as read_depth reads them
             depth, div = cv2.imread(str(dp), cv2.IMREAD_UNCHANGED), 1000.0
             if depth is None or depth.ndim != 2 or depth.dtype != np.uint16:
                 raise ValueError(f"depth {dp}: expected a single-channel 16-bit PNG in millimetres")
         else:
             depth, div = read_depth(dp), 1.0
-        img = cv2.imread(str(self.rgb[name]), cv2.IMREAD_COLOR)
+        img = cv2.imread(str(rp), cv2.IMREAD_COLOR)
         if img is None:
-            raise ValueError(f"cannot read the RGB image {self.rgb[name]}")
+            raise ValueError(f"cannot read the RGB image {rp}")
         if img.shape[:2] != depth.shape:
-            raise ValueError(f"the RGB image {self.rgb[name]} is {img.shape[1]} x {img.shape[0]} px but the depth is "
+            raise ValueError(f"the RGB image {rp} is {img.shape[1]} x {img.shape[0]} px but the depth is "
                              f"{depth.shape[1]} x {depth.shape[0]}: predict needs RGB registered to the depth frame")
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB), depth, div, self.K.copy()
 
