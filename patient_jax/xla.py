@@ -37,6 +37,12 @@ scripts and the benchmarks call it (the benchmarks before both implementations r
 measured in the same process gets it too); `PATIENT_JAX_MALLOC=off` leaves the allocator alone.
 Outside glibc (macOS, musl) it does nothing and returns False.
 
+**Roofline** (`matmul_ops`, `time_matmul_ops`): the matrix products and convolutions of a
+computation, each with its FLOPs (XLA's cost analysis of the op alone), how often one run of the
+computation executes it, and its time when run alone with the options above.
+`experiments/benchmarks/bench_roofline.py` sets the FLOPs against the machine's matmul peak for
+the networks behind the performance floors.
+
 `init_variables(model, rngs, *args)` is `model.init` under one such jit, with the
 initialisers' random numbers drawn by the classic (non-partitionable) threefry:
 Flax's many small draws lower to a graph that otherwise compiles 3-4x slower
@@ -47,13 +53,17 @@ partitionable stream's, and are as random.
 from __future__ import annotations
 
 import os
+import statistics
+import time
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
+import jax.extend
 
 __all__ = ["CPU_COMPILER_OPTIONS", "compiler_options", "init_variables", "jit", "enable_compilation_cache",
-           "default_cache_dir", "CACHE_ENV", "MALLOC_ENV", "tune_host_allocator"]
+           "default_cache_dir", "CACHE_ENV", "MALLOC_ENV", "tune_host_allocator", "MatmulOp", "matmul_ops",
+           "time_matmul_ops"]
 
 CACHE_ENV = "PATIENT_JAX_CACHE_DIR"
 MALLOC_ENV = "PATIENT_JAX_MALLOC"
@@ -173,3 +183,123 @@ def init_variables(model, rngs, *args, **kwargs) -> dict:
     `kwargs` are static."""
     with jax.threefry_partitionable(False):
         return jit(lambda r, a: model.init(r, *a, **kwargs))(rngs, args)
+
+
+# ---------------------------------------------------------------- roofline
+
+MATMUL_PRIMITIVES = ("dot_general", "conv_general_dilated")
+
+
+class MatmulOp(NamedTuple):
+    """One distinct matrix product or convolution of a computation.
+
+    primitive: "dot_general" or "conv_general_dilated"; `avals`: its operands' abstract
+    values (shape, dtype); `params`: the primitive's parameters; `count`: how many times one
+    run of the computation executes it (a `lax.scan` body counts its length); `flops`: per
+    execution, from XLA's cost analysis of the op compiled alone (2 per multiply-add; padding
+    and dilation zeros not counted)."""
+
+    primitive: str
+    avals: tuple
+    params: dict
+    count: int
+    flops: float
+
+    def fn(self) -> Callable:
+        """The op alone, as a function of its two operands."""
+        return _bind_by_name(self)
+
+
+def _sub_jaxprs(value):
+    """The jaxprs inside an equation's parameter (a ClosedJaxpr, a Jaxpr, or tuples of them)."""
+    if isinstance(value, jax.extend.core.ClosedJaxpr):
+        yield value.jaxpr
+    elif isinstance(value, jax.extend.core.Jaxpr):
+        yield value
+    elif isinstance(value, (tuple, list)):
+        for v in value:
+            yield from _sub_jaxprs(v)
+
+
+def _collect(jaxpr, mult: int, found: dict, key_order: list) -> None:
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name in MATMUL_PRIMITIVES:
+            avals = tuple(jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in eqn.invars)
+            key = (name, tuple((a.shape, str(a.dtype)) for a in avals), repr(sorted(eqn.params.items())))
+            if key not in found:
+                found[key] = [name, avals, dict(eqn.params), 0]
+                key_order.append(key)
+            found[key][3] += mult
+            continue
+        if name == "while":
+            if any(e.primitive.name in MATMUL_PRIMITIVES for j in _sub_jaxprs(eqn.params["body_jaxpr"])
+                   for e in j.eqns):
+                raise ValueError("matmul_ops: a while loop runs matrix products an unknown number of times; "
+                                 "count a computation without one (or with lax.scan)")
+        if name == "cond":
+            branches = [j for j in _sub_jaxprs(eqn.params["branches"])]
+            if any(e.primitive.name in MATMUL_PRIMITIVES for j in branches for e in j.eqns):
+                raise ValueError("matmul_ops: a lax.cond branch holds matrix products; which runs is data-dependent")
+            continue
+        inner = mult * int(eqn.params["length"]) if name == "scan" else mult
+        for v in eqn.params.values():
+            for j in _sub_jaxprs(v):
+                _collect(j, inner, found, key_order)
+
+
+def _cost_flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):
+        ca = ca[0] if ca else {}
+    return float((ca or {}).get("flops", float("nan")))
+
+
+def matmul_ops(fun: Callable, *args, **kwargs) -> list[MatmulOp]:
+    """The distinct matrix products and convolutions that one call `fun(*args, **kwargs)` runs
+    (traced with `jax.make_jaxpr`, through jit, custom_vjp/jvp and scan bodies), in first-use
+    order, each with its count and FLOPs (`MatmulOp`). Raises ValueError for a while loop or a
+    cond branch that holds one (their counts depend on the data)."""
+    jaxpr = jax.make_jaxpr(fun)(*args, **kwargs)
+    found, order = {}, []
+    _collect(jaxpr.jaxpr, 1, found, order)
+    out = []
+    for key in order:
+        _, avals, params, count = found[key]
+        op = MatmulOp(key[0], avals, params, count, float("nan"))
+        out.append(op._replace(flops=_cost_flops(jax.jit(_bind_by_name(op)).lower(*avals).compile())))
+    return out
+
+
+def time_matmul_ops(ops: list[MatmulOp], min_time_s: float = 0.2, min_reps: int = 3,
+                    key: jax.Array | None = None) -> list[float]:
+    """Seconds per execution of each op run alone (jitted with `jit`'s options, on uniform random
+    operands, after a warm-up; the median over at least `min_reps` runs and `min_time_s`)."""
+    key = jax.random.PRNGKey(0) if key is None else key
+    out = []
+    for i, op in enumerate(ops):
+        ks = jax.random.split(jax.random.fold_in(key, i), len(op.avals))
+        xs = [jax.random.uniform(k, a.shape, a.dtype) for k, a in zip(ks, op.avals)]
+        f = jit(_bind_by_name(op))
+        jax.block_until_ready(f(*xs))
+        ts, t_all = [], time.perf_counter()
+        while len(ts) < min_reps or time.perf_counter() - t_all < min_time_s:
+            t0 = time.perf_counter()
+            jax.block_until_ready(f(*xs))
+            ts.append(time.perf_counter() - t0)
+        out.append(statistics.median(ts))
+    return out
+
+
+def _bind_by_name(op: MatmulOp):
+    from jax import lax  # the two primitives' public wrappers, by name
+
+    if op.primitive == "dot_general":
+        p = op.params
+        return lambda a, b: lax.dot_general(a, b, p["dimension_numbers"], precision=p.get("precision"),
+                                            preferred_element_type=p.get("preferred_element_type"))
+    p = op.params
+    return lambda a, b: lax.conv_general_dilated(
+        a, b, p["window_strides"], p["padding"], p["lhs_dilation"], p["rhs_dilation"], p["dimension_numbers"],
+        p["feature_group_count"], p["batch_group_count"], precision=p.get("precision"),
+        preferred_element_type=p.get("preferred_element_type"))

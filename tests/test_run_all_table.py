@@ -15,6 +15,7 @@ def test_rows_ratios_floors_and_missing_benchmarks(tmp_path):
         "smpl": {"results": {"forward@256": {"ours_samples_per_s": 8000.0, "smplx_samples_per_s": 2000.0},
                              "joints@4096": {"ours_samples_per_s": 1.5e6, "scan_chain_samples_per_s": 5e5}}},
         "synth": {"with heatmaps": {"pairs_per_s": 9000.0, "baseline_loop_pairs_per_s": 3000.0}},
+        "roofline": {"cases": {"predict_b8": {"xla_best_ratio": 0.95, "best_ratio": 0.71}}},
     }
     for name, r in results.items():
         (tmp_path / name).mkdir()
@@ -26,6 +27,7 @@ def test_rows_ratios_floors_and_missing_benchmarks(tmp_path):
     b1, b8 = rows["`predict`, paper config, batch 1"], rows["`predict`, paper config, batch 8"]
     assert abs(b1["ratio"] - 0.75) < 1e-12 and b1["met"] is True  # 300 / 400 ms <= 0.85
     assert abs(b8["ratio"] - 2.7 / 2.4) < 1e-12 and b8["met"] is False
+    assert b8["bound_xla"] == 0.95 and b8["bound_peak"] == 0.71 and b1["bound_xla"] is None
     fwd = rows["SMPL forward, batch 256"]
     assert fwd["ratio"] == 4.0 and fwd["met"] is True  # a rate: >= 4x
     assert rows["SMPL joints only, batch 4096 (data generation)"]["met"] is True  # 1.5M >= 1.2M/s
@@ -34,4 +36,5 @@ def test_rows_ratios_floors_and_missing_benchmarks(tmp_path):
     assert hr["ours"] is None and hr["met"] is None
     md = (tmp_path / "table.md").read_text()
     assert "| HRNet-W32 256^2, batch 1 |" in md and "not run" in md and "0.75x" in md
+    assert "| 0.95x / 0.71x |" in md
     assert len([line for line in md.splitlines() if line.startswith("| ")]) == 1 + len(rows)

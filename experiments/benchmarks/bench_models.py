@@ -43,17 +43,24 @@ from patient_jax import models as M
 from patient_jax.xla import jit as pj_jit
 
 
-def jax_hrnet(batch: int, jit):
-    """HRNet-W32's forward at `batch`: a callable that runs it once."""
+def hrnet_forward(batch: int):
+    """HRNet-W32's forward at `batch`: `(f, variables, images)`, `f(variables, images)` not jitted."""
     m = M.HRNetW32(num_joints=14)
     x = jax.random.uniform(jax.random.key(0), (batch, 256, 256, 3))
     v = m.init(jax.random.key(1), x[:1])
-    f = jit(lambda v, x: m.apply(v, x)[0])
+    return (lambda v, x: m.apply(v, x)[0]), v, x
+
+
+def jax_hrnet(batch: int, jit):
+    """HRNet-W32's forward at `batch`: a callable that runs it once."""
+    fn, v, x = hrnet_forward(batch)
+    f = jit(fn)
     return lambda: jax.block_until_ready(f(v, x))
 
 
-def jax_regressor_step(jit, batch: int = 64):
-    """The mesh regressor's train step: a callable that runs one step."""
+def regressor_train_step(batch: int = 64):
+    """The mesh regressor's train step: `(train_step, state)`, `train_step(state, key) -> (state,
+    loss)` not jitted."""
     reg = M.MeshRegressor()
     x = jax.random.uniform(jax.random.key(0), (batch, 64, 64, 14))
     v = reg.init({"params": jax.random.key(1), "dropout": jax.random.key(2)}, x[:2])
@@ -75,8 +82,14 @@ def jax_regressor_step(jit, batch: int = 64):
         u, opt = tx.update(g, opt, params)
         return (optax.apply_updates(params, u), stats, opt), loss
 
+    return train_step, (v["params"], v["batch_stats"], tx.init(v["params"]))
+
+
+def jax_regressor_step(jit, batch: int = 64):
+    """The mesh regressor's train step: a callable that runs one step."""
+    train_step, state = regressor_train_step(batch)
     step = jit(train_step, donate_argnums=0)
-    state = [(v["params"], v["batch_stats"], tx.init(v["params"]))]
+    state = [state]
     i = [0]
 
     def run():

@@ -8,6 +8,25 @@ same run, trimesh ray casting of the same triangle geometry for the depth
 image and for the RGB image of one frame (depth only, no shading, no
 room: a lower bound on what a ray caster costs). Prints frames/s and the
 ratio; results go to --out as JSON.
+
+Where the time goes (2 cores, batch 4, the shipped open model, 2026-12-22; each stage jitted
+alone and vmapped over the batch, so the stages do not add up to the whole exactly, and the
+machine's noise is about 20%): the whole frame 240-250 ms (4 frames/s).
+- RGB view, 576 x 1024: 107-186 ms. Its rasterizer takes 33-45 ms. The z-buffer's scatter-min
+  alone, over the static budget of 220,000 blocks of 4 x 4 pixels (3.5 M candidates), takes
+  11.8 ms at 3.4 ns a candidate. The four frames used 25,000-60,000 blocks; the budget is the
+  worst case of the scene distribution, and every slot is computed. Ray casting the room takes
+  17-25 ms; interpolating the normals 1.4-2 ms; the remaining per-pixel work is the rest.
+- Shading: 30-43 ms (albedo and patterns, the lights, the 9-tap separable blur, noise, gamma).
+- Depth view, 424 x 512: 42-73 ms, of which the rasterizer takes 14-23 ms (a budget of 110,000
+  blocks of 3 x 3; 15,000-34,000 used). The sensor model takes 5-7 ms.
+- Geometry (SMPL, pillow, cover) and vertex normals: 2-3 ms.
+Measured and dropped: the view's and the shading's small products (`rays @ R`, the lights'
+einsums) written out as multiply-adds made no difference (237 against 242 ms a frame, A/B in one
+process). Materialising the rasterizer's outputs before their consumers made it slower (263 ->
+304 ms). 20 frames/s is 50 ms a frame: about what the RGB rasterizer at its budget and the
+shading take between them. The route there is a budget sized per frame (the blocks a frame
+needs; this needs dynamic shapes, or a coarse-to-fine pass) and fewer passes over the pixels.
 """
 
 from __future__ import annotations

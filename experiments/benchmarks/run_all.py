@@ -13,7 +13,10 @@ cores, jax, torch) and the date; `OUT/table.md` the table as Markdown (the READM
 section shows one).
 
 Ratios are ours / peer for times (lower is better: `<=` floors) and ours / peer for rates
-(higher is better: `>=` floors). A row whose benchmark did not run, or whose peer is not
+(higher is better: `>=` floors). For the network rows, the last column is bench_roofline's bound:
+our network's FLOPs at XLA's own matmul peak, and at the machine's (the faster of XLA's and torch's
+2048^3 product), over the peer's time measured beside them: the best ratio reachable with XLA's
+kernels, and with any. A floor below the first is out of reach for XLA's CPU convolutions. A row whose benchmark did not run, or whose peer is not
 installed (torch, timm, smplx), is printed as such, not left out.
 """
 
@@ -39,7 +42,13 @@ BENCHES = {
     "compile": [],
     "models": ["--skip-default-jit"],
     "predict": ["--cases", "paper"],
+    "roofline": [],
 }
+
+# the rows whose floor bench_roofline bounds: row path prefix -> its case
+ROOFLINE = {"`predict`, paper config, batch 1": "predict_b1", "`predict`, paper config, batch 8": "predict_b8",
+            "HRNet-W32 256^2, batch 1": "hrnet_b1", "HRNet-W32 256^2, batch 8": "hrnet_b8",
+            "regressor train step, batch 64": "regressor_b64"}
 
 
 def _get(d, *path):
@@ -99,6 +108,11 @@ def rows(results: dict) -> list[dict]:
     for case, label in (("chain_forward_compile_s", "kinematic chain compile"),
                         ("chain_gradient_compile_s", "kinematic chain gradient compile")):
         row(label, "bench_compile", "s", _get(c, case, "new"), _get(c, case, "scan"), "the lax.scan chain", 1.2, "<=")
+    rl = results.get("roofline", {})
+    for r in out:
+        case = ROOFLINE.get(r["path"])
+        r["bound_xla"] = _get(rl, "cases", case, "xla_best_ratio") if case else None
+        r["bound_peak"] = _get(rl, "cases", case, "best_ratio") if case else None
     return out
 
 
@@ -115,8 +129,8 @@ def _fmt(x, unit):
 
 
 def table(rs: list[dict]) -> str:
-    lines = ["| path | benchmark | peer | peer's figure | ours | ratio | floor | met |",
-             "|---|---|---|---|---|---|---|---|"]
+    lines = ["| path | benchmark | peer | peer's figure | ours | ratio | floor | met | best ratio at XLA's / the machine's matmul peak |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rs:
         peer_name = r["peer_name"] or (f"({r['baseline_name']})" if r.get("baseline_name") else "")
         peer_fig = r["peer"] if r["peer_name"] else r.get("baseline")
@@ -128,8 +142,10 @@ def table(rs: list[dict]) -> str:
             ratio = "-" if (r["ours"] is None or not base) else f"({r['ours'] / base:.1f}x)"
             floor = f"{r['op']} {_fmt(r['floor'], r['unit'])}"
         met = {True: "met", False: "not met", None: "not run" if r["ours"] is None else "no peer"}[r["met"]]
+        bx, bp = r.get("bound_xla"), r.get("bound_peak")
+        bound = "" if bx is None and bp is None else " / ".join("-" if b is None else f"{b:.2f}x" for b in (bx, bp))
         lines.append(f"| {r['path']} | {r['benchmark']} | {peer_name} | {_fmt(peer_fig, r['unit'])} | "
-                     f"{_fmt(r['ours'], r['unit'])} | {ratio} | {floor} | {met} |")
+                     f"{_fmt(r['ours'], r['unit'])} | {ratio} | {floor} | {met} | {bound} |")
     return "\n".join(lines)
 
 
