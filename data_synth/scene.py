@@ -41,7 +41,7 @@ smoothed, thickened and folded, never below the body; it ends at the hips
 from __future__ import annotations
 
 import dataclasses
-from functools import partial
+from functools import cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -676,6 +676,8 @@ def _room(origin, dirs, bed: dict):
     axis_n = jnp.where(none, 0, axis_n)
     sign_n = jnp.where(none, 1.0, sign_n)
     mat = jnp.where(none, 0, mat)
+    # per pixel, computed once: a [H, W, 3] consumer otherwise recomputes the casting per channel
+    best, axis_n, sign_n, mat = (_materialise(x) for x in (best, axis_n, sign_n, mat))
     normal = jnp.stack([jnp.where(axis_n == a, sign_n, 0.0) for a in range(3)], -1)
     return best, normal, mat
 
@@ -733,7 +735,7 @@ def _albedo(v, scene, cover):
     """Linear RGB albedo [H, W, 3] from per-pixel material and table-frame position."""
     p, mat = v["points"], v["material"]
     c = jnp.clip(cover - 1, 0, 1)
-    pattern = _pattern(p, scene["pattern"][c], scene["pattern_period"][c], scene["pattern_angle"][c])
+    pattern = _materialise(_pattern(p, scene["pattern"][c], scene["pattern_period"][c], scene["pattern_angle"][c]))
     ca = jnp.where(c == 0, scene["sheet_a"], scene["blanket_a"])
     cb = jnp.where(c == 0, scene["sheet_b"], scene["blanket_b"])
     palette = jnp.stack([jnp.zeros(3), scene["floor"], scene["wall"], scene["frame"], scene["mattress"],
@@ -743,7 +745,7 @@ def _albedo(v, scene, cover):
     is_cover = (mat == _M["cover"])[..., None]
     out = jnp.where(is_cover, ca + pattern[..., None] * (cb - ca), out)
     # the clothing's pattern: the gown's and the pants' colour darkened along it
-    cloth = _pattern(p, scene["cloth_pattern"], scene["cloth_period"], scene["cloth_angle"])
+    cloth = _materialise(_pattern(p, scene["cloth_pattern"], scene["cloth_period"], scene["cloth_angle"]))
     is_cloth = ((mat == _M["gown"]) | (mat == _M["pants"]))[..., None]
     out = jnp.where(is_cloth, out * (1.0 - 0.45 * cloth[..., None]), out)
     is_body = jnp.isin(mat, jnp.asarray(_BODY_MATERIALS))[..., None]
@@ -854,12 +856,26 @@ def _blur(img, sigma, radius=4):
     return img
 
 
+def _lighting(normal: jax.Array, light: jax.Array, on: jax.Array, colour: jax.Array) -> jax.Array:
+    """The mean over the lights that are on of `colour * max(n . l, 0)` (clipped at 1): `normal
+    [H, W, 3]`, unit `light [L, 3]`, `on [L]` (1 or 0), `colour [L, 3]` -> `[H, W, 3]`.
+
+    Written out light by light: as einsums over the pixels these were dots batched under vmap,
+    which XLA's CPU backend ran at a fraction of the multiply-adds' speed (a frame took 25%
+    longer)."""
+    lit = 0.0
+    for i in range(light.shape[0]):
+        lam = jnp.clip(normal[..., 0] * light[i, 0] + normal[..., 1] * light[i, 1] + normal[..., 2] * light[i, 2],
+                       0.0, 1.0)
+        lit = lit + (lam * on[i])[..., None] * colour[i]
+    return lit / jnp.maximum(jnp.sum(on), 1.0)
+
+
 def _shade(key, v, scene, cover, cfg):
     alb = _albedo(v, scene, cover)
     light = scene["lights"] / jnp.linalg.norm(scene["lights"], axis=-1, keepdims=True)  # [L, 3]
     on = scene["light_on"].astype(jnp.float32)
-    lam = jnp.clip(jnp.einsum("hwc,lc->hwl", v["normal"], light), 0.0, 1.0)  # [H, W, L]
-    lit = jnp.einsum("hwl,l,lc->hwc", lam, on, scene["light_colour"]) / jnp.maximum(jnp.sum(on), 1.0)
+    lit = _lighting(v["normal"], light, on, scene["light_colour"])
     amb = scene["ambient"]
     img = alb * (amb + (1.0 - amb) * lit) * scene["white_balance"]
     img = _blur(img, scene["blur"])
@@ -916,9 +932,24 @@ def empty_table(scene: dict) -> dict:
     return out
 
 
-@partial(jax.jit, static_argnums=(4,))
-def _render_batch(keys, model, scenes, covers, cfg):
+def _render_batch_impl(keys, model, scenes, covers, cfg):
     return jax.vmap(render_scene, in_axes=(0, None, 0, 0, None))(keys, model, scenes, covers, cfg)
+
+
+# XLA's CPU options for the batched render: no YNNPACK fusions (XLA's own loops instead), 25% faster
+# a frame (bench_render.py's docstring). The values then differ from a default `jax.jit`'s by float
+# rounding (which edge a few silhouette pixels fall on).
+_RENDER_CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": ""}
+
+
+@cache
+def _render_batch_for(backend: str):
+    return jax.jit(_render_batch_impl, static_argnums=(4,),
+                   compiler_options=dict(_RENDER_CPU_OPTIONS) if backend == "cpu" else None)
+
+
+def _render_batch(keys, model, scenes, covers, cfg):
+    return _render_batch_for(jax.default_backend())(keys, model, scenes, covers, cfg)
 
 
 def render_scenes(key: jax.Array, model: smpl.BodyModel, scenes: dict, covers: jax.Array,

@@ -430,6 +430,24 @@ def test_interpolate_against_numpy():
     np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
 
 
+def test_lighting_against_numpy():
+    # the shading's lights (written out light by light) against the einsums they replaced, in numpy:
+    # lights off count for nothing, back-facing ones are clipped at 0
+    rng = np.random.default_rng(5)
+    n = rng.normal(size=(6, 7, 3))
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    light = rng.normal(size=(4, 3))
+    light /= np.linalg.norm(light, axis=-1, keepdims=True)
+    on, colour = np.array([1.0, 0.0, 1.0, 1.0]), rng.uniform(0.5, 1.0, size=(4, 3))
+    got = np.asarray(S._lighting(jnp.asarray(n, jnp.float32), jnp.asarray(light, jnp.float32),
+                                 jnp.asarray(on, jnp.float32), jnp.asarray(colour, jnp.float32)))
+    lam = np.clip(np.einsum("hwc,lc->hwl", n, light), 0.0, 1.0)
+    want = np.einsum("hwl,l,lc->hwc", lam, on, colour) / on.sum()
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-6)
+    assert np.all(np.asarray(S._lighting(jnp.asarray(n, jnp.float32), jnp.asarray(light, jnp.float32),
+                                         jnp.zeros(4), jnp.asarray(colour, jnp.float32))) == 0)
+
+
 # ---------------------------------------------------------------- domain randomisation
 
 RANGED = {  # scene entry -> (config range, how to read it from the scene)

@@ -9,24 +9,26 @@ image and for the RGB image of one frame (depth only, no shading, no
 room: a lower bound on what a ray caster costs). Prints frames/s and the
 ratio; results go to --out as JSON.
 
-Where the time goes (2 cores, batch 4, the shipped open model, 2026-12-22; each stage jitted
-alone and vmapped over the batch, so the stages do not add up to the whole exactly, and the
-machine's noise is about 20%): the whole frame 240-250 ms (4 frames/s).
-- RGB view, 576 x 1024: 107-186 ms. Its rasterizer takes 33-45 ms. The z-buffer's scatter-min
-  alone, over the static budget of 220,000 blocks of 4 x 4 pixels (3.5 M candidates), takes
-  11.8 ms at 3.4 ns a candidate. The four frames used 25,000-60,000 blocks; the budget is the
-  worst case of the scene distribution, and every slot is computed. Ray casting the room takes
-  17-25 ms; interpolating the normals 1.4-2 ms; the remaining per-pixel work is the rest.
-- Shading: 30-43 ms (albedo and patterns, the lights, the 9-tap separable blur, noise, gamma).
-- Depth view, 424 x 512: 42-73 ms, of which the rasterizer takes 14-23 ms (a budget of 110,000
-  blocks of 3 x 3; 15,000-34,000 used). The sensor model takes 5-7 ms.
-- Geometry (SMPL, pillow, cover) and vertex normals: 2-3 ms.
-Measured and dropped: the view's and the shading's small products (`rays @ R`, the lights'
-einsums) written out as multiply-adds made no difference (237 against 242 ms a frame, A/B in one
-process). Materialising the rasterizer's outputs before their consumers made it slower (263 ->
-304 ms). 20 frames/s is 50 ms a frame: about what the RGB rasterizer at its budget and the
-shading take between them. The route there is a budget sized per frame (the blocks a frame
-needs; this needs dynamic shapes, or a coarse-to-fine pass) and fewer passes over the pixels.
+Where the time goes (2 cores, batch 4, the shipped open model, 2026-12-22; from a
+`jax.profiler` trace of `render_scenes`, XLA's ops summed over both threads, so halve the
+thread times for the wall clock; the machine's noise is about 20%):
+- Before: 180-250 ms a frame. The largest op, a third of the RGB view, was the per-pixel normal
+  (`where(body, interpolated, room)`, [H, W, 3]): XLA fused the room's ray casting into it and
+  recomputed the casting for each of the three channels. The shading's pattern had the same
+  problem, and the lights' einsums and the norms ran as YNNPACK dots and reductions over the
+  pixels at a fraction of the multiply-adds' speed.
+- Now: 100 ms a frame (10 frames/s; 1.8x, an A/B in one process against the previous module).
+  `_room`'s per-pixel results and the two patterns are materialised once (`_materialise`; exact),
+  the lights are written out (`_lighting`; exact), and the batched render is compiled without
+  YNNPACK fusions (`_RENDER_CPU_OPTIONS`; the values move by float rounding, which flips 0.03% of
+  the pixels' material at near-ties such as the cover's edge on the mattress).
+- What is left is spread out: of 188 ms of thread time a frame, the largest ops are the 8-bit
+  sRGB conversion (the gamma's power, 8.6 ms), the room's casting (RGB 15 ms, depth 10 ms), the
+  rasterizers' block tests over their static budgets (RGB: 220,000 blocks of 4 x 4 pixels, of
+  which a frame uses 25,000-60,000; 5 ms for the divisions alone), the z-buffers' scatter-min (RGB
+  10 ms, 3.4 ns a candidate) and the winning faces' gathers. None is more than 5% of the frame.
+20 frames/s is 50 ms a frame: it needs every pass over the pixels halved, or a budget sized per
+frame (the blocks a frame needs; dynamic shapes, or a coarse-to-fine pass).
 """
 
 from __future__ import annotations
