@@ -22,6 +22,11 @@ millisecond. At the matmul peak the two would take 20 ms (12,800/s): against smp
 (the random model's vertices have up to 24 influences; smplx skins densely too). Forward +
 backward adds the blend's transpose (2.3 GFLOP) and two skinning passes (2 GFLOP): 7.6 GFLOP,
 45 ms at peak, against smplx's 860-1,100/s.
+A `jax.profiler` trace of forward at 256 (later that day) agrees: two ops take the time, the
+blend matmul (about 15 ms of wall time, YNNPACK's dot; XLA's Eigen dot is slower here, 20 ms
+alone) and the skinning loop (15-18 ms: 288 multiply-adds per vertex and example, at about 65
+GFLOP/s, a third of the two cores' FMA peak); concatenating the shape and pose directions each
+call costs another 1.2 ms. smplx took 80-140 ms in the day's runs.
 """
 
 from __future__ import annotations
