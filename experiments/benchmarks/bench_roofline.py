@@ -33,9 +33,7 @@ import json
 import os
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -119,20 +117,6 @@ def _peer(case: str):
     return run, float(fc.get_total_flops())
 
 
-def _alternate(fns: dict, reps: int) -> dict:
-    """Median seconds of each callable, the callables alternating repetition by repetition (after
-    a warm-up call each), so that the machine's drift falls on all alike."""
-    for f in fns.values():
-        f()
-    ts = {k: [] for k in fns}
-    for _ in range(reps):
-        for k, f in fns.items():
-            t0 = time.perf_counter()
-            f()
-            ts[k].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in ts.items()}
-
-
 def _peak_runs(n: int = 2048) -> dict:
     """`{name: (run, flops)}`: an n^3 float32 product in XLA (`patient_jax.xla.jit`) and, when it
     imports, in torch: the machine's matmul peak is the faster of the two."""
@@ -163,7 +147,9 @@ def run_case(case: str, reps: int, kernels: bool) -> dict:
         runs["peer"] = peer[0]
     peaks = _peak_runs()
     runs.update({f"peak_{k}": r for k, (r, _) in peaks.items()})
-    t = _alternate(runs, reps)
+    import bench_models
+
+    t = bench_models.alternate(runs, {}, reps)[0]  # all of them alternating, repetition by repetition
     peak = max(fl / t[f"peak_{k}"] for k, (_, fl) in peaks.items())
     res = dict(flops=flops, peak_flops=peak, peaks={k: fl / t[f"peak_{k}"] for k, (_, fl) in peaks.items()},
                ours_s=t["ours"], at_peak_s=flops / peak, ours_efficiency=flops / t["ours"] / peak,
