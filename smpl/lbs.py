@@ -278,6 +278,23 @@ def _prepare(model: BodyModel, betas, pose, transl):
 # Being a custom VJP, it supports reverse mode (grad, vjp, jacrev), not jvp.
 
 
+@jax.custom_vjp
+def _materialise(x: jax.Array) -> jax.Array:
+    """`x`, written out: the output of an integer reduction (a bitwise or with zero, exact),
+    which XLA's CPU backend neither fuses into its consumers nor hands to YNNPACK (whose
+    float reductions ran a sum with zero 100x slower). `jax.lax.optimization_barrier`
+    does not survive XLA's CPU pipeline: without this, the skinning loops recomputed their
+    inputs' producers (the blend's template add, the weights' transpose, the cotangent's
+    transpose) inside the loop, through strided reads. Its cotangent passes through unchanged."""
+    bits = jnp.dtype(f"uint{8 * jnp.dtype(x.dtype).itemsize}")
+    xi = jax.lax.bitcast_convert_type(x, bits)
+    xi = jax.lax.reduce(jnp.stack([xi, jnp.zeros_like(xi)]), bits.type(0), jax.lax.bitwise_or, (0,))
+    return jax.lax.bitcast_convert_type(xi, x.dtype)
+
+
+_materialise.defvjp(lambda x: (_materialise(x), None), lambda _, g: (g,))
+
+
 def _skin_primal(a: jax.Array, w: jax.Array, vp: jax.Array) -> jax.Array:
     x, y, z = vp[:, 0], vp[:, 1], vp[:, 2]
     acc = [None, None, None]
@@ -302,7 +319,7 @@ def _skin_bwd(res, g):
     a, w, vp = res
     J, _, n = a.shape
     V = w.shape[1]
-    gp = jax.lax.optimization_barrier(jnp.transpose(g, (0, 2, 1)))  # [n, 3, V]
+    gp = _materialise(jnp.transpose(g, (0, 2, 1)))  # [n, 3, V]
     # vertex cotangent: the blended rotation, transposed, applied to g.
     acc = [None, None, None]
     for j in range(J):
@@ -311,11 +328,16 @@ def _skin_bwd(res, g):
                            + a[j, 6 + d][:, None] * gp[:, 2])
             acc[d] = term if acc[d] is None else acc[d] + term
     d_vp = jnp.stack(acc, axis=1)
-    # outer products g_c * (vp_d, 1), in a's 12-entry order -> contractions over V.
-    x = jnp.stack([gp[:, c] * vp[:, d] for c in range(3) for d in range(3)]
-                  + [gp[:, c] for c in range(3)], axis=1).reshape(n * 12, V)
-    d_a = (w @ x.T).reshape(J, n, 12).transpose(0, 2, 1)
-    d_w = jnp.transpose(a, (0, 2, 1)).reshape(J, n * 12) @ x
+    # outer products g_c * (vp_d, 1), as one broadcast product [n, 3, 4, V] (written in one
+    # pass: a stack of the twelve slices ran as twelve passes and a copy), then contractions
+    # over V, [n 12, V] x [J, V] -> [n 12, J] (the product's faster orientation here).
+    vp1 = jnp.pad(vp, ((0, 0), (0, 1), (0, 0)), constant_values=1)  # [n, 4, V]
+    x = (gp[:, :, None, :] * vp1[:, None, :, :]).reshape(n * 12, V)
+    d_a = jax.lax.dot_general(x, w, (((1,), (1,)), ((), ()))).reshape(n, 3, 4, J)
+    # back to a's order: the rotation row-major (c, d), then the translation (c)
+    d_a = jnp.concatenate([d_a[:, :, :3].reshape(n, 9, J), d_a[:, :, 3]], axis=1).transpose(2, 1, 0)
+    a4 = jnp.concatenate([a[:, :9].reshape(J, 3, 3, n), a[:, 9:].reshape(J, 3, 1, n)], axis=2)
+    d_w = jnp.transpose(a4, (0, 3, 1, 2)).reshape(J, n * 12) @ x
     return d_a, d_w, d_vp
 
 
@@ -386,9 +408,9 @@ def forward(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLi
     a = jnp.concatenate([g_rot.reshape(9, J, n), t_skin], axis=0).transpose(1, 0, 2)  # [J, 12, n]
     # Materialise the skinning loop's inputs, so that XLA does not fold their
     # producers (a strided matmul output, the chain) into it.
-    v_posed, a = jax.lax.optimization_barrier((v_posed.reshape(n, 3, V), a))
+    v_posed, a = _materialise(v_posed.reshape(n, 3, V)), _materialise(a)
     # 6. linear blend skinning, weights [J, V] (materialised contiguously).
-    w = jax.lax.optimization_barrier(jnp.transpose(model.lbs_weights.astype(dtype)))
+    w = _materialise(jnp.transpose(model.lbs_weights.astype(dtype)))
     verts = _skin(a, w, v_posed)  # [n, V, 3]
 
     g_pos = jnp.transpose(g_pos, (2, 1, 0))  # [n, J, 3]

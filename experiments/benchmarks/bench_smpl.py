@@ -12,21 +12,30 @@ compare against the same joints with the kinematic chain as the `lax.scan` over 
 it replaced (`smpl.lbs.scan_chain`). Each figure is the median over the repetitions.
 Results also go to --out as JSON.
 
-Where the time goes (2 cores, forward at 256, the random SMPL-sized model, measured on
-2026-12-22): 35 ms a batch (7,300/s). The shape and pose blend is one [256, 217] x
-[217, 20670] matmul, 2.3 GFLOP: 17 ms alone (135 GFLOP/s; the machine's matmul peak,
-measured at 2048^3, is 169 GFLOP/s). The skinning (24 joints x 12 multiply-adds per vertex,
-1 GFLOP of elementwise work) and the rest take the other 18 ms; the chain under a
-millisecond. At the matmul peak the two would take 20 ms (12,800/s): against smplx's
-2,200-3,100/s in the same runs, 4x is at or beyond the roofline with dense skinning weights
-(the random model's vertices have up to 24 influences; smplx skins densely too). Forward +
-backward adds the blend's transpose (2.3 GFLOP) and two skinning passes (2 GFLOP): 7.6 GFLOP,
-45 ms at peak, against smplx's 860-1,100/s.
-A `jax.profiler` trace of forward at 256 (later that day) agrees: two ops take the time, the
-blend matmul (about 15 ms of wall time, YNNPACK's dot; XLA's Eigen dot is slower here, 20 ms
-alone) and the skinning loop (15-18 ms: 288 multiply-adds per vertex and example, at about 65
-GFLOP/s, a third of the two cores' FMA peak); concatenating the shape and pose directions each
-call costs another 1.2 ms. smplx took 80-140 ms in the day's runs.
+Where the time goes (2 cores, batch 256, the random SMPL-sized model, 2026-12-22).
+Forward: 28-38 ms a batch. The shape and pose blend is one [256, 217] x [217, 20670] matmul,
+2.3 GFLOP: 15-17 ms (YNNPACK's dot, 135-150 GFLOP/s; the machine's matmul peak, measured at
+2048^3, is 169 GFLOP/s; XLA's Eigen dot is slower here). The skinning loop takes 10-12 ms (24
+joints x 12 multiply-adds per vertex and example, 1 GFLOP of elementwise work, at about a
+third of the two cores' FMA peak); concatenating the shape and pose directions each call
+3.5 ms (two products instead, one per set of directions, measured the same); writing the
+blend out 1 ms; the chain under a millisecond. At both peaks the blend and the skinning would
+take about 20 ms: against smplx's 2,200-3,100/s (80-115 ms) in the same runs, 4x is at or
+beyond the roofline with dense skinning weights (the random model's vertices have up to 24
+influences; smplx skins densely too).
+Forward + backward adds the blend's transpose (2.3 GFLOP), the vertex cotangent's skinning
+pass and the two contractions over the vertices for the transforms' cotangent (the outer
+products g (x) (v, 1), [256 x 12, 6890], written once, then a [3072, 6890] x [24, 6890]
+product, 1 GFLOP): 7.6 GFLOP, 45 ms at peak; it runs in 64-90 ms against smplx's
+860-1,150/s.
+Two fixes found with a `jax.profiler` trace (forward 1.25x faster and forward + backward
+1.4x, A/B in one process against the previous module): `jax.lax.optimization_barrier` does
+not survive XLA's CPU pipeline, so the skinning loops recomputed their inputs' producers (the
+template's add, the weights' transpose, the cotangent's transpose) inside the loop, 2x slower
+(`smpl.lbs._materialise` now writes them out: an exact integer reduction, which neither
+fuses into its consumer nor goes to YNNPACK, whose float sum with zero took 123 ms against 1
+ms for the blend's [256, 3, 6890]); and the outer products were a stack of twelve slices, run
+as twelve passes and a copy (25 ms; now one broadcast product, 6 ms).
 """
 
 from __future__ import annotations
