@@ -51,6 +51,7 @@ import smpl
 from data_synth import render, slp_layout
 from data_synth.poses import sample_pose
 from data_synth.rng import Draws
+from smpl.ops import materialise
 from smpl.rotations import axis_angle_to_matrix
 
 __all__ = ["COVERS", "COVERAGE", "MATERIALS", "surface_labels", "LAB_CONFIGS", "RIG_KEYS", "SceneConfig", "lab_config", "bed_of", "sample_subject", "sample_scene", "sample_scenes",
@@ -320,16 +321,24 @@ def _grids(cfg: SceneConfig) -> _Grids:
     return _Grids(px, pz, cx, cz, _grid(px, pz), _grid(cx, cz))
 
 
+def _face_joints(model: smpl.BodyModel):
+    """[F] each face's dominant joint (its first vertex's largest skinning weight). In numpy when
+    the weights are concrete (a model closed over by a jit): XLA's constant folding took 10 s to
+    evaluate the argmax."""
+    if isinstance(model.lbs_weights, jax.core.Tracer):
+        return jnp.argmax(model.lbs_weights, axis=1)[np.asarray(model.faces)[:, 0]]
+    return np.argmax(np.asarray(model.lbs_weights), axis=1)[np.asarray(model.faces)[:, 0]]
+
+
 def body_materials(model: smpl.BodyModel) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Static per-face materials of a body from its rest pose and skinning weights:
     `(material [F], forearm [F] bool, face_mask_region [F] bool)`; hair on top and
     back of the head, gown over the torso and upper arms, pants on the legs, skin
     elsewhere (forearms skin or gown: the subject's sleeves)."""
-    w = jnp.asarray(model.lbs_weights)
     v = jnp.asarray(model.v_template)
     j = smpl.rest_joints(model, jnp.zeros((model.num_betas,)))
     f = np.asarray(model.faces)
-    fd = jnp.argmax(w, 1)[f[:, 0]]
+    fd = _face_joints(model)
     gown = [_J[n] for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "L_Collar", "R_Collar", "L_Shoulder",
                             "R_Shoulder")]
     pants = [_J[n] for n in ("L_Hip", "R_Hip", "L_Knee", "R_Knee")]
@@ -677,7 +686,7 @@ def _room(origin, dirs, bed: dict):
     sign_n = jnp.where(none, 1.0, sign_n)
     mat = jnp.where(none, 0, mat)
     # per pixel, computed once: a [H, W, 3] consumer otherwise recomputes the casting per channel
-    best, axis_n, sign_n, mat = (_materialise(x) for x in (best, axis_n, sign_n, mat))
+    best, axis_n, sign_n, mat = (materialise(x) for x in (best, axis_n, sign_n, mat))
     normal = jnp.stack([jnp.where(axis_n == a, sign_n, 0.0) for a in range(3)], -1)
     return best, normal, mat
 
@@ -735,7 +744,7 @@ def _albedo(v, scene, cover):
     """Linear RGB albedo [H, W, 3] from per-pixel material and table-frame position."""
     p, mat = v["points"], v["material"]
     c = jnp.clip(cover - 1, 0, 1)
-    pattern = _materialise(_pattern(p, scene["pattern"][c], scene["pattern_period"][c], scene["pattern_angle"][c]))
+    pattern = materialise(_pattern(p, scene["pattern"][c], scene["pattern_period"][c], scene["pattern_angle"][c]))
     ca = jnp.where(c == 0, scene["sheet_a"], scene["blanket_a"])
     cb = jnp.where(c == 0, scene["sheet_b"], scene["blanket_b"])
     palette = jnp.stack([jnp.zeros(3), scene["floor"], scene["wall"], scene["frame"], scene["mattress"],
@@ -745,7 +754,7 @@ def _albedo(v, scene, cover):
     is_cover = (mat == _M["cover"])[..., None]
     out = jnp.where(is_cover, ca + pattern[..., None] * (cb - ca), out)
     # the clothing's pattern: the gown's and the pants' colour darkened along it
-    cloth = _materialise(_pattern(p, scene["cloth_pattern"], scene["cloth_period"], scene["cloth_angle"]))
+    cloth = materialise(_pattern(p, scene["cloth_pattern"], scene["cloth_period"], scene["cloth_angle"]))
     is_cloth = ((mat == _M["gown"]) | (mat == _M["pants"]))[..., None]
     out = jnp.where(is_cloth, out * (1.0 - 0.45 * cloth[..., None]), out)
     is_body = jnp.isin(mat, jnp.asarray(_BODY_MATERIALS))[..., None]
@@ -787,7 +796,8 @@ def _allowed_faces(model: smpl.BodyModel) -> jax.Array:
                 "L_Shoulder", "L_Elbow", "L_Wrist", "Neck", "Head"]
     parents = model.parents
     children = {j: [c for c in range(len(parents)) if parents[c] == j] for j in range(len(parents))}
-    dom = jnp.argmax(jnp.asarray(model.lbs_weights), 1)[np.asarray(model.faces)[:, 0]]
+    xp = jnp if isinstance(model.lbs_weights, jax.core.Tracer) else np
+    dom = _face_joints(model)
     rows = []
     for name in kp_joint:
         j = _J[name]
@@ -800,8 +810,8 @@ def _allowed_faces(model: smpl.BodyModel) -> jax.Array:
             allowed |= {_J["Spine3"], _J["Spine2"]}
         if name in ("R_Wrist", "L_Wrist"):
             allowed |= set(children[children[j][0]]) if children[j] else set()
-        rows.append(jnp.isin(dom, jnp.array(sorted(a for a in allowed if a >= 0))))
-    return jnp.stack(rows)
+        rows.append(xp.isin(dom, np.array(sorted(a for a in allowed if a >= 0))))
+    return jnp.asarray(xp.stack(rows))
 
 
 def _sensor(key, depth, cos_view, scene, cfg: SceneConfig):
@@ -809,7 +819,7 @@ def _sensor(key, depth, cos_view, scene, cfg: SceneConfig):
     at discontinuities missing or flying pixels (between the near and the far surface), missing
     pixels at grazing angles and random dropouts. depth [H, W] metres -> uint16 mm."""
     k1, k2, k3, k4, k5, k6 = jax.random.split(key, 6)
-    depth = _materialise(depth)  # read by the four shifted neighbours below: computed once
+    depth = materialise(depth)  # read by the four shifted neighbours below: computed once
     z = depth + jax.random.normal(k1, depth.shape) * scene["depth_noise"] * depth ** 2
     p = jnp.pad(depth, 1, mode="edge")
     H, W = depth.shape
@@ -833,21 +843,12 @@ def _sensor(key, depth, cos_view, scene, cfg: SceneConfig):
     return jnp.where(drop | (depth <= 0), 0, mm).astype(jnp.uint16)
 
 
-def _materialise(x: jax.Array) -> jax.Array:
-    """`x`, as the output of a reduction (an exact `x + 0`), which XLA does not fuse into its
-    consumers: a sum of shifted slices of `x` (the blur's taps) otherwise recomputes everything
-    that produced `x` once per tap. (`jax.lax.optimization_barrier` does not survive XLA's CPU
-    pipeline; a depthwise convolution as the blur ran 30x slower.) A frame rendered 2.1x
-    faster with it."""
-    return jnp.sum(jnp.stack([x, jnp.zeros_like(x)]), axis=0)
-
-
 def _blur(img, sigma, radius=4):
     """Separable Gaussian blur of `img [H, W, C]` (sigma px; ~0: unchanged)."""
     d = jnp.arange(-radius, radius + 1, dtype=img.dtype)
     k = jnp.exp(-0.5 * (d / jnp.maximum(sigma, 1e-3)) ** 2)
     k = k / k.sum()
-    img = _materialise(img)  # the shading above is computed once, not once for each tap
+    img = materialise(img)  # the shading above is computed once, not once for each tap
     for axis in (0, 1):
         pad = [(radius, radius) if a == axis else (0, 0) for a in range(3)]
         p = jnp.pad(img, pad, mode="edge")

@@ -21,6 +21,7 @@ import numpy as np
 from jax.typing import ArrayLike
 
 from smpl.model import BodyModel
+from smpl.ops import materialise
 from smpl.rotations import rodrigues, axis_angle_to_matrix
 
 __all__ = ["Output", "forward", "joints", "joints_and_keypoints", "keypoint_names", "keypoints", "pose_to_matrices", "rest_joints"]
@@ -278,23 +279,6 @@ def _prepare(model: BodyModel, betas, pose, transl):
 # Being a custom VJP, it supports reverse mode (grad, vjp, jacrev), not jvp.
 
 
-@jax.custom_vjp
-def _materialise(x: jax.Array) -> jax.Array:
-    """`x`, written out: the output of an integer reduction (a bitwise or with zero, exact),
-    which XLA's CPU backend neither fuses into its consumers nor hands to YNNPACK (whose
-    float reductions ran a sum with zero 100x slower). `jax.lax.optimization_barrier`
-    does not survive XLA's CPU pipeline: without this, the skinning loops recomputed their
-    inputs' producers (the blend's template add, the weights' transpose, the cotangent's
-    transpose) inside the loop, through strided reads. Its cotangent passes through unchanged."""
-    bits = jnp.dtype(f"uint{8 * jnp.dtype(x.dtype).itemsize}")
-    xi = jax.lax.bitcast_convert_type(x, bits)
-    xi = jax.lax.reduce(jnp.stack([xi, jnp.zeros_like(xi)]), bits.type(0), jax.lax.bitwise_or, (0,))
-    return jax.lax.bitcast_convert_type(xi, x.dtype)
-
-
-_materialise.defvjp(lambda x: (_materialise(x), None), lambda _, g: (g,))
-
-
 def _skin_primal(a: jax.Array, w: jax.Array, vp: jax.Array) -> jax.Array:
     x, y, z = vp[:, 0], vp[:, 1], vp[:, 2]
     acc = [None, None, None]
@@ -319,7 +303,7 @@ def _skin_bwd(res, g):
     a, w, vp = res
     J, _, n = a.shape
     V = w.shape[1]
-    gp = _materialise(jnp.transpose(g, (0, 2, 1)))  # [n, 3, V]
+    gp = materialise(jnp.transpose(g, (0, 2, 1)))  # [n, 3, V]
     # vertex cotangent: the blended rotation, transposed, applied to g.
     acc = [None, None, None]
     for j in range(J):
@@ -408,9 +392,11 @@ def forward(model: BodyModel, betas: ArrayLike, pose: ArrayLike, transl: ArrayLi
     a = jnp.concatenate([g_rot.reshape(9, J, n), t_skin], axis=0).transpose(1, 0, 2)  # [J, 12, n]
     # Materialise the skinning loop's inputs, so that XLA does not fold their
     # producers (a strided matmul output, the chain) into it.
-    v_posed, a = _materialise(v_posed.reshape(n, 3, V)), _materialise(a)
-    # 6. linear blend skinning, weights [J, V] (materialised contiguously).
-    w = _materialise(jnp.transpose(model.lbs_weights.astype(dtype)))
+    v_posed, a = materialise(v_posed.reshape(n, 3, V)), materialise(a)
+    # 6. linear blend skinning, weights [J, V], written out contiguously: as a product with the
+    # identity (exact), since `materialise` of a constant (a model closed over by a jit) took
+    # XLA's constant folding a second, the product 0.2 s.
+    w = jnp.eye(J, dtype=dtype) @ jnp.transpose(model.lbs_weights.astype(dtype))
     verts = _skin(a, w, v_posed)  # [n, V, 3]
 
     g_pos = jnp.transpose(g_pos, (2, 1, 0))  # [n, J, 3]

@@ -582,10 +582,12 @@ def test_sensor_noise_grows_with_distance_and_flying_pixels_lie_between_surfaces
 
 
 def test_blur_and_its_materialised_input_against_numpy():
+    from smpl.ops import materialise
+
     rng = np.random.default_rng(6)
     img = rng.random((12, 17, 3)).astype(np.float32)
     x = jnp.asarray(img).at[0, 0, 0].set(-0.0)
-    np.testing.assert_array_equal(np.asarray(S._materialise(x)), np.asarray(x))
+    np.testing.assert_array_equal(np.asarray(materialise(x)), np.asarray(x))
     sigma, r = 1.3, 4
     k = np.exp(-0.5 * (np.arange(-r, r + 1) / sigma) ** 2)
     k /= k.sum()
@@ -593,3 +595,16 @@ def test_blur_and_its_materialised_input_against_numpy():
     rows = sum(k[i] * p[i:i + 12] for i in range(2 * r + 1))
     want = sum(k[i] * rows[:, i:i + 17] for i in range(2 * r + 1))
     np.testing.assert_allclose(np.asarray(jax.jit(S._blur)(jnp.asarray(img), sigma)), want, atol=1e-5)
+
+
+def test_face_labels_from_a_traced_and_a_constant_model_agree(model):
+    # a constant model (closed over by a jit) takes the numpy path, an argument the jnp one
+    mats = S.body_materials(model)
+    allowed = S._allowed_faces(model)
+    traced = jax.jit(lambda m: (S.body_materials(m), S._allowed_faces(m)))(model)
+    for a, b in zip(jax.tree.leaves((mats, allowed)), jax.tree.leaves(traced)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # the dominant joint against numpy's argmax of each face's first vertex
+    want = np.argmax(np.asarray(model.lbs_weights), 1)[np.asarray(model.faces)[:, 0]]
+    gown = np.isin(want, [S._J[n] for n in ("Pelvis", "Spine1", "Spine2", "Spine3")])
+    assert np.all(np.asarray(mats[0])[gown] == S._M["gown"])

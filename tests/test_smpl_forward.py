@@ -291,17 +291,17 @@ def test_kinematic_chain_levels(parents, rng):
 
 
 def test_materialise_is_exact_and_passes_its_cotangent_through():
-    from smpl.lbs import _materialise
+    from smpl.ops import materialise
 
     special = np.array([np.nan, np.inf, -np.inf, -0.0, 0.0, 1e-45, -3.4e38, 1.5], np.float32)
     x = np.concatenate([special, np.random.default_rng(0).normal(size=56).astype(np.float32)]).reshape(8, 8)
     for dt in (np.float32, np.float16):
         with np.errstate(over="ignore"):  # -3.4e38 becomes -inf in float16
             xd = x.astype(dt)
-        y = np.asarray(jax.jit(_materialise)(xd))
+        y = np.asarray(jax.jit(materialise)(xd))
         assert y.dtype == dt
         # the same bits: a NaN stays that NaN, -0.0 stays negative
         np.testing.assert_array_equal(y.view(np.uint8), xd.view(np.uint8))
     g = np.random.default_rng(1).normal(size=(8, 8)).astype(np.float32)
-    _, vjp = jax.vjp(_materialise, np.nan_to_num(x))
+    _, vjp = jax.vjp(materialise, np.nan_to_num(x))
     np.testing.assert_array_equal(np.asarray(vjp(g)[0]), g)

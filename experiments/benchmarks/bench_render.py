@@ -27,6 +27,12 @@ thread times for the wall clock; the machine's noise is about 20%):
   rasterizers' block tests over their static budgets (RGB: 220,000 blocks of 4 x 4 pixels, of
   which a frame uses 25,000-60,000; 5 ms for the divisions alone), the z-buffers' scatter-min (RGB
   10 ms, 3.4 ns a candidate) and the winning faces' gathers. None is more than 5% of the frame.
+- One frame at a time (`jax.jit(render_scene)`, XLA's default options): 186 -> 131 ms a frame
+  (1.4x, A/B in one process, equal bits) once `materialise` became an integer reduction
+  (`smpl.ops`): the float sum it was went to YNNPACK, which the batched render's options turn
+  off but a plain `jax.jit` does not. A model closed over by that jit compiled in 24 s, 15 of
+  them XLA's constant folding of two argmaxes over the skinning weights; they now run in numpy
+  on a concrete model (9 s).
 20 frames/s is 50 ms a frame: it needs every pass over the pixels halved, or a budget sized per
 frame (the blocks a frame needs; dynamic shapes, or a coarse-to-fine pass).
 """
