@@ -13,7 +13,7 @@ import smpl
 from data_synth import render
 from data_synth import scene as S
 from data_synth.slp import write_slp
-from patient_jax.datasets import DepthFolder, SLPDataset, apply_homography
+from patient_jax.datasets import DepthFolder, SLPDataset
 
 CFG = S.SceneConfig()  # the randomised training domain
 DANA = S.lab_config("danaLab")  # a fixed lab: its sensor adds no flying pixels
