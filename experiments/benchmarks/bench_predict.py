@@ -13,12 +13,15 @@ Cases (float32, full 512 x 424 SLP frames, medians over --reps after a warm-up c
 Both include everything `predict` does: finding the patient, the crops, decoding, the
 regressor's heatmaps, SMPL and the placement.
 
-PyTorch (in a subprocess of `--torch-python`, default this interpreter, where torch and
-timm import; skipped otherwise): timm `hrnet_w32` (stem + four stages) twice at 256 x 256
-plus timm `resnet18(in_chans=14)` at 64 x 64, channels_last, `no_grad`, as many threads
-as cores: only the networks, no pre- or post-processing; run before and after ours, and the
-mean of the two taken. The ratio printed is our `predict` time / that sum (<= 1.0: predict is
-no slower than the PyTorch networks alone).
+PyTorch: timm `hrnet_w32` (stem + four stages) twice (two models) at 256 x 256 plus timm
+`resnet18(in_chans=14)` at 64 x 64, channels_last, `no_grad`, as many threads as cores: only the
+networks, no pre- or post-processing. They run in this process, alternating with ours repetition
+by repetition (`bench_models.alternate`), so that the machine's drift over minutes falls on both
+alike. (`--torch-python` runs them in a subprocess of another Python instead, before and after
+ours, and takes the mean of the two: on this machine, whose speed moves by up to 30% within
+minutes, that measured the batch-1 ratio at 0.86-0.99x where the alternating runs gave
+0.63-0.77x.) The ratio printed is our `predict` time / that sum (<= 1.0: predict is no slower
+than the PyTorch networks alone).
 Results go to --out/results.json.
 
 `--profile` also times the paper config's steps one at a time
@@ -42,6 +45,10 @@ from __future__ import annotations
 import argparse
 import json
 import os
+
+# torch's OpenMP workers otherwise spin after each call, stealing the cores from XLA's threads
+# in the repetition that follows (the two alternate).
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 import statistics
 import subprocess
 import sys
@@ -59,7 +66,8 @@ def median_time(fn, reps: int) -> float:
     return statistics.median(ts)
 
 
-def torch_sum(reps: int) -> dict:
+def torch_peers() -> tuple[dict, dict]:
+    """The PyTorch networks: (versions, {f"sum_b{b}": a callable that runs the three once})."""
     import timm
     import torch
 
@@ -73,15 +81,23 @@ def torch_sum(reps: int) -> dict:
         x = m.act2(m.bn2(m.conv2(x)))
         return m.stages(x)
 
-    out = {"torch": torch.__version__, "timm": timm.__version__, "threads": torch.get_num_threads()}
-    with torch.no_grad():
-        for b in (1, 8):
-            x = torch.rand(b, 3, 256, 256).to(memory_format=cl)
-            h = torch.rand(b, 14, 64, 64).to(memory_format=cl)
-            out[f"sum_b{b}"] = median_time(lambda: (backbone(hr[0], x), backbone(hr[1], x), rn(h)), reps)
-            out[f"hrnet_w32_b{b}"] = median_time(lambda: backbone(hr[0], x), reps)
-            out[f"resnet18_b{b}"] = median_time(lambda: rn(h), reps)
-    return out
+    def peer(b):
+        x = torch.rand(b, 3, 256, 256).to(memory_format=cl)
+        h = torch.rand(b, 14, 64, 64).to(memory_format=cl)
+
+        def run():
+            with torch.no_grad():
+                backbone(hr[0], x), backbone(hr[1], x), rn(h)
+        return run
+
+    info = {"torch": torch.__version__, "timm": timm.__version__, "threads": torch.get_num_threads()}
+    return info, {f"sum_b{b}": peer(b) for b in (1, 8)}
+
+
+def torch_sum(reps: int) -> dict:
+    """The peers timed alone (`--torch-python`'s subprocess): medians over `reps`."""
+    info, peers = torch_peers()
+    return {**info, **{k: median_time(fn, reps) for k, fn in peers.items()}}
 
 
 def frames(batch: int):
@@ -170,12 +186,13 @@ def stage_profile(params, batch: int, reps: int) -> dict:
     return out
 
 
-def jax_cases(reps: int, which=CASES, profile: bool = False) -> dict:
+def jax_cases(which=CASES) -> tuple[dict, dict, dict]:
+    """Our cases after their compile: ({f"{name}_b{b}": a callable that runs predict once},
+    {the same keys + "_compile_s": the first call's seconds}, {name: its params})."""
     import jax
 
-    from patient_jax import infer as I  # after the peers' subprocess is started
+    from patient_jax import infer as I
 
-    out = {}
     shipped = I.load_pretrained() if I.PRETRAINED["synthetic-small"].is_file() else None
     cases = []
     if shipped is not None:
@@ -187,37 +204,27 @@ def jax_cases(reps: int, which=CASES, profile: bool = False) -> dict:
     cases.append(("paper_2pass", I.PredictParams(rgb=p1.rgb, depth=p1.depth, fusion=p1.fusion, regressor=p1.regressor,
                                                  body=p1.body, config=I.PredictConfig(
                                                      **{**paper.__dict__, "passes": 2}))))
-    if "serving" in which:
-        out.update(serving_case(reps))
-    for name, params in cases:
+    fns, info, params = {}, {}, {}
+    for name, prm in cases:
         if name not in which:
             continue
+        params[name] = prm
         for b in (1, 8):
             x = frames(b)
+            fn = (lambda prm=prm, x=x: jax.block_until_ready(I.predict(prm, x)))
             t0 = time.perf_counter()
-            jax.block_until_ready(I.predict(params, x))
-            compile_s = time.perf_counter() - t0
-            t = median_time(lambda: jax.block_until_ready(I.predict(params, x)), reps)
-            out[f"{name}_b{b}"] = t
-            out[f"{name}_b{b}_compile_s"] = compile_s
-            print(f"[jax] predict {name} batch {b}: {t * 1e3:.1f} ms ({t * 1e3 / b:.1f} ms a frame; first call "
-                  f"{compile_s:.1f} s)", flush=True)
-            if profile and name == "paper":
-                stages = stage_profile(params, b, reps)
-                out[f"{name}_b{b}_stages"] = stages
-                total = sum(stages.values())
-                print(f"    its steps one at a time (predict_stages), batch {b}:", flush=True)
-                for k, v in stages.items():
-                    print(f"      {k:16s} {v * 1e3:8.1f} ms  {100 * v / total:5.1f}%", flush=True)
-                print(f"      {'sum':16s} {total * 1e3:8.1f} ms  (predict, one computation: {t * 1e3:.1f} ms)",
-                      flush=True)
-    return out
+            fn()
+            info[f"{name}_b{b}_compile_s"] = time.perf_counter() - t0
+            fns[f"{name}_b{b}"] = fn
+    return fns, info, params
 
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--reps", type=int, default=10)
-    p.add_argument("--torch-python", default=sys.executable, help="a Python with torch and timm")
+    p.add_argument("--torch-python", default=None,
+                   help="time the peers in a subprocess of this Python (with torch and timm), before and after "
+                        "ours, instead of alternating with ours in this process")
     p.add_argument("--skip-torch", action="store_true")
     p.add_argument("--torch-only", action="store_true", help=argparse.SUPPRESS)
     p.add_argument("--cases", default=",".join(CASES), help=f"comma-separated, of {', '.join(CASES)}")
@@ -236,43 +243,83 @@ def main(argv=None) -> int:
         return 0
     import jax
 
+    sys.path.insert(0, str(Path(__file__).parent))
+    from bench_models import alternate
+
     res: dict = {"jax": jax.__version__, "cores": os.cpu_count(), "reps": args.reps}
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores", flush=True)
-    t = None
 
     def torch_run(when: str):
         r = subprocess.run([args.torch_python, __file__, "--torch-only", "--reps", str(args.reps)],
                            capture_output=True, text=True)
         if r.returncode:
-            print(f"PyTorch reference skipped ({args.torch_python}: {r.stderr.strip().splitlines()[-1:]}); "
-                  f"install torch and timm, or pass --torch-python", flush=True)
+            print(f"PyTorch reference skipped ({args.torch_python}: {r.stderr.strip().splitlines()[-1:]})", flush=True)
             return None
         t = json.loads(r.stdout.strip().splitlines()[-1])
         print(f"[torch {t['torch']}, timm {t['timm']}, {t['threads']} threads, {when}] 2 x hrnet_w32 + resnet18: "
               f"batch 1 {t['sum_b1'] * 1e3:.1f} ms, batch 8 {t['sum_b8'] * 1e3:.1f} ms", flush=True)
         return t
 
-    # The peers run in their own process (never beside ours), before and after ours: the
-    # ratio takes the mean of the two, so that the machine's drift over the minutes between
-    # falls on both alike.
-    before = None if args.skip_torch else torch_run("before ours")
-    res["jax_predict"] = ours = jax_cases(args.reps, which, args.profile)
-    after = None if before is None else torch_run("after ours")
-    if before is not None and after is not None:
-        t = {**before, **{k: (before[k] + after[k]) / 2 for k in before if k.startswith(("sum_", "hrnet_", "resnet"))}}
-        t["before"], t["after"] = before, after
+    # the peers: in this process (alternating with ours), or in another Python's subprocess
+    peers, t, before = {}, None, None
+    if not args.skip_torch and args.torch_python is None:
+        try:
+            info, peers = torch_peers()
+        except ImportError as e:
+            print(f"PyTorch reference skipped ({e}); install torch and timm, or pass --torch-python", flush=True)
+    elif not args.skip_torch:
+        before = torch_run("before ours")
+    if "serving" in which:
+        res.update(serving_case(args.reps))
+    fns, compile_s, params = jax_cases(which)
+    # each of our cases alternates with the peer of its batch size (timed again for each case)
+    peer_of = {k: peers[f"sum_b{k.rsplit('_b', 1)[1]}"] for k in fns} if peers else {}
+    ours_t, peer_t = alternate(fns, peer_of, args.reps)
+    res["jax_predict"] = ours = {**ours_t, **compile_s}
+    for k, v in ours_t.items():
+        b = int(k.rsplit("_b", 1)[1])
+        print(f"[jax] predict {k.rsplit('_b', 1)[0]} batch {b}: {v * 1e3:.1f} ms ({v * 1e3 / b:.1f} ms a frame; first "
+              f"call {compile_s[k + '_compile_s']:.1f} s)", flush=True)
+    if peers:
+        t = {**info, "alternating": True, "per_case": peer_t,
+             # the paper config's alternating peer times are the reference of each batch size
+             **{f"sum_b{b}": peer_t[f"paper_b{b}"] for b in (1, 8) if f"paper_b{b}" in peer_t}}
+        for b in (1, 8):
+            if f"sum_b{b}" not in t:
+                alt = [v for k, v in peer_t.items() if k.endswith(f"_b{b}")]
+                if alt:
+                    t[f"sum_b{b}"] = statistics.median(alt)
+        print(f"[torch {t['torch']}, timm {t['timm']}, {t['threads']} threads, alternating with ours] "
+              f"2 x hrnet_w32 + resnet18: " + ", ".join(f"batch {b} {t[f'sum_b{b}'] * 1e3:.1f} ms"
+                                                         for b in (1, 8) if f"sum_b{b}" in t), flush=True)
         res["pytorch"] = t
+    elif before is not None:
+        after = torch_run("after ours")
+        if after is not None:
+            t = {**before, **{k: (before[k] + after[k]) / 2 for k in before if k.startswith("sum_")}}
+            t["before"], t["after"], t["alternating"] = before, after, False
+            res["pytorch"] = t
+    if args.profile and "paper" in params:
+        for b in (1, 8):
+            stages = stage_profile(params["paper"], b, args.reps)
+            ours[f"paper_b{b}_stages"] = stages
+            total = sum(stages.values())
+            print(f"    the paper config's steps one at a time (predict_stages), batch {b}:", flush=True)
+            for k, v in stages.items():
+                print(f"      {k:16s} {v * 1e3:8.1f} ms  {100 * v / total:5.1f}%", flush=True)
+            print(f"      {'sum':16s} {total * 1e3:8.1f} ms  (predict, one computation: "
+                  f"{ours['paper_b' + str(b)] * 1e3:.1f} ms)", flush=True)
     if t is not None:
         res["ratios"] = {}
         print(f"{'case':40s} {'predict ms':>10s} {'torch ms':>9s} {'ratio':>6s}")
         for name in ("paper", "paper_2pass", "shipped"):
             for b in (1, 8):
                 k = f"{name}_b{b}"
-                if k in ours:
-                    ratio = ours[k] / t[f"sum_b{b}"]
+                ref = peer_t.get(k) if peers else t.get(f"sum_b{b}")
+                if k in ours and ref:
+                    ratio = ours[k] / ref
                     res["ratios"][k] = ratio
-                    print(f"{name + ' config, batch ' + str(b):40s} {ours[k] * 1e3:10.1f} "
-                          f"{t[f'sum_b{b}'] * 1e3:9.1f} {ratio:6.2f}")
+                    print(f"{name + ' config, batch ' + str(b):40s} {ours[k] * 1e3:10.1f} {ref * 1e3:9.1f} {ratio:6.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "results.json").write_text(json.dumps(res, indent=2))

@@ -87,27 +87,18 @@ def _peer(case: str):
     not what bounds it)."""
     if case.startswith("smpl_"):
         return None
-    try:
-        import timm
-        import torch
-    except ImportError:
+    import importlib.util
+
+    if importlib.util.find_spec("torch") is None or importlib.util.find_spec("timm") is None:
         return None
     import bench_models
 
-    _, peer = bench_models.torch_cases()
     if case.startswith("predict_b"):  # bench_predict's peer: the two detectors and the regressor
-        b = int(case[len("predict_b"):])
-        rn = timm.create_model("resnet18", pretrained=False, in_chans=14, num_classes=0).eval().to(
-            memory_format=torch.channels_last)
-        h = torch.rand(b, 14, 64, 64).to(memory_format=torch.channels_last)
-        hr = peer[f"hrnet_w32_b{b}"]
+        import bench_predict
 
-        def run():
-            hr()
-            hr()
-            with torch.no_grad():
-                rn(h)
+        run = bench_predict.torch_peers()[1][f"sum_b{case[len('predict_b'):]}"]
     else:
+        _, peer = bench_models.torch_cases()
         run = peer["regressor_step_b64" if case == "regressor_b64" else f"hrnet_w32_b{case[len('hrnet_b'):]}"]
     from torch.utils.flop_counter import FlopCounterMode
 
