@@ -169,9 +169,10 @@ def kinematic_chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array)
     the level above in one batched step, so the graph holds one step per level of the tree
     below the root (8 for SMPL) instead of one per joint (23), and no op reads or writes the whole chain per
     joint (as the steps of a `lax.scan` over the joints, `scan_chain`, do): 5-7x faster than
-    the scan on 2 CPU cores. Its gradient is the scan's (a custom VJP that runs `scan_chain`'s
-    backward pass), which compiles in a fraction of the time of the levels' autodiff. Being a
-    custom VJP, it supports reverse mode (grad, vjp, jacrev), not jvp.
+    the scan on 2 CPU cores. Differentiated, it is the scan (a custom VJP whose forward rule
+    runs `scan_chain` under `jax.vjp`): its gradient compiles as fast as the scan's, in a
+    fraction of the time of the levels' autodiff. Being a custom VJP, it supports reverse mode
+    (grad, vjp, jacrev), not jvp.
 
     `joints` (the joints-only path of data generation) uses it. `forward` and
     `joints_and_keypoints` keep `scan_chain`: there the chain is a small part of the run time,
@@ -182,13 +183,15 @@ def kinematic_chain(parents: tuple[int, ...], rot: jax.Array, j_rest: jax.Array)
 
 
 def _chain_fwd(parents, rot, j_rest):
-    return _chain_levels_fwd(parents, rot, j_rest), (rot, j_rest)
+    # Differentiated, the chain is the scan's, forward and backward: its compile is a small
+    # fraction of the level-by-level chain's autodiff (or of a hand-written level-by-level
+    # backward pass), and it runs as fast. The scan's primal outputs are the results (equal to
+    # the levels' to float rounding), its VJP, a pytree of residuals, the residual.
+    return jax.vjp(lambda r, j: scan_chain(parents, r, j), rot, j_rest)
 
 
-def _chain_bwd(parents, saved, g):
-    # The scan's gradient: its compile is a small fraction of the level-by-level chain's
-    # autodiff (or of a hand-written level-by-level backward pass), and it runs as fast.
-    return jax.vjp(lambda r, j: scan_chain(parents, r, j), *saved)[1](g)
+def _chain_bwd(parents, vjp, g):
+    return vjp(g)
 
 
 kinematic_chain.defvjp(_chain_fwd, _chain_bwd)

@@ -284,8 +284,9 @@ def test_kinematic_chain_levels(parents, rng):
     def loss(chain):
         return lambda r, j: sum(jnp.sum(x * wi) for x, wi in zip(chain(parents, r, j), w))
 
-    got = jax.grad(loss(lbs.kinematic_chain), (0, 1))(jnp.asarray(rot), jnp.asarray(j_rest))
-    want = jax.grad(loss(_unrolled_chain), (0, 1))(jnp.asarray(rot), jnp.asarray(j_rest))
+    val, got = jax.value_and_grad(loss(lbs.kinematic_chain), (0, 1))(jnp.asarray(rot), jnp.asarray(j_rest))
+    want_val, want = jax.value_and_grad(loss(_unrolled_chain), (0, 1))(jnp.asarray(rot), jnp.asarray(j_rest))
+    np.testing.assert_allclose(float(val), float(want_val), rtol=1e-5)  # the primal, differentiated
     for a, b in zip(got, want):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-4)
 
