@@ -8,7 +8,6 @@ import pickle
 import pickletools
 import struct
 
-import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np

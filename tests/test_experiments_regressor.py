@@ -3,8 +3,6 @@ falls over 80 steps), every term of its loss against a numpy SMPL, and the exper
 scripts' errors."""
 
 import dataclasses
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest

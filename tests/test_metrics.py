@@ -1,6 +1,5 @@
 """Metrics against numpy references written here and hand-made cases."""
 
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation

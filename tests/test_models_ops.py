@@ -174,9 +174,6 @@ def test_xla_jit_options_and_results():
 
 
 def test_heatmap_cross_entropy_against_numpy_and_the_softmax_head():
-    import jax.numpy as jnp
-
-    from patient_jax import models as M
     from patient_jax.train.losses import heatmap_cross_entropy
 
     rng = np.random.default_rng(1)

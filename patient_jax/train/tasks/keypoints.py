@@ -175,7 +175,7 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
                 raise ValueError(f"init: {cfg.init} was trained on depth_input={src_input!r}, this run uses "
                                  f"{cfg.depth_input!r}; pretrain on the same input")
 
-        def init_from(variables):
+        def transfer_init(variables):
             # a bundle: its detector of this modality, whole (fine-tuning); a depth stem of another
             # input (v1's crop-median height, 1 channel, in the same 0.25 m unit) fills the height
             # channel of this one, the validity channel starting at 0; the report lists it
@@ -186,6 +186,8 @@ def build_task(cfg: KeypointConfig, workdir) -> Task:
             if not report.matched:
                 raise ValueError(f"init: nothing in {cfg.init} matches this {cfg.arch} model:\n{report}")
             return new
+
+        init_from = transfer_init
     return Task(init=init, loss=loss, data=source, evaluate=evaluate, best_metric="mpjpe_px", best_mode="min",
                 init_from=init_from, describe=f"keypoints-{cfg.modality}")
 
