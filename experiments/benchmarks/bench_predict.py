@@ -243,8 +243,7 @@ def main(argv=None) -> int:
         return 0
     import jax
 
-    sys.path.insert(0, str(Path(__file__).parent))
-    from bench_models import alternate
+    from bench_models import alternate  # the benchmarks' own set-ups (this script's folder is on sys.path)
 
     res: dict = {"jax": jax.__version__, "cores": os.cpu_count(), "reps": args.reps}
     print(f"jax {jax.__version__} on {jax.devices()[0].platform}, {os.cpu_count()} cores", flush=True)
