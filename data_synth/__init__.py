@@ -10,6 +10,8 @@
   sensor model); `data_synth.slp`: the SLP-layout writer; `data_synth.slp_layout`: the
   layout's conventions (covers, keypoint names, the depth camera, splits, paths), which
   `patient_jax.data.readers` reads by.
+- `data_synth.support`: how the scenes' patients rest on the mattress (the trunk's
+  support gap per lying class).
 """
 
 from data_synth import poses, render, scene

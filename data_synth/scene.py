@@ -30,7 +30,8 @@ A scene is made in two steps:
 
 `render_scene` is jittable and vmappable (over scenes, covers and keys);
 `render_scenes` is its jitted vmap. The body rests on the mattress (its
-lowest vertex `sink` below the top, 0-5 mm) with the head on a pillow whose
+lowest vertex `sink` below the top, 0-5 mm; when that vertex is a hand under the
+body, the trunk floats: `data_synth.support` measures by how much) with the head on a pillow whose
 top follows the body's lower envelope. The cover is a height field over the
 mattress: the body's upper envelope (3 x 3 max-filtered so that no body
 point between grid nodes pokes through), draped with a parabolic fall-off,

@@ -1,0 +1,80 @@
+"""The trunk's support gap (`data_synth.support`) against numpy on the open body model, with hand
+cases: a supine body resting on its back, and one arm pointed down into the mattress."""
+
+import dataclasses
+
+import jax
+import numpy as np
+import pytest
+
+import smpl
+from data_synth import support
+from data_synth.poses import LYING, lying_pose
+from smpl.model import SMPL_JOINT_NAMES
+
+
+@pytest.fixture(scope="module")
+def model():
+    return smpl.load("open")
+
+
+def _numpy_gap(model, betas, pose):
+    """The gap from the posed vertices, in numpy: trunk = vertices whose largest skinning weight
+    belongs to the pelvis or a spine joint, by name."""
+    v = np.asarray(smpl.forward(model, betas, pose).vertices)[..., 1]
+    w = np.asarray(model.lbs_weights)
+    names = np.array(SMPL_JOINT_NAMES)[w.argmax(1)]
+    trunk = np.isin(names, ["Pelvis", "Spine1", "Spine2", "Spine3"])
+    return v[..., trunk].min(-1) - v.min(-1)
+
+
+def test_support_gap_against_numpy_and_hand_cases(model):
+    supine = lying_pose()
+    arm_down = supine.copy()
+    # the left arm from +X (T-pose) to the body's back (-Z), which the supine root turns to -Y:
+    # straight down into the mattress
+    arm_down[SMPL_JOINT_NAMES.index("L_Shoulder")] = [0.0, np.pi / 2, 0.0]
+    poses = np.stack([supine, arm_down]).astype(np.float32)
+    betas = np.zeros((2, 10), np.float32)
+    got = np.asarray(support.support_gap(model, betas, poses))
+    np.testing.assert_allclose(got, _numpy_gap(model, betas, poses), atol=1e-6)
+    assert got.shape == (2,)
+    # resting on its back: the trunk (or as low as the heels) is the lowest part
+    assert 0.0 <= got[0] < 0.02, got
+    # an arm of about 0.55 m from a shoulder about 0.1 m above the back: the trunk floats by
+    # most of the arm's length
+    assert 0.3 < got[1] < 0.7, got
+    # a model passed through a jit (traced weights) gives the same gap
+    g_jit = jax.jit(lambda m, b, p: support.support_gap(m, b, p))(model, betas, poses)
+    np.testing.assert_allclose(np.asarray(g_jit), got, atol=1e-6)
+
+
+def test_measure_support_summaries_match_its_scenes(model):
+    res = support.measure_support(jax.random.key(3), model, n=6, batch=4)
+    rows = res["per_scene"]
+    assert len(rows) == 6 and res["n"] == 6
+    assert sum(res["classes"][c]["n"] for c in LYING) == 6
+    gaps = np.array([r["gap_cm"] for r in rows])
+    lying = np.array([r["lying"] for r in rows])
+    assert np.all(gaps >= 0)
+    a = res["classes"]["all"]
+    assert a["median_cm"] == pytest.approx(np.median(gaps), abs=1e-4)
+    assert a["p90_cm"] == pytest.approx(np.percentile(gaps, 90), abs=1e-4)
+    assert a["frac_above_3cm"] == pytest.approx((gaps > 3).mean())
+    assert a["frac_above_10cm"] == pytest.approx((gaps > 10).mean())
+    assert sum(a["lowest_part_when_floating"].values()) == int((gaps > 10).sum())
+    for c in LYING:
+        sel = lying == c
+        if sel.any():
+            assert res["classes"][c]["median_cm"] == pytest.approx(np.median(gaps[sel]), abs=1e-4)
+    # the same key gives the same scenes
+    again = support.measure_support(jax.random.key(3), model, n=6, batch=3)
+    assert [r["gap_cm"] for r in again["per_scene"]] == pytest.approx(list(gaps), abs=1e-4)
+
+
+def test_support_errors(model):
+    with pytest.raises(ValueError, match="n and batch must be >= 1"):
+        support.measure_support(jax.random.key(0), model, n=0)
+    bad = dataclasses.replace(model, lbs_weights=np.ones((np.asarray(model.lbs_weights).shape[0], 5), np.float32))
+    with pytest.raises(ValueError, match=r"lbs_weights must be \[V, 24\]"):
+        support.trunk_vertices(bad)
