@@ -30,8 +30,8 @@ A scene is made in two steps:
 
 `render_scene` is jittable and vmappable (over scenes, covers and keys);
 `render_scenes` is its jitted vmap. The body rests on the mattress (its
-lowest vertex `sink` below the top, 0-5 mm; when that vertex is a hand under the
-body, the trunk floats: `data_synth.support` measures by how much) with the head on a pillow whose
+lowest vertex `sink` below the top, 0-5 mm; the pose is drawn until the trunk
+rests too: `SceneConfig.pose_tries`, `data_synth.support`) with the head on a pillow whose
 top follows the body's lower envelope. The cover is a height field over the
 mattress: the body's upper envelope (3 x 3 max-filtered so that no body
 point between grid nodes pokes through), draped with a parabolic fall-off,
@@ -50,7 +50,8 @@ import numpy as np
 
 import smpl
 from data_synth import render, slp_layout
-from data_synth.poses import sample_pose
+from data_synth.poses import LYING, sample_pose
+from data_synth.support import vertex_support_gap
 from data_synth.rng import Draws
 from smpl.ops import materialise
 from smpl.rotations import axis_angle_to_matrix
@@ -110,6 +111,11 @@ class SceneConfig:
     betas_sigma: float = 1.0
     lying_probs: tuple = (0.6, 0.15, 0.15, 0.1)
     max_sink: float = 0.005  # lowest body vertex below the mattress top, metres
+    # the pose is drawn up to `pose_tries` times (its lying class kept) until the trunk rests: its support gap
+    # (data_synth.support) within `max_support_gap` of its class (LYING order: supine, lateral, lateral, prone;
+    # a lateral body rests partly on the shoulder); else the draw with the smallest gap. 1: the first draw
+    pose_tries: int = 8
+    max_support_gap: tuple = (0.03, 0.08, 0.08, 0.05)  # metres
     body_shift: tuple = (0.06, 0.05)  # +- metres (x across, z along)
     head_from_end: tuple = (0.2, 0.32)  # metres from the mattress's head end to the head joint
     skin_tone: tuple = (0.0, 1.0)  # 0 light ... 1 dark (the albedo between two skin colours)
@@ -206,6 +212,11 @@ class SceneConfig:
         for name in ("edge_drop_prob", "flying_prob", "grazing_drop_prob", "dropout_prob", "ambient", "skin_tone"):
             if not 0 <= getattr(self, name)[0] and getattr(self, name)[1] <= 1:
                 bad(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+        if not (isinstance(self.pose_tries, int) and self.pose_tries >= 1):
+            bad(f"pose_tries must be an int >= 1, got {self.pose_tries!r}")
+        if len(self.max_support_gap) != len(LYING) or min(self.max_support_gap) < 0:
+            bad(f"max_support_gap must be {len(LYING)} gaps >= 0 (one per lying class: {', '.join(LYING)}), "
+                f"got {self.max_support_gap}")
         if self.cover_cell <= 0 or self.pillow_cell <= 0:
             bad("cover_cell and pillow_cell must be > 0")
         if not 1 <= self.num_lights[0] <= self.num_lights[1] <= 8:
@@ -426,6 +437,26 @@ def _camera(d: Draws, cfg: SceneConfig):
     return R, t, Kd, R_rgb, -R_rgb @ centre_rgb, Kr
 
 
+def _resting_pose(key: jax.Array, model: smpl.BodyModel, betas: jax.Array, cfg: SceneConfig):
+    """A lying pose whose trunk rests (`SceneConfig.pose_tries`, `max_support_gap`): `(pose [J, 3],
+    lying, its smpl.forward output)`. The first draw is `sample_pose(key)`'s; the others keep its
+    lying class (keys `fold_in(key, i)`), so a frame whose first pose rests is the frame it was
+    before. One forward pass over the draws serves both the gaps and the scene."""
+    sp = sample_pose(key, lying_probs=cfg.lying_probs)
+    lying = sp["lying"].astype(jnp.int32)
+    if cfg.pose_tries == 1:
+        return sp["pose"], lying, smpl.forward(model, betas, sp["pose"])
+    same = jax.nn.one_hot(lying, len(LYING))
+    more = jax.vmap(lambda i: sample_pose(jax.random.fold_in(key, i), lying_probs=same)["pose"])(
+        jnp.arange(1, cfg.pose_tries))
+    poses = jnp.concatenate([sp["pose"][None], more])  # [T, J, 3]
+    outs = smpl.forward(model, jnp.broadcast_to(betas, (cfg.pose_tries,) + betas.shape), poses)
+    gap = vertex_support_gap(model, outs.vertices)  # [T]
+    ok = gap <= jnp.asarray(cfg.max_support_gap, gap.dtype)[lying]
+    pick = jnp.where(jnp.any(ok), jnp.argmax(ok), jnp.argmin(gap))
+    return poses[pick], lying, jax.tree_util.tree_map(lambda x: x[pick], outs)
+
+
 @partial(jax.jit, static_argnames=("cfg",))  # jitted: run eagerly, every op would compile apart
 def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = SceneConfig(),
                  subject: dict | None = None, pose: jax.Array | None = None) -> dict:
@@ -445,12 +476,12 @@ def sample_scene(key: jax.Array, model: smpl.BodyModel, cfg: SceneConfig = Scene
         subject = sample_subject(ks[0], model, cfg)
     lying = jnp.int32(-1)
     if pose is None:
-        sp = sample_pose(ks[1], lying_probs=cfg.lying_probs)
-        pose, lying = sp["pose"], sp["lying"].astype(jnp.int32)
-    if jnp.size(pose) != 72:
-        raise ValueError(f"sample_scene: pose must be [24, 3] or [72] axis-angle, got shape {jnp.shape(pose)}")
-    pose = jnp.asarray(pose, jnp.float32).reshape(24, 3)
-    out = smpl.forward(model, subject["betas"], pose)
+        pose, lying, out = _resting_pose(ks[1], model, subject["betas"], cfg)
+    else:
+        if jnp.size(pose) != 72:
+            raise ValueError(f"sample_scene: pose must be [24, 3] or [72] axis-angle, got shape {jnp.shape(pose)}")
+        pose = jnp.asarray(pose, jnp.float32).reshape(24, 3)
+        out = smpl.forward(model, subject["betas"], pose)
     v = out.vertices
     u = lambda r, shape=(): d.uniform(shape, r[0], r[1])  # noqa: E731
     # the bed

@@ -1,5 +1,5 @@
 """How the synthetic patients rest on the mattress: the trunk's support gap per lying class
-(`data_synth.support`).
+(`data_synth.scene_support`).
 
     python experiments/measure_scene_support.py --n 512 --out out/scene_support   # --lab danaLab
 
@@ -9,7 +9,7 @@ the lowest body part when the trunk floats) and `scenes.csv` (one row a scene).
 
 import sys
 
-from data_synth.support import main
+from data_synth.scene_support import main
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -1,5 +1,7 @@
 """The trunk's support gap (`data_synth.support`) against numpy on the open body model, with hand
-cases: a supine body resting on its back, and one arm pointed down into the mattress."""
+cases (a supine body resting on its back, one arm pointed down into the mattress); the scenes'
+poses drawn until the trunk rests (`SceneConfig.pose_tries`) against their first draws; the
+per-class summaries (`data_synth.scene_support`) against their scenes."""
 
 import dataclasses
 
@@ -8,7 +10,8 @@ import numpy as np
 import pytest
 
 import smpl
-from data_synth import support
+from data_synth import scene as S
+from data_synth import scene_support, support
 from data_synth.poses import LYING, lying_pose
 from smpl.model import SMPL_JOINT_NAMES
 
@@ -19,12 +22,12 @@ def model():
 
 
 def _numpy_gap(model, betas, pose):
-    """The gap from the posed vertices, in numpy: trunk = vertices whose largest skinning weight
-    belongs to the pelvis or a spine joint, by name."""
+    """The gap from the posed vertices, in numpy: trunk = vertices with at least half of their
+    skinning weight on the pelvis and the spine joints, by name."""
     v = np.asarray(smpl.forward(model, betas, pose).vertices)[..., 1]
     w = np.asarray(model.lbs_weights)
-    names = np.array(SMPL_JOINT_NAMES)[w.argmax(1)]
-    trunk = np.isin(names, ["Pelvis", "Spine1", "Spine2", "Spine3"])
+    cols = [SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]
+    trunk = w[:, cols].sum(1) >= 0.5
     return v[..., trunk].min(-1) - v.min(-1)
 
 
@@ -50,10 +53,10 @@ def test_support_gap_against_numpy_and_hand_cases(model):
 
 
 def test_measure_support_summaries_match_its_scenes(model):
-    res = support.measure_support(jax.random.key(3), model, n=6, batch=4)
+    res = scene_support.measure_support(jax.random.key(3), model, n=8, batch=8)
     rows = res["per_scene"]
-    assert len(rows) == 6 and res["n"] == 6
-    assert sum(res["classes"][c]["n"] for c in LYING) == 6
+    assert len(rows) == 8 and res["n"] == 8
+    assert sum(res["classes"][c]["n"] for c in LYING) == 8
     gaps = np.array([r["gap_cm"] for r in rows])
     lying = np.array([r["lying"] for r in rows])
     assert np.all(gaps >= 0)
@@ -68,13 +71,46 @@ def test_measure_support_summaries_match_its_scenes(model):
         if sel.any():
             assert res["classes"][c]["median_cm"] == pytest.approx(np.median(gaps[sel]), abs=1e-4)
     # the same key gives the same scenes
-    again = support.measure_support(jax.random.key(3), model, n=6, batch=3)
+    again = scene_support.measure_support(jax.random.key(3), model, n=8, batch=8)
     assert [r["gap_cm"] for r in again["per_scene"]] == pytest.approx(list(gaps), abs=1e-4)
+
+
+def test_scene_poses_drawn_until_the_trunk_rests(model):
+    keys = jax.random.split(jax.random.key(11), 8)
+    cfg = S.SceneConfig()
+    assert cfg.pose_tries > 1
+    rest = S.sample_scenes(keys, model, cfg)
+    first = S.sample_scenes(keys, model, dataclasses.replace(cfg, pose_tries=1))
+    np.testing.assert_array_equal(np.asarray(rest["lying"]), np.asarray(first["lying"]))
+    betas = np.asarray(rest["betas"])
+    g_rest = _numpy_gap(model, betas, np.asarray(rest["pose"]))
+    g_first = _numpy_gap(model, betas, np.asarray(first["pose"]))
+    lying = np.asarray(rest["lying"])
+    limit = np.asarray(cfg.max_support_gap)[lying]
+    # the first draw is the first candidate: never a larger gap than it
+    assert np.all(g_rest <= g_first + 1e-6), (g_rest, g_first)
+    # a first draw that rests is kept, and with it the whole scene
+    kept = g_first <= limit - 1e-4
+    assert kept.any() and (~kept).any(), (g_first, lying)  # this seed has both
+    for k in ("pose", "transl", "depth_R", "depth_t", "coverage"):
+        np.testing.assert_array_equal(np.asarray(rest[k])[kept], np.asarray(first[k])[kept], err_msg=k)
+    # the others rest now (supine within 3 cm, lateral within 8), or are the best of the draws
+    assert np.all(g_rest[~kept] < g_first[~kept])
+    supine = lying == 0
+    assert np.all(g_rest[supine] <= 0.03 + 1e-6), g_rest[supine]
+    # the scene's placement used the chosen pose: its lowest vertex sits `sink` below the top
+    out = jax.vmap(lambda b, p: smpl.forward(model, b, p).vertices)(rest["betas"], rest["pose"])
+    low = (np.asarray(out) + np.asarray(rest["transl"])[:, None]).min(1)[:, 1]
+    np.testing.assert_allclose(low, -np.asarray(rest["sink"]), atol=1e-5)
 
 
 def test_support_errors(model):
     with pytest.raises(ValueError, match="n and batch must be >= 1"):
-        support.measure_support(jax.random.key(0), model, n=0)
+        scene_support.measure_support(jax.random.key(0), model, n=0)
+    with pytest.raises(ValueError, match="pose_tries must be an int >= 1"):
+        S.SceneConfig(pose_tries=0)
+    with pytest.raises(ValueError, match="max_support_gap must be 4 gaps"):
+        S.SceneConfig(max_support_gap=(0.03, 0.08))
     bad = dataclasses.replace(model, lbs_weights=np.ones((np.asarray(model.lbs_weights).shape[0], 5), np.float32))
     with pytest.raises(ValueError, match=r"lbs_weights must be \[V, 24\]"):
         support.trunk_vertices(bad)
