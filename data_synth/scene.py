@@ -51,7 +51,7 @@ import numpy as np
 import smpl
 from data_synth import render, slp_layout
 from data_synth.poses import LYING, sample_pose
-from data_synth.support import vertex_support_gap
+from data_synth.support import dominant_joint, vertex_support_gap
 from data_synth.rng import Draws
 from smpl.ops import materialise
 from smpl.rotations import axis_angle_to_matrix
@@ -334,12 +334,9 @@ def _grids(cfg: SceneConfig) -> _Grids:
 
 
 def _face_joints(model: smpl.BodyModel):
-    """[F] each face's dominant joint (its first vertex's largest skinning weight). In numpy when
-    the weights are concrete (a model closed over by a jit): XLA's constant folding took 10 s to
-    evaluate the argmax."""
-    if isinstance(model.lbs_weights, jax.core.Tracer):
-        return jnp.argmax(model.lbs_weights, axis=1)[np.asarray(model.faces)[:, 0]]
-    return np.argmax(np.asarray(model.lbs_weights), axis=1)[np.asarray(model.faces)[:, 0]]
+    """[F] each face's dominant joint: its first vertex's (`data_synth.support.dominant_joint`, in
+    numpy for a concrete model)."""
+    return dominant_joint(model)[np.asarray(model.faces)[:, 0]]
 
 
 def body_materials(model: smpl.BodyModel) -> tuple[jax.Array, jax.Array, jax.Array]:

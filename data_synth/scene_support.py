@@ -23,14 +23,16 @@ import numpy as np
 import smpl
 from data_synth import scene as S
 from data_synth.poses import LYING
-from data_synth.support import TRUNK_JOINTS, dominant_joint, support_gap
+from data_synth.support import TRUNK_JOINTS, dominant_joint, vertex_support_gap
 from smpl.model import SMPL_JOINT_NAMES
 
 __all__ = ["measure_support", "main"]
 
 
-def _lowest_vertex(model: smpl.BodyModel, betas, pose) -> jax.Array:
-    return jnp.argmin(smpl.forward(model, betas, pose).vertices[..., 1], -1)
+def _gap_and_lowest(model: smpl.BodyModel, betas, pose):
+    """One forward pass: the support gaps `[N]` and each body's lowest vertex `[N]`."""
+    v = smpl.forward(model, betas, pose).vertices
+    return vertex_support_gap(model, v), jnp.argmin(v[..., 1], -1)
 
 
 def measure_support(key: jax.Array, model: smpl.BodyModel, cfg: S.SceneConfig = S.SceneConfig(), n: int = 512,
@@ -41,7 +43,7 @@ def measure_support(key: jax.Array, model: smpl.BodyModel, cfg: S.SceneConfig = 
     if n < 1 or batch < 1:
         raise ValueError(f"measure_support: n and batch must be >= 1, got n={n}, batch={batch}")
     keys = jax.random.split(key, n)
-    gap_fn = jax.jit(lambda b, p: (support_gap(model, b, p), _lowest_vertex(model, b, p)))
+    gap_fn = jax.jit(lambda b, p: _gap_and_lowest(model, b, p))
     dom = dominant_joint(model)
     gaps, parts, lying = [], [], []
     for i in range(0, n, batch):

@@ -27,9 +27,14 @@ __all__ = ["TRUNK_JOINTS", "trunk_vertices", "support_gap", "vertex_support_gap"
 TRUNK_JOINTS = ("Pelvis", "Spine1", "Spine2", "Spine3")
 
 
-def dominant_joint(model: smpl.BodyModel) -> np.ndarray:
-    """`[V]` each vertex's dominant skinning joint, in numpy (the model's weights must be concrete)."""
-    return np.asarray(_weights(model)).argmax(1)
+def dominant_joint(model: smpl.BodyModel):
+    """`[V]` each vertex's dominant skinning joint (its largest weight). In numpy when the weights
+    are concrete (a model closed over by a jit: XLA's constant folding took 8-10 s to evaluate the
+    argmax), traced otherwise."""
+    w = _weights(model)
+    if isinstance(w, jax.core.Tracer):
+        return jnp.argmax(w, axis=1)
+    return np.asarray(w).argmax(1)
 
 
 def _weights(model: smpl.BodyModel):
@@ -49,8 +54,19 @@ def trunk_vertices(model: smpl.BodyModel) -> jax.Array:
     return jnp.sum(w[:, ids], 1) >= 0.5
 
 
+def _check_finite(name: str, x) -> None:
+    """A concrete input with a NaN or an infinity is refused (traced ones cannot be looked at)."""
+    if not isinstance(x, jax.core.Tracer) and not np.all(np.isfinite(np.asarray(x))):
+        raise ValueError(f"{name}: must be finite, got {int(np.sum(~np.isfinite(np.asarray(x))))} NaN/inf values")
+
+
 def vertex_support_gap(model: smpl.BodyModel, vertices: ArrayLike) -> jax.Array:
     """The support gap of posed `vertices [..., V, 3]` (table frame, Y up): `[...]`."""
+    n_v = model.lbs_weights.shape[0]
+    if jnp.ndim(vertices) < 2 or jnp.shape(vertices)[-2:] != (n_v, 3):
+        raise ValueError(f"vertex_support_gap: vertices must be [..., {n_v}, 3] (the model's vertices), "
+                         f"got shape {jnp.shape(vertices)}")
+    _check_finite("vertex_support_gap: vertices", vertices)
     v = jnp.asarray(vertices)[..., 1]
     trunk = trunk_vertices(model)
     return jnp.min(jnp.where(trunk, v, jnp.inf), -1) - jnp.min(v, -1)
@@ -58,5 +74,7 @@ def vertex_support_gap(model: smpl.BodyModel, vertices: ArrayLike) -> jax.Array:
 
 def support_gap(model: smpl.BodyModel, betas: ArrayLike, pose: ArrayLike) -> jax.Array:
     """The trunk's support gap, metres, of bodies `betas [..., S]`, `pose [..., J, 3]` posed in
-    the table frame (Y up): `[...]`. Translation-invariant."""
+    the table frame (Y up): `[...]`. Translation-invariant. Shapes are checked by `smpl.forward`."""
+    _check_finite("support_gap: betas", betas)
+    _check_finite("support_gap: pose", pose)
     return vertex_support_gap(model, smpl.forward(model, betas, pose).vertices)

@@ -107,6 +107,13 @@ def test_scene_poses_drawn_until_the_trunk_rests(model):
 def test_support_errors(model):
     with pytest.raises(ValueError, match="n and batch must be >= 1"):
         scene_support.measure_support(jax.random.key(0), model, n=0)
+    pose = np.zeros((24, 3), np.float32)
+    bad_pose = pose.copy()
+    bad_pose[5, 1] = np.nan
+    with pytest.raises(ValueError, match="support_gap: pose: must be finite"):
+        support.support_gap(model, np.zeros(10, np.float32), bad_pose)
+    with pytest.raises(ValueError, match=r"vertices must be \[\.\.\., \d+, 3\]"):
+        support.vertex_support_gap(model, np.zeros((10, 3), np.float32))
     with pytest.raises(ValueError, match="pose_tries must be an int >= 1"):
         S.SceneConfig(pose_tries=0)
     with pytest.raises(ValueError, match="max_support_gap must be 4 gaps"):
