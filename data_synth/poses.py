@@ -98,6 +98,14 @@ _LEG_RANGES = {
     "crossed": {"L_Hip": ((-0.15, 0.05), (-0.2, 0.2), (-0.3, -0.15)), "L_Knee": ((0.0, 0.2), (0, 0), (0, 0))},
     "knees_up": {"L_Hip": ((-1.4, -0.9), (-0.2, 0.2), (0.0, 0.25)), "L_Knee": ((1.4, 2.1), (0, 0), (0, 0))},
 }
+# Prone: the hands cannot lie under the body and the knees cannot be drawn up into the mattress, so those
+# categories are not drawn prone (their probability is set to 0 and the others renormalised); the hips stay
+# near neutral (flexion drives the knees into the mattress) and the feet are plantarflexed, resting on their
+# backs rather than standing on their toes (`data_synth.support`: with the supine ranges the trunk of 91% of
+# prone bodies floated more than 10 cm, above a hand or the toes).
+_PRONE_ARMS = ("by_side", "above_head")
+_PRONE_LEGS = ("straight", "bent", "crossed")
+_PRONE_RANGES = {"L_Hip": {0: (-0.1, 0.15)}, "L_Ankle": {0: (0.55, 0.8)}}
 _BASE_RANGE = 0.08  # +- radians on joints no category sets
 _HEAD_TURN = 0.7  # +- yaw of neck + head
 
@@ -113,6 +121,22 @@ def _range_table(ranges_by_cat: dict, cats: tuple[str, ...]) -> np.ndarray:
 
 _ARM_TABLE = _range_table(_ARM_RANGES, ARMS)
 _LEG_TABLE = _range_table(_LEG_RANGES, LEGS)
+
+
+def _prone_table() -> np.ndarray:
+    """[J, 3, 2] prone ranges (both sides), NaN where prone keeps the category's range."""
+    t = np.full((24, 3, 2), np.nan)
+    for joint, axes in _PRONE_RANGES.items():
+        for ax, (lo, hi) in axes.items():
+            t[_J[joint], ax] = (lo, hi)
+            if joint.startswith("L_"):  # the mirror negates y and z; x (flexion) is the same on the right
+                t[_J["R_" + joint[2:]], ax] = (lo, hi) if ax == 0 else (-hi, -lo)
+    return t
+
+
+_PRONE_TABLE = _prone_table()
+_PRONE_ARM_MASK = np.array([a in _PRONE_ARMS for a in ARMS], float)
+_PRONE_LEG_MASK = np.array([g in _PRONE_LEGS for g in LEGS], float)
 _LEFT = np.array([n.startswith("L_") for n in NAMES])
 _RIGHT = np.array([n.startswith("R_") for n in NAMES])
 
@@ -144,7 +168,9 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
       key: a `jax.random` key.
       lying_probs, arm_probs, leg_probs: category probabilities, in the order
         of `LYING`, `ARMS`, `LEGS` (arms are drawn per side, with a 70% chance
-        that the right arm copies the left's category).
+        that the right arm copies the left's category). A prone pose draws
+        only `_PRONE_ARMS` and `_PRONE_LEGS` (the others' probabilities set to
+        0), with its hips near neutral and its feet plantarflexed.
       max_yaw: +- radians of rotation about the vertical axis on the table.
       max_tilt: +- radians of roll/pitch jitter of the whole body.
 
@@ -154,9 +180,14 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
     """
     d = Draws(key, 81)  # one threefry call for every draw (see data_synth.rng)
     lying = d.choice(lying_probs)
-    arm_l = d.choice(arm_probs)
-    arm_r = jnp.where(d.bernoulli(0.7), arm_l, d.choice(arm_probs))
-    legs = d.choice(leg_probs)
+    prone = lying == LYING.index("prone")
+    arm_p = jnp.asarray(arm_probs, d.dtype)
+    arm_p = jnp.where(prone, arm_p * _PRONE_ARM_MASK, arm_p)
+    leg_p = jnp.asarray(leg_probs, d.dtype)
+    leg_p = jnp.where(prone, leg_p * _PRONE_LEG_MASK, leg_p)
+    arm_l = d.choice(arm_p)
+    arm_r = jnp.where(d.bernoulli(0.7), arm_l, d.choice(arm_p))
+    legs = d.choice(leg_p)
     lim = jnp.asarray(joint_limits())
     arm_t, leg_t = jnp.asarray(_ARM_TABLE), jnp.asarray(_LEG_TABLE)
     rng = jnp.where(jnp.asarray(_LEFT)[:, None, None], arm_t[arm_l], arm_t[arm_r])
@@ -168,6 +199,8 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
                     & (jnp.arange(24) != _J["R_Shoulder"])[:, None, None]
                     & (jnp.arange(24) != _J["R_Elbow"])[:, None, None],
                     base, rng)
+    prone_t = jnp.asarray(_PRONE_TABLE)
+    rng = jnp.where(prone & ~jnp.isnan(prone_t), prone_t, rng)
     u = d.take((24, 3))
     ang = rng[..., 0] + u * (rng[..., 1] - rng[..., 0])
     # head turned: yaw shared by neck and head

@@ -176,6 +176,27 @@ def test_sampled_poses_respect_joint_limits():
     # categories appear in about their proportions
     frac = np.bincount(np.asarray(out["lying"]), minlength=4) / 4000
     np.testing.assert_allclose(frac, [0.6, 0.15, 0.15, 0.1], atol=0.03)
+    # prone: no hand under the body, no knees drawn up, hips near neutral, feet plantarflexed (the documented
+    # ranges); every other lying class keeps every category in about its proportion
+    lying, arms_l, arms_r = (np.asarray(out[k]) for k in ("lying", "arms_left", "arms_right"))
+    prone, legs = lying == 3, np.asarray(out["legs"])
+    allowed = [poses.ARMS.index("by_side"), poses.ARMS.index("above_head")]
+    assert prone.sum() > 300 and np.isin(arms_l[prone], allowed).all() and np.isin(arms_r[prone], allowed).all()
+    assert not np.any(legs[prone] == poses.LEGS.index("knees_up"))
+    np.testing.assert_allclose(np.bincount(arms_l[prone], minlength=5)[allowed] / prone.sum(), [0.7, 0.3], atol=0.06)
+    N = smpl.SMPL_JOINT_NAMES
+    ep = np.asarray(out["euler"])[prone]
+    for name in ("L_Hip", "R_Hip"):
+        x = ep[:, N.index(name), 0]
+        assert x.min() >= -0.1 - 1e-6 and x.max() <= 0.15 + 1e-6 and np.ptp(x) > 0.2
+    for name in ("L_Ankle", "R_Ankle"):
+        x = ep[:, N.index(name), 0]
+        assert x.min() >= 0.55 - 1e-6 and x.max() <= 0.8 + 1e-6
+    rest = ~prone
+    np.testing.assert_allclose(np.bincount(arms_l[rest], minlength=5) / rest.sum(), [0.35, 0.15, 0.15, 0.15, 0.2],
+                               atol=0.03)
+    np.testing.assert_allclose(np.bincount(legs[rest], minlength=4) / rest.sum(), [0.5, 0.25, 0.1, 0.15], atol=0.03)
+    assert np.asarray(out["euler"])[rest][:, N.index("L_Ankle"), 0].min() < 0.0  # the supine range, unchanged
 
 
 def test_lying_orientation(model):
