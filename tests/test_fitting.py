@@ -254,8 +254,9 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
                                  keypoints3d=smpl.keypoints(body, o))
     assert aligned(np.asarray(turned.joints3d)) > 0.15  # far off
     out, aux = F.refine(body, turned, rgbd, K, CFG)
-    # kept: the hypothesis turned back (2 of 4 quarter turns), mirrored or not
-    assert int(aux["hypothesis"]) % CFG.orientations == 2, np.asarray(aux["hypothesis_loss"])
+    # kept: the hypothesis turned back (half a turn: k = orientations / 2), mirrored or not
+    assert CFG.orientations in (2, 4)
+    assert int(aux["hypothesis"]) % CFG.orientations == CFG.orientations // 2, np.asarray(aux["hypothesis_loss"])
     assert aligned(np.asarray(out.joints3d)) < 0.03
     # without the hypotheses the local fit stays turned over
     solo, _ = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, orientations=1, flips=False))

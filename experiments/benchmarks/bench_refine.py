@@ -4,7 +4,7 @@
 
 The frames: 8 danaLab-like frames rendered here (`write_slp`, scene seed 77: 3 subjects x 3
 covers, the first 8), the shipped weights' `predict` on them, then `refine` with the default
-`RefineConfig` (the surface head, 8 hypotheses aligned rigidly, the full fit) on the batch of 8,
+`RefineConfig` (the surface head, 4 hypotheses aligned rigidly, the full fit) on the batch of 8,
 the compile excluded (a warm-up call first; medians over `--reps`). Also timed, to show where
 the time goes: the same without hypotheses (`orientations=1, flips=False`), and with
 `steps=0` (the samples, the surface head and the hypotheses' rigid alignment only).
@@ -76,7 +76,7 @@ def main(argv=None) -> int:
     tables = [table_from_extrinsics(r["depth_R"], r["depth_t"]) for r in rows]
     pred = jax.block_until_ready(predict(params, rgbd, K))
     cfg = RefineConfig()
-    cases = {"refine (default: surface head, 8 hypotheses, full fit)": cfg,
+    cases = {"refine (default: surface head, 4 hypotheses, full fit)": cfg,
              "refine without hypotheses": dataclasses.replace(cfg, orientations=1, flips=False),
              "samples, surface head and hypotheses only (steps=0)": dataclasses.replace(cfg, steps=0)}
     res = {}

@@ -52,7 +52,7 @@ The objective, every term a mean weighted in `RefineConfig`:
   skinned to joint j (`lbs_weights`) that project onto a body or cover sample, the weighted
   share on cover samples (`aux["covered"] [J]`). Under a cover the depth only bounds the body,
   so a covered limb keeps `predict`'s articulation (from the 2D keypoints and the regressor's
-  prior) unless the keypoints move it.
+  prior): at the default 1000 a covered part is all but held there, a bare one fitted freely.
 - **betas**: the standard normal prior, the mean of `betas^2`.
 - **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
 - **contact**: the patient rests on the table: the mean height of the `contact_vertices`
@@ -65,7 +65,9 @@ The objective, every term a mean weighted in `RefineConfig`:
   (0-5 mm sunk), which is often not the trunk (`data_synth.scene`), so the trunk is not assumed.
 
 **Hypotheses** (gross failures): before the fit, `orientations` rotations of `predict`'s body
-about its long axis (0, 90, 180, 270 degrees: the other lying orientations), each also
+about its long axis (2: 0 and 180 degrees, supine against prone; 4 adds the quarter turns, the
+lateral orientations, which validation on the resting scenes rejected: under a cover a quarter-turned
+body fitted the cover's bound as well and won on frames `predict` had right), each also
 mirrored left-right if `flips`, are each aligned rigidly (root rotation and translation,
 `rigid_steps` Adam steps at `depth_sigma_start`, the pose held). `predict`'s start and the best
 of the others by that rigid objective are both fitted in full (one batched fit), and the lower
@@ -136,7 +138,7 @@ class RefineConfig:
     free_margin: float = 0.005  # metres a vertex may stand in front of the measured depth
     keypoint_sigma: float = 8.0  # px
     pose_sigma: float = 0.5  # radians
-    pose_cover: float = 20.0  # validation (issue 23): 0, 4, 20, 100; the pose prior on a covered part is (1 + pose_cover) x
+    pose_cover: float = 1000.0  # validation (issue 23, resting scenes): 20, 100, 300, 1000; the prior on a covered part is (1 + pose_cover) x
     table_margin: float = 0.01  # metres a vertex may sink below the table plane
     contact_margin: float = 0.01  # metres the lowest vertices' mean height may float above the table
     contact_vertices: int = 4  # how many of the lowest vertices rest on the table
@@ -152,7 +154,7 @@ class RefineConfig:
     vertex_stride: int = 4  # the fit uses every n-th vertex
     free_window: int = 2  # px: the free-space test uses the nearest depth within this radius (silhouette edges)
     fit_betas: bool = True
-    orientations: int = 4  # hypotheses: rotations about the long axis by k * 360 / orientations degrees
+    orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
     rigid_steps: int = 10
     quality_depth: float = 0.03  # metres
@@ -624,8 +626,8 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     loss terms `before` and `after` (`{name: [B]}`, plus `total`), the total per step
     `curve [B, steps]`, the kernel's `sigma [B, steps]`, the number of body samples used
     `points [B]`, the hypotheses' rigid losses `hypothesis_loss [B, Hn]` and the chosen
-    `hypothesis [B]` (0 is `predict`'s; `k + orientations * m`: rotated by k quarter turns (for
-    4), mirrored if m = 1), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
+    `hypothesis [B]` (0 is `predict`'s; `k + orientations * m`: rotated by k * 360 / orientations
+    degrees, mirrored if m = 1), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
     the cover `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
     2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
     `contact [B, contact_vertices]` and the table plane `table_normal [B, 3]`,
