@@ -90,16 +90,22 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     alone_iso = iso(pred, "predict", "", mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d))
     start = dataclasses.replace(RefineConfig(), **{k: type(getattr(RefineConfig(), k))(v) for k, v in base.items()})
     res, choice = {}, {}
+    fits = {}  # the current values' fit (refined, frame errors, seconds): made once, not once per field swept
     for name, values in fields.items():
         res[name] = []
         for v in values:
-            t0 = time.perf_counter()
             cfg = dataclasses.replace(start, **{name: type(getattr(start, name))(v)})
-            ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
-            fe = mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d)
+            if cfg in fits:
+                ref, fe, seconds = fits[cfg]
+            else:
+                t0 = time.perf_counter()
+                ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
+                fe = mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d)
+                seconds = time.perf_counter() - t0
+                if cfg == start:
+                    fits[cfg] = (ref, fe, seconds)
             me = per_cover(fe, cover)
-            res[name].append({"value": v, "seconds": time.perf_counter() - t0, "results": me,
-                              "iso": iso(ref, name, v, fe)})
+            res[name].append({"value": v, "seconds": seconds, "results": me, "iso": iso(ref, name, v, fe)})
         current = getattr(start, name)
         score = (lambda r: r["iso"]["all"]["mean"]) if criterion == "iso_mm" else (
             lambda r: r["results"]["all"]["abs_mpjpe"])
