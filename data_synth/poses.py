@@ -105,7 +105,8 @@ _LEG_RANGES = {
 # prone bodies floated more than 10 cm, above a hand or the toes).
 _PRONE_ARMS = ("by_side", "above_head")
 _PRONE_LEGS = ("straight", "bent", "crossed")
-_PRONE_RANGES = {"L_Hip": {0: (-0.1, 0.15)}, "L_Ankle": {0: (0.55, 0.8)}}
+_NAN = (np.nan, np.nan)  # the category's range kept on that axis
+_PRONE_RANGES = {"L_Hip": ((-0.1, 0.15), _NAN, _NAN), "L_Ankle": ((0.55, 0.8), _NAN, _NAN)}
 _BASE_RANGE = 0.08  # +- radians on joints no category sets
 _HEAD_TURN = 0.7  # +- yaw of neck + head
 
@@ -123,18 +124,7 @@ _ARM_TABLE = _range_table(_ARM_RANGES, ARMS)
 _LEG_TABLE = _range_table(_LEG_RANGES, LEGS)
 
 
-def _prone_table() -> np.ndarray:
-    """[J, 3, 2] prone ranges (both sides), NaN where prone keeps the category's range."""
-    t = np.full((24, 3, 2), np.nan)
-    for joint, axes in _PRONE_RANGES.items():
-        for ax, (lo, hi) in axes.items():
-            t[_J[joint], ax] = (lo, hi)
-            if joint.startswith("L_"):  # the mirror negates y and z; x (flexion) is the same on the right
-                t[_J["R_" + joint[2:]], ax] = (lo, hi) if ax == 0 else (-hi, -lo)
-    return t
-
-
-_PRONE_TABLE = _prone_table()
+_PRONE_TABLE = _range_table({"prone": _PRONE_RANGES}, ("prone",))[0]  # [J, 3, 2], NaN: the category's range
 _PRONE_ARM_MASK = np.array([a in _PRONE_ARMS for a in ARMS], float)
 _PRONE_LEG_MASK = np.array([g in _PRONE_LEGS for g in LEGS], float)
 _LEFT = np.array([n.startswith("L_") for n in NAMES])
@@ -178,6 +168,11 @@ def sample_pose(key: jax.Array, lying_probs=(0.6, 0.15, 0.15, 0.1), arm_probs=(0
     frame), `rotmat [J, 3, 3]` the same as matrices, `euler [J, 3]` the local joint angles it was made from (row 0
     unused), `lying`, `arms_left`, `arms_right`, `legs` category indices.
     """
+    for name, p, mask, cats in (("arm_probs", arm_probs, _PRONE_ARM_MASK, _PRONE_ARMS),
+                                ("leg_probs", leg_probs, _PRONE_LEG_MASK, _PRONE_LEGS)):
+        if not isinstance(p, jax.core.Tracer) and not np.sum(np.asarray(p, float) * mask) > 0:
+            raise ValueError(f"sample_pose: {name} {p} gives no probability to the categories a prone pose may "
+                             f"take ({', '.join(cats)})")
     d = Draws(key, 81)  # one threefry call for every draw (see data_synth.rng)
     lying = d.choice(lying_probs)
     prone = lying == LYING.index("prone")

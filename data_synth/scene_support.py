@@ -81,10 +81,13 @@ def main(argv=None) -> int:
                    help="SceneConfig.pose_tries (default: the config's; 1: the first pose drawn, as before)")
     p.add_argument("--out", type=Path, default=Path("out/scene_support"))
     a = p.parse_args(argv)
-    cfg = S.lab_config(a.lab) if a.lab else S.SceneConfig()
-    if a.pose_tries is not None:
-        cfg = dataclasses.replace(cfg, pose_tries=a.pose_tries)
-    res = measure_support(jax.random.key(a.seed), smpl.load(a.model), cfg, a.n)
+    try:
+        cfg = S.lab_config(a.lab) if a.lab else S.SceneConfig()
+        if a.pose_tries is not None:
+            cfg = dataclasses.replace(cfg, pose_tries=a.pose_tries)
+        res = measure_support(jax.random.key(a.seed), smpl.load(a.model), cfg, a.n)
+    except (ValueError, FileNotFoundError) as e:
+        p.error(str(e))
     a.out.mkdir(parents=True, exist_ok=True)
     per_scene = res.pop("per_scene")
     res.update(seed=a.seed, lab=a.lab or "randomised", model=a.model, pose_tries=cfg.pose_tries,

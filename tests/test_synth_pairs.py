@@ -197,6 +197,8 @@ def test_sampled_poses_respect_joint_limits():
                                atol=0.03)
     np.testing.assert_allclose(np.bincount(legs[rest], minlength=4) / rest.sum(), [0.5, 0.25, 0.1, 0.15], atol=0.03)
     assert np.asarray(out["euler"])[rest][:, N.index("L_Ankle"), 0].min() < 0.0  # the supine range, unchanged
+    with pytest.raises(ValueError, match="arm_probs .* prone"):
+        poses.sample_pose(jax.random.PRNGKey(0), arm_probs=(0.0, 0.5, 0.5, 0.0, 0.0))
 
 
 def test_lying_orientation(model):
