@@ -17,6 +17,7 @@ from data_synth import render
 from data_synth.poses import euler_to_matrix
 from patient_jax.infer import fitting as F
 from patient_jax.geometry.camera import keypoint_box
+from patient_jax.geometry.table import table_from_extrinsics
 from patient_jax.infer.types import Prediction
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
@@ -180,6 +181,10 @@ def test_refine_bad_inputs(scene, fitted):
         F.RefineConfig(steps=-1)
     with pytest.raises(ValueError, match="depth_sigma"):
         F.RefineConfig(depth_sigma=0.0)
+    with pytest.raises(ValueError, match="betas_cover"):
+        F.RefineConfig(betas_cover=-1.0)
+    with pytest.raises(ValueError, match="w_sink"):
+        F.RefineConfig(w_sink=float("nan"))
 
 
 def test_the_kernel_is_annealed_as_documented(fitted):
@@ -222,6 +227,31 @@ def test_the_cover_bound_by_hand():
     np.testing.assert_allclose(F.cover_bound(0.2, np.array([0.3, 0.1]), 0.0), [0.0, 0.1], atol=1e-7)
 
 
+def test_the_sink_term_by_hand(scene):
+    """The trunk's 4 lowest vertices may sink at most table_margin into the table: 0 for the body
+    resting on the mattress (on its heels: the knees are bent, the trunk a few cm up), and for the
+    trunk sunk 5 cm the Charbonnier of the excess (cm), from numpy heights and a numpy trunk mask."""
+    body, rgbd, truth = scene
+    R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
+    table = table_from_extrinsics(R, -R @ np.array([0, CAM_HEIGHT, 0], np.float32))
+    lw = np.asarray(body.lbs_weights)
+    trunk = lw[:, [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]].sum(-1) >= 0.5
+    drop = 0.0
+    for case in ("resting", "sunk"):
+        transl = truth["transl"] + np.array([0, 0, drop], np.float32)  # the camera looks down: +z is down
+        pred = _prediction(body, truth["pose"], truth["betas"], transl, truth["kp2"])
+        terms = F.refine_loss(body, pred, rgbd, K, CFG, table=table)
+        h = CAM_HEIGHT - np.asarray(pred.vertices, np.float64)[:, 2]
+        low = np.sort(h[trunk])[:CFG.contact_vertices].mean()
+        ref = np.sqrt(1.0 + (max(-low - CFG.table_margin, 0.0) / 0.01) ** 2) - 1.0
+        if case == "resting":
+            assert low > -CFG.table_margin and float(terms["sink"]) == 0.0
+            drop = low + 0.05  # the trunk's lowest 5 cm under the table next
+        else:
+            assert low == pytest.approx(-0.05, abs=1e-4) and ref > 2.0  # 4 cm beyond the margin
+            assert float(terms["sink"]) == pytest.approx(ref, rel=1e-3)
+
+
 def test_mirror_pose_swaps_the_sides_and_is_an_involution():
     rng = np.random.default_rng(5)
     p = rng.normal(0, 0.4, (24, 3)).astype(np.float32)
@@ -258,6 +288,14 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     assert CFG.orientations in (2, 4)
     assert int(aux["hypothesis"]) % CFG.orientations == CFG.orientations // 2, np.asarray(aux["hypothesis_loss"])
     assert aligned(np.asarray(out.joints3d)) < 0.03
+    # both fitted starts are reported: the kept one (the other start, index 1) is the result, its
+    # terms' weighted sum its final objective, and the start left turned over is far off
+    fk = np.asarray(aux["fit_keypoints3d"])
+    assert fk.shape == (2, 14, 3) and int(np.argmin(aux["fit_loss"])) == 1
+    np.testing.assert_allclose(fk[1], np.asarray(out.keypoints3d), atol=1e-5)
+    assert np.linalg.norm(fk[0] - np.asarray(out.keypoints3d), axis=-1).mean() > 0.1
+    total = sum(getattr(CFG, "w_" + k) * np.asarray(aux["fit_terms"][k]) for k in F.TERMS)
+    np.testing.assert_allclose(total, np.asarray(aux["fit_loss"]), rtol=1e-5)
     # without the hypotheses the local fit stays turned over
     solo, _ = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, orientations=1, flips=False))
     assert aligned(np.asarray(solo.joints3d)) > 0.1

@@ -185,7 +185,7 @@ def test_refine_under_covers_centres_the_abdomen_better_than_predict(refined, sh
 def test_the_covered_fraction_of_each_part_against_numpy(refined, shipped, frames):
     """`aux["covered"] [B, J]`: of predict's vertices skinned to each joint that project onto a body or
     cover cell of refine's grid over the box, the skinning-weighted share on cover cells."""
-    exs, p, _, aux, _, _, _ = refined
+    exs, p, r, aux, _, _, _ = refined
     _, _, K = frames["danaLab"]
     w = np.asarray(shipped.body.lbs_weights, np.float64)  # [V, J]
     cls = np.asarray(aux["surface"])
@@ -205,6 +205,14 @@ def test_the_covered_fraction_of_each_part_against_numpy(refined, shipped, frame
         seen = w.T @ (c > 0)
         ref = np.where(seen > 1e-6, (w.T @ (c == 2)) / np.maximum(seen, 1e-6), 0.0)
         np.testing.assert_allclose(got[i], ref, atol=1e-2)  # a few vertices on a cell edge (float32)
+        # the body's covered share, and the betas term at the fit: the standard normal prior plus
+        # betas_cover x that share x the mean squared distance to predict's betas
+        share = np.sum(c == 2) / max(np.sum(c > 0), 1)
+        assert float(aux["covered_body"][i]) == pytest.approx(share, abs=1e-2)
+        b, b0 = np.asarray(r.betas[i], np.float64), np.asarray(p.betas[i], np.float64)
+        cfg = I.RefineConfig()
+        want = np.mean(b**2) + cfg.betas_cover * float(aux["covered_body"][i]) * np.mean((b - b0) ** 2)
+        assert float(aux["after"]["betas"][i]) == pytest.approx(want, rel=1e-3, abs=1e-6)
     blanket = np.array([e["cover"] == "cover2" for e in exs])
     bare = np.array([e["cover"] == "uncover" for e in exs])
     # under the blanket the pelvis's part is mostly covered; uncovered, hardly anything is

@@ -53,7 +53,10 @@ The objective, every term a mean weighted in `RefineConfig`:
   share on cover samples (`aux["covered"] [J]`). Under a cover the depth only bounds the body,
   so a covered limb keeps `predict`'s articulation (from the 2D keypoints and the regressor's
   prior): at the default 1000 a covered part is all but held there, a bare one fitted freely.
-- **betas**: the standard normal prior, the mean of `betas^2`.
+- **betas**: the standard normal prior, the mean of `betas^2`, plus `betas_cover` times the
+  covered share of the body (of `predict`'s vertices on body or cover samples, the share on cover
+  samples) times the mean squared distance to `predict`'s betas: under a cover the shape comes
+  from the regressor's prior, not from the cover's outline.
 - **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
 - **contact**: the patient rests on the table: the mean height of the `contact_vertices`
   lowest vertices of the current pose (whichever part lies lowest: the back of a supine
@@ -63,6 +66,13 @@ The objective, every term a mean weighted in `RefineConfig`:
   only: resting on the table lifts or lowers the body and never bends it (the single lowest
   vertex, tried before, dragged the pose). Our scenes rest the body on its lowest vertex
   (0-5 mm sunk), which is often not the trunk (`data_synth.scene`), so the trunk is not assumed.
+- **sink**: the patient lies on the table, not in it: the mean height of the `contact_vertices`
+  lowest trunk vertices (skinned at least half to the pelvis and spine; the gradient through the
+  translation only, as `contact`'s) may sink no more than `table_margin` below the plane
+  (Charbonnier, in cm). A limb through the table is `table`'s to bend back: lifting the whole body
+  by it (the lowest vertices of any part, tried first) wrecked the uncovered fits. Under a cover nothing else holds the body
+  up: the cover only bounds it from above, and `table`'s mean over every vertex is diluted by the
+  many that are well above the plane.
 
 **Hypotheses** (gross failures): before the fit, `orientations` rotations of `predict`'s body
 about its long axis (2: 0 and 180 degrees, supine against prone; 4 adds the quarter turns, the
@@ -72,7 +82,8 @@ mirrored left-right if `flips`, are each aligned rigidly (root rotation and tran
 `rigid_steps` Adam steps at `depth_sigma_start`, the pose held). `predict`'s start and the best
 of the others by that rigid objective are both fitted in full (one batched fit), and the lower
 final objective is kept (`aux["hypothesis"]`, `aux["hypothesis_loss"]` the rigid objectives,
-`aux["fit_loss"]` the two final ones). Choosing on the rigid objective alone picked wrong
+`aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and `aux["fit_keypoints3d"]`
+their keypoints: what the start not kept would have given). Choosing on the rigid objective alone picked wrong
 starts on the validation split (RESULTS.md).
 
 **Fit quality** (`aux["quality"]`, in [0, 1]): the mean of the fraction of body samples within
@@ -108,7 +119,8 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
            "cover_bound", "mirror_pose", "SURFACE_MODES"]
 
-TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact")
+TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact",
+         "sink")
 SURFACE_MODES = ("head", "height")
 
 
@@ -130,8 +142,10 @@ class RefineConfig:
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
     w_betas: float = 0.01
+    betas_cover: float = 100.0  # validation (issue 23): 0, 10, 100, 1000; the betas held to predict's, times the body's covered share
     w_table: float = 0.05
     w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
+    w_sink: float = 0.03  # validation (issue 23): 0, 0.03, 0.1, 0.3, 1
     depth_sigma: float = 0.02  # metres (the end of the fit)
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
@@ -185,6 +199,8 @@ class RefineConfig:
                      "quality_depth", "quality_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefineConfig: {name} must be > 0, got {getattr(self, name)}")
+        if not (np.isfinite(self.betas_cover) and self.betas_cover >= 0):
+            raise ValueError(f"RefineConfig: betas_cover must be finite and >= 0, got {self.betas_cover}")
         if not self.cover_thickness >= 0:
             raise ValueError(f"RefineConfig: cover_thickness must be >= 0, got {self.cover_thickness}")
 
@@ -307,6 +323,9 @@ for _a, _b in _PAIRS:
     _MIRROR[_a], _MIRROR[_b] = _b, _a
 
 
+_TRUNK = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]  # the back and buttocks
+
+
 def mirror_pose(pose: ArrayLike) -> jax.Array:
     """`pose [24, 3]` axis-angle -> the body mirrored left-right about its own sagittal plane,
     in the same place: every left joint takes its right partner's rotation with the y and z
@@ -371,7 +390,9 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     kps = jnp.sum(_gm(e2, cfg.keypoint_sigma) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
     pose = jnp.mean(((euler - start_euler) / cfg.pose_sigma) ** 2 * (1.0 + cfg.pose_cover * data["covered"][1:, None]))
     limits = jnp.mean(_violation(euler, _limits())) / 0.1**2
-    betas_p = jnp.mean(betas**2)
+    # the betas: the standard normal prior, and under a cover a pull to predict's (the cover's outline
+    # is not the body's; `betas_cover` times the covered share of the body predict's mesh shows)
+    betas_p = jnp.mean(betas**2) + cfg.betas_cover * data["covered_body"] * jnp.mean((betas - data["start_betas"]) ** 2)
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
     # contact: the lowest vertices of the current pose, their heights differentiated through the
     # translation only (`contact_verts`), so that resting on the table lifts or lowers the body, never bends it
@@ -379,8 +400,12 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     low, low_idx = jax.lax.top_k(-sg(hc), cfg.contact_vertices)
     lowest = jnp.mean(hc[low_idx])
     contact = jnp.sqrt(1.0 + (jnp.maximum(lowest - cfg.contact_margin, 0.0) / 0.01) ** 2) - 1.0
+    # and the other side: the trunk's lowest vertices may not sink more than `table_margin` into the table
+    trunk = jnp.sum(body.lbs_weights[:, jnp.asarray(_TRUNK)], -1) >= 0.5
+    _, trunk_idx = jax.lax.top_k(jnp.where(trunk, -sg(hc), -jnp.inf), cfg.contact_vertices)
+    sink = jnp.sqrt(1.0 + (jnp.maximum(-jnp.mean(hc[trunk_idx]) - cfg.table_margin, 0.0) / 0.01) ** 2) - 1.0
     terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits,
-             "betas": betas_p, "table": table, "contact": contact}
+             "betas": betas_p, "table": table, "contact": contact, "sink": sink}
     return terms, {"r2": r2, "e2": e2, "contact": low_idx}
 
 
@@ -487,7 +512,8 @@ def _data(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
-            "thickness": thick, "grid_points": pts, "covered": covered}
+            "thickness": thick, "grid_points": pts, "covered": covered, "start_betas": pred["betas"],
+            "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1)}
 
 
 def _sigma(i, cfg: RefineConfig):
@@ -546,7 +572,7 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
 
         (x, _), (curve, sigmas) = jax.lax.scan(step, (x0, tx.init(x0)), jnp.arange(cfg.steps, dtype=jnp.float32))
         after, _ = _terms(x, start, data, body, cfg, cfg.depth_sigma)
-        return x, curve, sigmas, _total(after, cfg)
+        return x, curve, sigmas, {**after, "total": _total(after, cfg)}
 
     if cfg.hypotheses > 1:
         # every hypothesis aligned rigidly; predict's start and the best of the others are then fitted
@@ -557,15 +583,19 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
         x0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), x_pred,
                            {"root": jnp.zeros(3), "euler": eulers[alt], "betas": pred["betas"], "transl": t_h[alt]})
         starts = jax.tree.map(lambda a, b: jnp.stack([a, b]), start_pred, {"root": r_h[alt], "euler": eulers[alt]})
-        xs, curves, sigmass, finals = jax.vmap(fit)(x0s, starts)
+        xs, curves, sigmass, fit_terms = jax.vmap(fit)(x0s, starts)
+        finals = fit_terms["total"]
         k = jnp.argmin(finals)
         best = jnp.where(k == 0, 0, alt)
         x, curve, sigmas = jax.tree.map(lambda a: a[k], (xs, curves, sigmass))
         start = jax.tree.map(lambda a: a[k], starts)
     else:
-        l_h, best, finals = jnp.zeros(1), jnp.int32(0), jnp.zeros(1)
+        l_h, best = jnp.zeros(1), jnp.int32(0)
         start = start_pred
-        x, curve, sigmas, _ = fit(x_pred, start_pred)
+        x, curve, sigmas, fit_terms = fit(x_pred, start_pred)
+        fit_terms = jax.tree.map(lambda a: a[None], fit_terms)
+        xs, starts = jax.tree.map(lambda a: a[None], (x, start))
+        finals = fit_terms["total"]
     before, _ = _terms(x_pred, start_pred, data, body, cfg, cfg.depth_sigma)
     after, res = _terms(x, start, data, body, cfg, cfg.depth_sigma)
     betas, rot, transl = _unpack(x, start)
@@ -579,10 +609,15 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     cw = pred["confidence"]
     q_kp = jnp.sum((res["e2"] < cfg.quality_px**2) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
     quality = jnp.where(nb > 0, 0.5 * (q_depth + q_kp), q_kp)
+
+    def fitted_keypoints(xi, si):
+        b, r, t = _unpack(xi, si)
+        return smpl.keypoints(body, smpl.forward(body, b, r, t))
+
     aux = {"before": {**before, "total": _total(before, cfg)}, "after": {**after, "total": _total(after, cfg)},
            "curve": curve, "sigma": sigmas, "points": nb, "hypothesis": best, "hypothesis_loss": l_h,
-           "fit_loss": finals,
-           "quality": quality, "quality_depth": q_depth, "covered": data["covered"], "quality_keypoints": q_kp, "thickness": data["thickness"],
+           "fit_loss": finals, "fit_terms": fit_terms, "fit_keypoints3d": jax.vmap(fitted_keypoints)(xs, starts),
+           "quality": quality, "quality_depth": q_depth, "covered": data["covered"], "covered_body": data["covered_body"], "quality_keypoints": q_kp, "thickness": data["thickness"],
            "surface": data["cell_class"], "samples": data["grid_points"], "contact": res["contact"],
            "table_normal": data["normal"], "table_offset": data["offset"]}
     return out, aux
@@ -627,8 +662,11 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     `curve [B, steps]`, the kernel's `sigma [B, steps]`, the number of body samples used
     `points [B]`, the hypotheses' rigid losses `hypothesis_loss [B, Hn]` and the chosen
     `hypothesis [B]` (0 is `predict`'s; `k + orientations * m`: rotated by k * 360 / orientations
-    degrees, mirrored if m = 1), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
-    the cover `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
+    degrees, mirrored if m = 1), the fitted starts' final objectives `fit_loss [B, F]`, terms
+    `fit_terms {name: [B, F]}` and keypoints `fit_keypoints3d [B, F, K, 3]` (F = 2, `predict`'s
+    start first, or 1 without hypotheses), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
+    the covered share of each part `covered [B, J]` and of the body `covered_body [B]`, the cover
+    `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
     2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
     `contact [B, contact_vertices]` and the table plane `table_normal [B, 3]`,
     `table_offset [B]`."""
