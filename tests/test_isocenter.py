@@ -200,3 +200,16 @@ def test_plane_coef_inverts_plane_in_camera():
     n2, o2 = plane_in_camera(coef, K, (512, 424))
     np.testing.assert_allclose(n2, n, atol=1e-5)
     assert float(o2) == pytest.approx(2.1, rel=1e-5)
+
+
+def test_the_lowest_vertex_above_the_table_by_hand():
+    from patient_jax.clinical.refine_tuning import lowest_vertex
+    from patient_jax.geometry.table import table_from_extrinsics
+
+    # a camera 2 m above the table, looking straight down: a point's height is 2 - z
+    R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
+    tab = table_from_extrinsics(R, -R @ np.array([0, 2.0, 0], np.float32))
+    v = np.array([[[0.1, 0.0, 1.7], [0.0, 0.2, 1.95], [0.0, 0.0, 1.8]],
+                  [[0.0, 0.0, 2.03], [0.3, 0.1, 1.6], [0.0, 0.0, 1.9]]], np.float32)
+    np.testing.assert_allclose(lowest_vertex(v, [tab, tab]), [0.05, -0.03], atol=1e-6)
+    np.testing.assert_allclose(lowest_vertex(v, [tab, tab], np.array([False, True, True])), [0.05, 0.1], atol=1e-6)

@@ -7,7 +7,9 @@ frame (as the study and the quickstart run it), judged by the refined mesh's abs
 
 Only validation subjects (danaLab 81-90) are accepted. A field keeps its current value unless
 another beats it by more than `tie_mm`. Writes `sweep.json`, `sweep.csv`,
-`frames.csv` (every frame under every value, and `predict` alone) and `REPORT.md`.
+`frames.csv` (every frame under every value, and `predict` alone: the mesh and isocentering errors
+and the mesh's lowest vertex, and its trunk's, above the calibrated table, beside the true mesh's)
+and `REPORT.md`.
 """
 
 from __future__ import annotations
@@ -25,15 +27,25 @@ from patient_jax.clinical.study import PROTOCOLS, calibrate_rigs, isocenter_erro
 from patient_jax.evaluate.meshes import mesh_errors, true_meshes
 from patient_jax.evaluate.report import md_table, write_markdown
 from patient_jax.evaluate.tuning import choose, validation_frames, validation_subjects
+from patient_jax.geometry.table import table_from_extrinsics
 from patient_jax.infer.batching import predict_all, refine_all
 from patient_jax.infer.bundles import load_pretrained
 from patient_jax.infer.fitting import RefineConfig
 from patient_jax.metrics import per_cover
 
-__all__ = ["run_refine_sweep"]
+__all__ = ["run_refine_sweep", "lowest_vertex"]
 
 FRAME_METRICS = ("abs_mpjpe", "mpjpe", "pa_mpjpe", "pve_t_sc", "transl_err")
 NO_WORSE = ("abs_mpjpe", "mpjpe", "pa_mpjpe", "pve_t_sc")  # refine against predict, under every cover
+
+
+def lowest_vertex(vertices, tables, mask=None) -> np.ndarray:
+    """`[N]` metres: each mesh's lowest vertex above its table (`vertices [N, V, 3]` camera frame,
+    one `TablePlane` per mesh; `mask [V]` bool: among those vertices only); negative where the
+    mesh sinks into the table."""
+    v = np.asarray(vertices, np.float64)
+    m = np.ones(v.shape[1], bool) if mask is None else np.asarray(mask, bool)
+    return np.array([float(np.min(v[i][m] @ np.asarray(t.normal, np.float64) + t.offset)) for i, t in enumerate(tables)])
 
 
 def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
@@ -67,17 +79,23 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     pred = predict_all(params, rows, batch, progress, tables)  # as the study: the calibrated table
     alone = per_cover(mesh_errors(pred.keypoints3d, pred.betas, truth, body, pred.joints3d), cover)
 
-    per_frame = []  # (field, value, frame, mesh errors, isocentering errors): frames.csv
+    per_frame = []  # (field, value, frame, mesh errors, isocentering errors, lowest vertex): frames.csv
+    true_tables = [table_from_extrinsics(R, t) for R, t in zip(truth["R"], truth["t"])]
+    # the trunk: the vertices skinned at least half to the pelvis and spine (refine's `sink` term's)
+    names = list(body.joint_names)
+    trunk = np.asarray(body.lbs_weights)[:, [names.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]].sum(-1) >= 0.5
+    true_low = [lowest_vertex(truth["vertices"], true_tables), lowest_vertex(truth["vertices"], true_tables, trunk)]
 
-    def frame_rows(name, value, me, e):
+    def frame_rows(name, value, me, e, low):
         for i, r in enumerate(rows):
             per_frame.append([name, value, r["subject"], COVERS[r["cover"]], r["frame"],
-                              *[f"{me[k][i]:.1f}" for k in FRAME_METRICS], *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS]])
+                              *[f"{me[k][i]:.1f}" for k in FRAME_METRICS], *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS],
+                              *[f"{1000 * a[i]:.1f}" for a in (low[0], true_low[0], low[1], true_low[1])]])
 
     def iso(p, name=None, value=None, me=None):
         e = isocenter_errors(body, p, truth, tables)
         if me is not None:
-            frame_rows(name, value, me, e)
+            frame_rows(name, value, me, e, [lowest_vertex(p.vertices, tables), lowest_vertex(p.vertices, tables, trunk)])
         out = {"all": {q: float(np.mean(e[q]["error"])) for q in PROTOCOLS}}
         for i, c in enumerate(COVERS):
             if (cover == i).any():
@@ -130,7 +148,8 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
                                                                   ("abs_mpjpe", "mpjpe", "pa_mpjpe", "transl_err")]])
     with open(out / "frames.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["field", "value", "subject", "cover", "frame", *FRAME_METRICS, *[f"iso_{q}" for q in PROTOCOLS]])
+        w.writerow(["field", "value", "subject", "cover", "frame", *FRAME_METRICS, *[f"iso_{q}" for q in PROTOCOLS],
+                    "lowest_mm", "true_lowest_mm", "trunk_lowest_mm", "true_trunk_lowest_mm"])
         w.writerows(per_frame)
     lines = ["# `refine`'s weights on the validation split (synthetic data only)", "",
              f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full frames "
