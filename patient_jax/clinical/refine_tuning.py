@@ -45,7 +45,8 @@ def lowest_vertex(vertices, tables, mask=None) -> np.ndarray:
     mesh sinks into the table."""
     v = np.asarray(vertices, np.float64)
     m = np.ones(v.shape[1], bool) if mask is None else np.asarray(mask, bool)
-    return np.array([float(np.min(v[i][m] @ np.asarray(t.normal, np.float64) + t.offset)) for i, t in enumerate(tables)])
+    return np.array([float(np.min(v[i][m] @ np.asarray(t.normal, np.float64) + t.offset))
+                     for i, t in enumerate(tables)])
 
 
 def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=None, subjects=range(81, 91),
@@ -83,19 +84,22 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     true_tables = [table_from_extrinsics(R, t) for R, t in zip(truth["R"], truth["t"])]
     # the trunk: the vertices skinned at least half to the pelvis and spine (refine's `sink` term's)
     names = list(body.joint_names)
-    trunk = np.asarray(body.lbs_weights)[:, [names.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]].sum(-1) >= 0.5
+    trunk_joints = [names.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]
+    trunk = np.asarray(body.lbs_weights)[:, trunk_joints].sum(-1) >= 0.5
     true_low = [lowest_vertex(truth["vertices"], true_tables), lowest_vertex(truth["vertices"], true_tables, trunk)]
 
     def frame_rows(name, value, me, e, low):
         for i, r in enumerate(rows):
             per_frame.append([name, value, r["subject"], COVERS[r["cover"]], r["frame"],
-                              *[f"{me[k][i]:.1f}" for k in FRAME_METRICS], *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS],
+                              *[f"{me[k][i]:.1f}" for k in FRAME_METRICS],
+                              *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS],
                               *[f"{1000 * a[i]:.1f}" for a in (low[0], true_low[0], low[1], true_low[1])]])
 
     def iso(p, name=None, value=None, me=None):
         e = isocenter_errors(body, p, truth, tables)
         if me is not None:
-            frame_rows(name, value, me, e, [lowest_vertex(p.vertices, tables), lowest_vertex(p.vertices, tables, trunk)])
+            frame_rows(name, value, me, e,
+                       [lowest_vertex(p.vertices, tables), lowest_vertex(p.vertices, tables, trunk)])
         out = {"all": {q: float(np.mean(e[q]["error"])) for q in PROTOCOLS}}
         for i, c in enumerate(COVERS):
             if (cover == i).any():

@@ -69,10 +69,10 @@ The objective, every term a mean weighted in `RefineConfig`:
 - **sink**: the patient lies on the table, not in it: the mean height of the `contact_vertices`
   lowest trunk vertices (skinned at least half to the pelvis and spine; the gradient through the
   translation only, as `contact`'s) may sink no more than `table_margin` below the plane
-  (Charbonnier, in cm). A limb through the table is `table`'s to bend back: lifting the whole body
-  by it (the lowest vertices of any part, tried first) wrecked the uncovered fits. Under a cover nothing else holds the body
-  up: the cover only bounds it from above, and `table`'s mean over every vertex is diluted by the
-  many that are well above the plane.
+  (Charbonnier, in cm). A limb through the table is `table`'s to bend back: lifting the whole
+  body by it (the lowest vertices of any part, tried first) wrecked the uncovered fits. Under a
+  cover nothing else holds the body up: the cover only bounds it from above, and `table`'s mean
+  over every vertex is diluted by the many that are well above the plane.
 
 **Hypotheses** (gross failures): before the fit, `orientations` rotations of `predict`'s body
 about its long axis (2: 0 and 180 degrees, supine against prone; 4 adds the quarter turns, the
@@ -142,7 +142,7 @@ class RefineConfig:
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
     w_betas: float = 0.01
-    betas_cover: float = 100.0  # validation (issue 23): 0, 10, 100, 1000; the betas held to predict's, times the body's covered share
+    betas_cover: float = 100.0  # validation (issue 23): 0, 10, 100, 1000; the pull to predict's betas, x covered share
     w_table: float = 0.05
     w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
     w_sink: float = 0.03  # validation (issue 23): 0, 0.03, 0.1, 0.3, 1
@@ -392,7 +392,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     limits = jnp.mean(_violation(euler, _limits())) / 0.1**2
     # the betas: the standard normal prior, and under a cover a pull to predict's (the cover's outline
     # is not the body's; `betas_cover` times the covered share of the body predict's mesh shows)
-    betas_p = jnp.mean(betas**2) + cfg.betas_cover * data["covered_body"] * jnp.mean((betas - data["start_betas"]) ** 2)
+    to_start = jnp.mean((betas - data["start_betas"]) ** 2)
+    betas_p = jnp.mean(betas**2) + cfg.betas_cover * data["covered_body"] * to_start
     table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
     # contact: the lowest vertices of the current pose, their heights differentiated through the
     # translation only (`contact_verts`), so that resting on the table lifts or lowers the body, never bends it
