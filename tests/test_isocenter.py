@@ -213,3 +213,7 @@ def test_the_lowest_vertex_above_the_table_by_hand():
                   [[0.0, 0.0, 2.03], [0.3, 0.1, 1.6], [0.0, 0.0, 1.9]]], np.float32)
     np.testing.assert_allclose(lowest_vertex(v, [tab, tab]), [0.05, -0.03], atol=1e-6)
     np.testing.assert_allclose(lowest_vertex(v, [tab, tab], np.array([False, True, True])), [0.05, 0.1], atol=1e-6)
+    with pytest.raises(ValueError, match=r"\[N, V, 3\]"):
+        lowest_vertex(v[0], [tab])
+    with pytest.raises(ValueError, match="mask"):
+        lowest_vertex(v, [tab, tab], np.zeros(3, bool))

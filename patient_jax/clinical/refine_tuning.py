@@ -30,7 +30,7 @@ from patient_jax.evaluate.tuning import choose, validation_frames, validation_su
 from patient_jax.geometry.table import table_from_extrinsics
 from patient_jax.infer.batching import predict_all, refine_all
 from patient_jax.infer.bundles import load_pretrained
-from patient_jax.infer.fitting import RefineConfig
+from patient_jax.infer.fitting import RefineConfig, trunk_mask
 from patient_jax.metrics import per_cover
 
 __all__ = ["run_refine_sweep", "lowest_vertex"]
@@ -44,7 +44,12 @@ def lowest_vertex(vertices, tables, mask=None) -> np.ndarray:
     one `TablePlane` per mesh; `mask [V]` bool: among those vertices only); negative where the
     mesh sinks into the table."""
     v = np.asarray(vertices, np.float64)
+    if v.ndim != 3 or v.shape[-1] != 3 or len(tables) != len(v):
+        raise ValueError(f"lowest_vertex: expected vertices [N, V, 3] and N tables, got {v.shape} and "
+                         f"{len(tables)} tables")
     m = np.ones(v.shape[1], bool) if mask is None else np.asarray(mask, bool)
+    if m.shape != (v.shape[1],) or not m.any():
+        raise ValueError(f"lowest_vertex: mask must be [{v.shape[1]}] bool with a vertex set, got {m.shape}")
     return np.array([float(np.min(v[i][m] @ np.asarray(t.normal, np.float64) + t.offset))
                      for i, t in enumerate(tables)])
 
@@ -82,10 +87,7 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
 
     per_frame = []  # (field, value, frame, mesh errors, isocentering errors, lowest vertex): frames.csv
     true_tables = [table_from_extrinsics(R, t) for R, t in zip(truth["R"], truth["t"])]
-    # the trunk: the vertices skinned at least half to the pelvis and spine (refine's `sink` term's)
-    names = list(body.joint_names)
-    trunk_joints = [names.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]
-    trunk = np.asarray(body.lbs_weights)[:, trunk_joints].sum(-1) >= 0.5
+    trunk = np.asarray(trunk_mask(body))  # refine's `sink` term's trunk
     true_low = [lowest_vertex(truth["vertices"], true_tables), lowest_vertex(truth["vertices"], true_tables, trunk)]
 
     def frame_rows(name, value, me, e, low):

@@ -117,7 +117,7 @@ from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
-           "cover_bound", "mirror_pose", "SURFACE_MODES"]
+           "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask"]
 
 TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact",
          "sink")
@@ -323,7 +323,13 @@ for _a, _b in _PAIRS:
     _MIRROR[_a], _MIRROR[_b] = _b, _a
 
 
-_TRUNK = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]  # the back and buttocks
+TRUNK_JOINTS = ("Pelvis", "Spine1", "Spine2", "Spine3")  # the back and buttocks: the sink term's trunk
+
+
+def trunk_mask(body: smpl.BodyModel) -> jax.Array:
+    """`[V]` bool: the vertices skinned at least half to `TRUNK_JOINTS` (the `sink` term's trunk)."""
+    names = list(body.joint_names)
+    return jnp.sum(jnp.asarray(body.lbs_weights)[:, jnp.asarray([names.index(n) for n in TRUNK_JOINTS])], -1) >= 0.5
 
 
 def mirror_pose(pose: ArrayLike) -> jax.Array:
@@ -402,8 +408,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     lowest = jnp.mean(hc[low_idx])
     contact = jnp.sqrt(1.0 + (jnp.maximum(lowest - cfg.contact_margin, 0.0) / 0.01) ** 2) - 1.0
     # and the other side: the trunk's lowest vertices may not sink more than `table_margin` into the table
-    trunk = jnp.sum(body.lbs_weights[:, jnp.asarray(_TRUNK)], -1) >= 0.5
-    _, trunk_idx = jax.lax.top_k(jnp.where(trunk, -sg(hc), -jnp.inf), cfg.contact_vertices)
+    _, trunk_idx = jax.lax.top_k(jnp.where(data["trunk"], -sg(hc), -jnp.inf), cfg.contact_vertices)
     sink = jnp.sqrt(1.0 + (jnp.maximum(-jnp.mean(hc[trunk_idx]) - cfg.table_margin, 0.0) / 0.01) ** 2) - 1.0
     terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits,
              "betas": betas_p, "table": table, "contact": contact, "sink": sink}
@@ -514,7 +519,7 @@ def _data(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
             "thickness": thick, "grid_points": pts, "covered": covered, "start_betas": pred["betas"],
-            "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1)}
+            "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1), "trunk": trunk_mask(body)}
 
 
 def _sigma(i, cfg: RefineConfig):
