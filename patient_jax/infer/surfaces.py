@@ -33,7 +33,7 @@ from patient_jax.models.surface import SurfaceNet
 from patient_jax.models.transfer import flatten_variables, nest_paths
 
 __all__ = ["SURFACES", "SurfaceHead", "box_grid", "grid_cells", "surface_inputs", "grid_labels", "surface_probs",
-           "load_surface_head", "save_surface_head", "SURFACE_HEADS", "NUM_CHANNELS", "HEIGHT_SCALE"]
+           "load_surface_head", "save_surface_head", "save_head_arrays", "load_head_arrays", "SURFACE_HEADS", "NUM_CHANNELS", "HEIGHT_SCALE"]
 
 NUM_CHANNELS = 6
 HEIGHT_SCALE = 5.0  # the height channel is metres x this
@@ -130,26 +130,52 @@ def surface_probs(head: SurfaceHead, inputs: ArrayLike) -> jax.Array:
     return jax.nn.softmax(logits, -1).reshape(lead + logits.shape[1:])
 
 
-def save_surface_head(path, head: SurfaceHead, meta: dict | None = None) -> Path:
-    """Write `head` as an npz: `params/...` arrays and `meta` (JSON bytes: width, grid, channels
-    and `meta`'s entries)."""
+def save_head_arrays(path, params: dict, meta: dict) -> Path:
+    """Write a head's `params` as an npz: `params/...` float32 arrays and `meta` (JSON bytes),
+    atomically (a temporary file renamed). The surface and facing heads' format."""
     path = Path(path)
-    flat = {f"params/{n}": np.asarray(v, np.float32) for (_, n), v in flatten_variables({"params": head.params}).items()}
-    m = {"kind": "surface_head", "width": head.width, "grid": head.grid, "channels": NUM_CHANNELS,
-         "surfaces": list(SURFACES), **(meta or {})}
+    flat = {f"params/{n}": np.asarray(v, np.float32) for (_, n), v in flatten_variables({"params": params}).items()}
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, meta=np.frombuffer(json.dumps(m).encode(), np.uint8), **flat)
+    np.savez(tmp, meta=np.frombuffer(json.dumps(meta).encode(), np.uint8), **flat)
     tmp.rename(path)
     return path
 
 
+def load_head_arrays(path, check, what: str) -> tuple[dict, dict]:
+    """Read a `save_head_arrays` file -> `(params, meta)`, untrusted: no pickle, and every array
+    checked against a template. `check(meta) -> (variables, name)`: the network's variables (or
+    their shapes, `jax.eval_shape`) that meta names, and its name for the messages; it raises
+    ValueError for a meta that is not `what`'s. A corrupt file is a ValueError."""
+    p = Path(path)
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+        meta = json.loads(arrays.pop("meta").tobytes().decode())
+        variables, name = check(meta)
+    except Exception as e:  # noqa: BLE001
+        if isinstance(e, ValueError) and str(e).startswith(f"{p}:"):  # check's own verdict on the meta
+            raise
+        raise ValueError(f"cannot read the {what} {p}: {e} (expected a save_{what.replace(' ', '_')} file)") from None
+    want = {n: tuple(a.shape) for (_, n), a in flatten_variables(variables).items()}
+    got = {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")}
+    extra, missing = sorted(set(arrays) - {f"params/{k}" for k in want}), sorted(set(want) - set(got))
+    if extra or missing:
+        raise ValueError(f"{p}: entries do not match {name}: missing {missing[:4]}, unexpected {extra[:4]}")
+    for k, shape in want.items():
+        if got[k].shape != shape or not np.all(np.isfinite(got[k])):
+            raise ValueError(f"{p}: params/{k} has shape {got[k].shape} (expected {shape}) or non-finite values")
+    return nest_paths({k: jnp.asarray(v, jnp.float32) for k, v in got.items()}), meta
+
+
+def save_surface_head(path, head: SurfaceHead, meta: dict | None = None) -> Path:
+    """Write `head` as an npz: `params/...` arrays and `meta` (JSON bytes: width, grid, channels
+    and `meta`'s entries)."""
+    return save_head_arrays(path, head.params, {"kind": "surface_head", "width": head.width, "grid": head.grid,
+                                                 "channels": NUM_CHANNELS, "surfaces": list(SURFACES), **(meta or {})})
+
+
 _HEADS: dict = {}
-
-
-def _template(width: int) -> dict:
-    v = jax.eval_shape(lambda: SurfaceNet(width=width).init(jax.random.PRNGKey(0), jnp.zeros((1, 8, 8, NUM_CHANNELS))))
-    return {n: tuple(a.shape) for (_, n), a in flatten_variables(v).items()}
 
 
 def load_surface_head(name_or_path="surface-small") -> SurfaceHead:
@@ -165,25 +191,16 @@ def load_surface_head(name_or_path="surface-small") -> SurfaceHead:
     key = (str(p.resolve()), st.st_mtime_ns, st.st_size)
     if key in _HEADS:
         return _HEADS[key]
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-        meta = json.loads(arrays.pop("meta").tobytes().decode())
+
+    def check(meta):
         width, grid = int(meta["width"]), int(meta["grid"])
-    except Exception as e:  # noqa: BLE001
-        raise ValueError(f"cannot read the surface head {p}: {e} (expected a save_surface_head file)") from None
-    if meta.get("kind") != "surface_head" or meta.get("channels") != NUM_CHANNELS or grid % 4 or width < 1:
-        raise ValueError(f"{p}: not a surface head of {NUM_CHANNELS} input channels (meta {meta})")
-    want = _template(width)
-    got = {k[len("params/"):]: v for k, v in arrays.items() if k.startswith("params/")}
-    extra, missing = sorted(set(arrays) - {f"params/{k}" for k in want}), sorted(set(want) - set(got))
-    if extra or missing:
-        raise ValueError(f"{p}: entries do not match SurfaceNet(width={width}): missing {missing[:4]}, "
-                         f"unexpected {extra[:4]}")
-    for k, shape in want.items():
-        if got[k].shape != shape or not np.all(np.isfinite(got[k])):
-            raise ValueError(f"{p}: params/{k} has shape {got[k].shape} (expected {shape}) or non-finite values")
-    params = nest_paths({k: jnp.asarray(v, jnp.float32) for k, v in got.items()})
-    head = SurfaceHead(params=params, width=width, grid=grid)
+        if meta.get("kind") != "surface_head" or meta.get("channels") != NUM_CHANNELS or grid % 4 or width < 1:
+            raise ValueError(f"{p}: not a surface head of {NUM_CHANNELS} input channels (meta {meta})")
+        v = jax.eval_shape(lambda: SurfaceNet(width=width).init(jax.random.PRNGKey(0),
+                                                                jnp.zeros((1, 8, 8, NUM_CHANNELS))))
+        return v, f"SurfaceNet(width={width})"
+
+    params, meta = load_head_arrays(p, check, "surface head")
+    head = SurfaceHead(params=params, width=int(meta["width"]), grid=int(meta["grid"]))
     _HEADS[key] = head
     return head
