@@ -138,8 +138,8 @@ def test_the_refine_plan_trains_the_head_tunes_on_validation_and_runs_the_study_
     rp = script("reproduce")
     steps = rp.plan_refine(tmp_path)
     names = [s.name for s in steps]
-    assert names == ["surface_data_val", "surface_data_lab", "surface_data_random", "surface_head", "refine_tune",
-                     "refine_study"]
+    assert names == ["surface_data_val", "surface_data_lab", "surface_data_random", "surface_head", "facing_data_lab",
+                     "facing_data_random", "facing_head", "refine_tune", "refine_study"]
     val = str(tmp_path / "surface" / "val")
     a = list(steps[0].argv)
     assert a[a.index("--out") + 1] == val and a[a.index("--subjects") + 1] == "81-90" and "--empty" in a
@@ -148,7 +148,13 @@ def test_the_refine_plan_trains_the_head_tunes_on_validation_and_runs_the_study_
         assert 1 <= lo <= hi <= 80 and s.argv[s.argv.index("--seed") + 1] != a[a.index("--seed") + 1]
     head = dict(x.split("=", 1) for x in steps[3].argv if "=" in x)
     assert head["val_root"] == val and head["data_root"] == str(tmp_path / "surface" / "train")
-    tune = list(steps[4].argv)
+    for s in steps[4:6]:  # the facing head's frames: training subjects only, a seed of their own
+        lo, hi = (int(x) for x in s.argv[s.argv.index("--subjects") + 1].split("-"))
+        assert 1 <= lo <= hi <= 80 and s.argv[s.argv.index("--seed") + 1] not in (
+            a[a.index("--seed") + 1], steps[1].argv[steps[1].argv.index("--seed") + 1])
+    facing = dict(x.split("=", 1) for x in steps[6].argv if "=" in x)
+    assert facing["val_root"] == val and facing["data_root"] == str(tmp_path / "facing" / "train")
+    tune = list(steps[7].argv)
     assert tune[tune.index("--data") + 1] == val  # chosen on the validation frames
     assert [x.split("=")[0] for x in tune if "=" in x] == [f for f, _ in rp.REFINE_SWEEPS]
-    assert "--data" not in steps[5].argv  # the study renders its own held-out patients, once, last
+    assert "--data" not in steps[8].argv  # the study renders its own held-out patients, once, last

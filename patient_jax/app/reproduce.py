@@ -185,12 +185,13 @@ def plan_refine(out: Path) -> list[Step]:
     """`refine` under covers with the shipped weights (`synthetic-small`): the surface head's
     frames (their own seeds: training subjects in the fixed lab and the randomised domain, the
     validation split with empty-table frames), the head (`train_surface.py`, copied into the
-    package by hand as `surface-small.npz`), `refine`'s settings swept on the validation frames
+    package by hand as `surface-small.npz`), the facing head's frames and the head
+    (`train_facing.py`, copied by hand as `facing-small.npz`), `refine`'s settings swept on the validation frames
     (`REFINE_SWEEPS`; the choices go into `RefineConfig`'s defaults by hand), then the study once
     (`evaluate_isocenter.py`: 40 held-out patients x 3 covers)."""
     _, runs, _, train = _helpers(out)
     cli = ("-m", "patient_jax.app.cli", "synth-slp")
-    tr, val = out / "surface" / "train", out / "surface" / "val"
+    tr, val, fa = out / "surface" / "train", out / "surface" / "val", out / "facing" / "train"
     return [
         Step("surface_data_val", (*cli, "--out", str(val), "--subjects", "81-90", "--frames", "2", "--seed", "7072",
                                   "--batch", "2", "--empty"),
@@ -203,6 +204,15 @@ def plan_refine(out: Path) -> list[Step]:
         Step("surface_head", train("surface", "surface", f"data_root={tr}", f"val_root={val}", on_slp=False,
                                    config="shipped"),
              "the surface head (body, cover, other on refine's grid), evaluated on the validation frames", 5),
+        Step("facing_data_lab", (*cli, "--out", str(fa), "--subjects", "1-40", "--frames", "8", "--seed", "7081"),
+             "the facing head's training frames, fixed lab (subjects 1-40): 960", 4),
+        Step("facing_data_random", (*cli, "--out", str(fa), "--subjects", "41-80", "--frames", "8", "--seed", "7081",
+                                    "--scenes", "random"),
+             "the facing head's training frames, randomised scenes (subjects 41-80): 960", 4),
+        Step("facing_head", train("facing", "facing", f"data_root={fa}", f"val_root={val}", on_slp=False,
+                                  config="shipped"),
+             "the facing head (which way the head faces, from a crop around it), evaluated on the validation "
+             "frames", 5),
         Step("refine_tune", ("experiments/tune_refine.py", "--out", str(out / "tune_refine"), "--data", str(val),
                              "--frames", "2", "--tie", "0.5", "--no-progress",
                              *[a for f, v in REFINE_SWEEPS for a in ("--sweep", f"{f}={v}")]),

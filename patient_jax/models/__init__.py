@@ -9,6 +9,7 @@ compiler settings the benchmarks use.
 """
 
 from patient_jax.models.decoding import decode_heatmaps, decode_keypoints, decode_to_frame, gaussian_blur, heatmap_to_image
+from patient_jax.models.facing import FacingNet, FacingNetSmall, FacingNetTiny, facing_loss
 from patient_jax.models.fusion import (Attention, AttentiveFusion, AttentiveFusionTiny, RGBDKeypointNet,
                                        fusion_labels, fusion_loss)
 from patient_jax.models.pose_hrnet import HRNET_ARCHS, HRNet, HRNetTiny, HRNetW18, HRNetW18Small, HRNetW32, HRNetW48, hrnet
@@ -22,7 +23,7 @@ from patient_jax.models.surface import NUM_SURFACES, SurfaceNet, SurfaceNetSmall
 from patient_jax.models.transfer import TransferReport, flatten_variables, transfer_params
 
 __all__ = [
-    "Attention", "AttentiveFusion", "AttentiveFusionTiny", "BatchNorm", "Conv", "DepthAugConfig", "HRNet",
+    "Attention", "AttentiveFusion", "FacingNet", "FacingNetSmall", "FacingNetTiny", "facing_loss", "AttentiveFusionTiny", "BatchNorm", "Conv", "DepthAugConfig", "HRNet",
     "HRNetTiny", "HRNetW18", "HRNetW18Small", "HRNET_ARCHS", "hrnet", "HRNetW32", "HRNetW48", "MeshRegressor",
     "MeshRegressorSmall", "MeshRegressorTiny", "PoseResNet", "REGRESSOR_ARCHS", "regressor",
     "RGBDKeypointNet", "NUM_SURFACES", "SurfaceNet", "SurfaceNetSmall", "SurfaceNetTiny", "surface_loss", "ResNet", "ResNet18", "ResNet34", "ResNet50", "ResNetTiny", "SimSiam", "TransferReport",

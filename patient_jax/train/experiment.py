@@ -27,7 +27,8 @@ __all__ = ["run", "parser", "main", "task_module", "TASKS"]
 # the paper's four training stages: name -> the module with `get_config`, `build_task` and `DESCRIPTION`
 TASKS = {"simsiam": "patient_jax.train.tasks.simsiam", "keypoints": "patient_jax.train.tasks.keypoints",
          "fusion": "patient_jax.train.tasks.fusion", "regressor": "patient_jax.train.tasks.regressor",
-         "surface": "patient_jax.train.tasks.surface"}  # and refine's surface head
+         "surface": "patient_jax.train.tasks.surface",  # and refine's surface head
+         "facing": "patient_jax.train.tasks.facing"}  # and its facing head
 
 
 def parser(description: str) -> argparse.ArgumentParser:
