@@ -217,3 +217,37 @@ def test_the_covered_fraction_of_each_part_against_numpy(refined, shipped, frame
     bare = np.array([e["cover"] == "uncover" for e in exs])
     # under the blanket the pelvis's part is mostly covered; uncovered, hardly anything is
     assert got[blanket][:, 0].mean() > 0.5 and got[bare].mean() < 0.1, (got[blanket][:, 0], got[bare].mean())
+
+
+# the facing head: sign accuracy where the face is clearly up or down; measured 0.969 and 0.992 on
+# validation B and C (180 frames each, RESULTS.md); the floor leaves one miss in these few frames
+FACING_FLOOR = 0.85
+
+
+@pytest.mark.slow
+def test_the_facing_head_tells_face_up_from_face_down_on_fresh_frames(refined, shipped, frames):
+    """The shipped facing head on the 12 danaLab frames, at predict's keypoints, against the true
+    head's forward axis: the rotation chain pelvis -> head composed in numpy (scipy rotations)
+    from the scene's pose, dotted with the table's up (the table frame's y)."""
+    import jax
+    from scipy.spatial.transform import Rotation
+
+    import smpl
+    from patient_jax.infer.facing import facing_of, head_crop, load_facing_head
+
+    exs, p, _, _, _, _, _ = refined
+    _, x, _ = frames["danaLab"]
+    head = load_facing_head()
+    est = np.asarray(facing_of(head, jax.vmap(lambda r, k: head_crop(r, k, head.size))(x, p.keypoints)))
+    chain = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "Neck", "Head")]
+    truth = []
+    for e in exs:
+        R = np.eye(3)
+        for j in chain:
+            R = R @ Rotation.from_rotvec(np.asarray(e["extras"]["pose"][j], np.float64)).as_matrix()
+        truth.append(R[1, 2])  # the forward axis (column z) along the table's up (y)
+    truth = np.array(truth)
+    clear = np.abs(truth) > 0.5
+    assert clear.sum() >= 6 and np.all(np.abs(est) < 1)
+    acc = float(np.mean(np.sign(est[clear]) == np.sign(truth[clear])))
+    assert acc >= FACING_FLOOR, (est, truth)
