@@ -305,3 +305,42 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     mirrored = dataclasses.replace(start, pose=jnp.asarray(m), vertices=om.vertices, joints3d=om.joints,
                                    keypoints3d=smpl.keypoints(body, om))
     assert aligned(np.asarray(F.refine(body, mirrored, rgbd, K, CFG)[0].joints3d)) < 0.03
+
+
+def _constant_facing_head(value: float):
+    """A facing head that says `value` for any crop: every weight 0 but the output's bias."""
+    from patient_jax import models as M
+    from patient_jax.infer.facing import FACING_CHANNELS, FacingHead
+
+    v = M.FacingNetTiny().init(jax.random.PRNGKey(0), jnp.zeros((1, 16, 16, FACING_CHANNELS)))
+    p = jax.tree.map(jnp.zeros_like, v["params"])
+    p["output"]["bias"] = jnp.full((1,), np.arctanh(value), jnp.float32)
+    return FacingHead(params=p, width=4, size=16)
+
+
+def test_the_facing_evidence_weighs_the_starts(scene, fitted):
+    """The frame is supine (the face up, to the camera). A head that agrees keeps predict's start; one
+    that says face down, weighted heavily, makes refine keep the start turned over (half a turn),
+    although the depth fits predict's better. The term is (cos - estimate)^2, cos the fitted head's
+    forward axis against the table's normal, from a numpy rotation chain."""
+    from scipy.spatial.transform import Rotation
+
+    body, rgbd, _ = scene
+    start = fitted[0]
+    cfg = dataclasses.replace(CFG, w_facing=10.0)
+    chain = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "Neck", "Head")]
+    for value, turned in ((0.95, False), (-0.95, True)):
+        out, aux = F.refine(body, start, rgbd, K, cfg, facing_head=_constant_facing_head(value))
+        assert float(aux["facing"]) == pytest.approx(value, abs=1e-5)
+        assert (int(aux["hypothesis"]) % cfg.orientations == cfg.orientations // 2) == turned, np.asarray(
+            aux["fit_loss"])
+        Rg = np.eye(3)
+        for j in chain:
+            Rg = Rg @ Rotation.from_rotvec(np.asarray(out.pose[j], np.float64)).as_matrix()
+        n = np.asarray(aux["table_normal"], np.float64)
+        assert n @ [0, 0, -1] > 0.99  # the mattress fit's normal: up, to the camera
+        cos = Rg[:, 2] @ n
+        assert (cos > 0.5) != turned, cos
+        assert float(aux["after"]["facing"]) == pytest.approx((cos - value) ** 2, abs=1e-4)
+    with pytest.raises(ValueError, match="facing_head"):
+        F.refine(body, start, rgbd, K, cfg, facing_head=3)

@@ -7,8 +7,9 @@ frame (as the study and the quickstart run it), judged by the refined mesh's abs
 
 Only validation subjects (danaLab 81-90) are accepted. A field keeps its current value unless
 another beats it by more than `tie_mm`. Writes `sweep.json`, `sweep.csv`,
-`frames.csv` (every frame under every value, and `predict` alone: the mesh and isocentering errors
-and the mesh's lowest vertex, and its trunk's, above the calibrated table, beside the true mesh's)
+`frames.csv` (every frame under every value, and `predict` alone: the mesh and isocentering errors,
+the mesh's lowest vertex, and its trunk's, above the calibrated table, beside the true mesh's, the
+start refine kept and the facing head's estimate)
 and `REPORT.md`.
 """
 
@@ -90,18 +91,19 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     trunk = np.asarray(trunk_mask(body))  # refine's `sink` term's trunk
     true_low = [lowest_vertex(truth["vertices"], true_tables), lowest_vertex(truth["vertices"], true_tables, trunk)]
 
-    def frame_rows(name, value, me, e, low):
+    def frame_rows(name, value, me, e, low, kept):
         for i, r in enumerate(rows):
             per_frame.append([name, value, r["subject"], COVERS[r["cover"]], r["frame"],
                               *[f"{me[k][i]:.1f}" for k in FRAME_METRICS],
                               *[f"{e[q]['error'][i]:.1f}" for q in PROTOCOLS],
-                              *[f"{1000 * a[i]:.1f}" for a in (low[0], true_low[0], low[1], true_low[1])]])
+                              *[f"{1000 * a[i]:.1f}" for a in (low[0], true_low[0], low[1], true_low[1])],
+                              *(("", "") if kept is None else (int(kept["hypothesis"][i]), f"{kept['facing'][i]:.2f}"))])
 
-    def iso(p, name=None, value=None, me=None):
+    def iso(p, name=None, value=None, me=None, kept=None):
         e = isocenter_errors(body, p, truth, tables)
         if me is not None:
             frame_rows(name, value, me, e,
-                       [lowest_vertex(p.vertices, tables), lowest_vertex(p.vertices, tables, trunk)])
+                       [lowest_vertex(p.vertices, tables), lowest_vertex(p.vertices, tables, trunk)], kept)
         out = {"all": {q: float(np.mean(e[q]["error"])) for q in PROTOCOLS}}
         for i, c in enumerate(COVERS):
             if (cover == i).any():
@@ -120,16 +122,18 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
         for v in values:
             cfg = dataclasses.replace(start, **{name: type(getattr(start, name))(v)})
             if cfg in fits:
-                ref, fe, seconds = fits[cfg]
+                ref, fe, seconds, kept = fits[cfg]
             else:
                 t0 = time.perf_counter()
-                ref, _, _ = refine_all(body, pred, rows, cfg, tables, batch, progress)
+                ref, _, _, kept = refine_all(body, pred, rows, cfg, tables, batch, progress,
+                                             keep=("hypothesis", "facing"))
+                kept = {k: np.asarray(a) for k, a in kept.items()}
                 fe = mesh_errors(ref.keypoints3d, ref.betas, truth, body, ref.joints3d)
                 seconds = time.perf_counter() - t0
                 if cfg == start:
-                    fits[cfg] = (ref, fe, seconds)
+                    fits[cfg] = (ref, fe, seconds, kept)
             me = per_cover(fe, cover)
-            res[name].append({"value": v, "seconds": seconds, "results": me, "iso": iso(ref, name, v, fe)})
+            res[name].append({"value": v, "seconds": seconds, "results": me, "iso": iso(ref, name, v, fe, kept)})
         current = getattr(start, name)
         score = (lambda r: r["iso"]["all"]["mean"]) if criterion == "iso_mm" else (
             lambda r: r["results"]["all"]["abs_mpjpe"])
@@ -155,7 +159,7 @@ def run_refine_sweep(out, fields: dict, weights: str = "synthetic-small", data=N
     with open(out / "frames.csv", "w", newline="") as f:
         w = csv.writer(f)
         w.writerow(["field", "value", "subject", "cover", "frame", *FRAME_METRICS, *[f"iso_{q}" for q in PROTOCOLS],
-                    "lowest_mm", "true_lowest_mm", "trunk_lowest_mm", "true_trunk_lowest_mm"])
+                    "lowest_mm", "true_lowest_mm", "trunk_lowest_mm", "true_trunk_lowest_mm", "hypothesis", "facing"])
         w.writerows(per_frame)
     lines = ["# `refine`'s weights on the validation split (synthetic data only)", "",
              f"Weights `{weights}`; danaLab validation subjects {subjects[0]}-{subjects[-1]}, {len(rows)} full frames "

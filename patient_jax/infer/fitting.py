@@ -73,6 +73,12 @@ The objective, every term a mean weighted in `RefineConfig`:
   body by it (the lowest vertices of any part, tried first) wrecked the uncovered fits. Under a
   cover nothing else holds the body up: the cover only bounds it from above, and `table`'s mean
   over every vertex is diluted by the many that are well above the plane.
+- **facing**: which way the head faces, `(cos - f)^2`: `cos` the fitted head's forward axis (the
+  face's) against the table's normal, `f` the facing head's estimate from an RGB-D crop around
+  `predict`'s head keypoints (`infer.facing`, the shipped `facing-small`; 1 face up, -1 face down).
+  Without gradients: it weighs the starts (a supine body against the same body turned over and
+  mirrored, which the 2D keypoints cannot tell apart), it never turns the head. Under a cover the
+  head is what stays bare; the face against the hair tells the two apart where the depth does not.
 
 **Hypotheses** (gross failures): before the fit, `orientations` rotations of `predict`'s body
 about its long axis (2: 0 and 180 degrees, supine against prone; 4 adds the quarter turns, the
@@ -81,7 +87,9 @@ body fitted the cover's bound as well and won on frames `predict` had right), ea
 mirrored left-right if `flips`, are each aligned rigidly (root rotation and translation,
 `rigid_steps` Adam steps at `depth_sigma_start`, the pose held). `predict`'s start and the best
 of the others by that rigid objective are both fitted in full (one batched fit), and the lower
-final objective is kept (`aux["hypothesis"]`, `aux["hypothesis_loss"]` the rigid objectives,
+final objective is kept (with `select_on_pose` off, the objective less the pose prior: each
+start's prior is centred on its own start, so it says how far each fit moved, not which start
+is right) (`aux["hypothesis"]`, `aux["hypothesis_loss"]` the rigid objectives,
 `aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and `aux["fit_keypoints3d"]`
 their keypoints: what the start not kept would have given). Choosing on the rigid objective alone picked wrong
 starts on the validation split (RESULTS.md).
@@ -111,6 +119,7 @@ from jax.typing import ArrayLike
 import smpl
 from data_synth.poses import joint_limits
 from patient_jax.geometry.table import TablePlane, mattress_plane, plane_in_camera
+from patient_jax.infer.facing import HEAD_JOINT, FacingHead, facing_of, head_crop, load_facing_head
 from patient_jax.infer.surfaces import SurfaceHead, grid_cells, load_surface_head, surface_inputs, surface_probs
 from patient_jax.infer.types import PredictConfig, PredictParams, Prediction, check_input
 from patient_jax.xla import jit
@@ -120,7 +129,7 @@ __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_s
            "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask"]
 
 TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact",
-         "sink")
+         "sink", "facing")
 SURFACE_MODES = ("head", "height")
 
 
@@ -146,6 +155,7 @@ class RefineConfig:
     w_table: float = 0.05
     w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
     w_sink: float = 0.03  # validation (issue 23): 0, 0.03, 0.1, 0.3, 1
+    w_facing: float = 0.0  # the facing head's estimate against each start's head (a choice between starts only)
     depth_sigma: float = 0.02  # metres (the end of the fit)
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
@@ -171,6 +181,7 @@ class RefineConfig:
     orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
     rigid_steps: int = 10
+    select_on_pose: bool = True  # the two fitted starts compared with their pose priors (or without them)
     quality_depth: float = 0.03  # metres
     quality_px: float = 16.0
 
@@ -342,11 +353,12 @@ def mirror_pose(pose: ArrayLike) -> jax.Array:
 
 
 def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyModel, cfg: RefineConfig, sigma,
-                contact_verts, normals=None):
+                contact_verts, head_forward, normals=None):
     """The objective's terms on a posed mesh `verts [V, 3]` (camera frame) and its keypoints
     `kp3 [K, 3]`; also the residuals `quality` and the contact vertices use. `contact_verts`:
-    `verts` with gradients through the translation only; `normals [V', 3]`: the fit vertices'
-    normals when known (the rigid stage rotates them), else computed."""
+    `verts` with gradients through the translation only; `head_forward [3]`: the head joint's
+    forward axis (camera frame); `normals [V', 3]`: the fit vertices' normals when known (the
+    rigid stage rotates them), else computed."""
     K = data["K"]
     sg = jax.lax.stop_gradient
     sub = verts[::cfg.vertex_stride]
@@ -410,8 +422,12 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     # and the other side: the trunk's lowest vertices may not sink more than `table_margin` into the table
     _, trunk_idx = jax.lax.top_k(jnp.where(data["trunk"], -sg(hc), -jnp.inf), cfg.contact_vertices)
     sink = jnp.sqrt(1.0 + (jnp.maximum(-jnp.mean(hc[trunk_idx]) - cfg.table_margin, 0.0) / 0.01) ** 2) - 1.0
-    terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose, "limits": limits,
-             "betas": betas_p, "table": table, "contact": contact, "sink": sink}
+    # facing: the head's forward axis against the table's normal, beside the facing head's estimate of the
+    # frame; without gradients: it weighs the starts (supine against prone), it does not turn the head
+    fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
+    facing = (fac - data["facing"]) ** 2
+    terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose,
+             "limits": limits, "betas": betas_p, "table": table, "contact": contact, "sink": sink, "facing": facing}
     return terms, {"r2": r2, "e2": e2, "contact": low_idx}
 
 
@@ -471,10 +487,10 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
     o = smpl.forward(body, betas, rot, transl)
     vc = jax.lax.stop_gradient(o.vertices - transl) + transl
     return _mesh_terms(o.vertices, smpl.keypoints(body, o), x["euler"], start["euler"], betas, data, body, cfg, sigma,
-                       vc)
+                       vc, o.transforms[HEAD_JOINT, :3, 2])
 
 
-def _data(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
+def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
     depth = rgbd[..., 3]
     if table is None:
         coef = mattress_plane(depth, PredictConfig().plane_stride)
@@ -514,7 +530,12 @@ def _data(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
     k = 2 * cfg.cover_window + 1
     ch = jnp.where(cover_s, h, -jnp.inf).reshape(cfg.grid, cfg.grid)
     ch = jax.lax.reduce_window(ch, -jnp.inf, jax.lax.max, (k, k), (1, 1), "SAME").reshape(-1)
+    if facer is None:
+        facing = jnp.float32(0.0)
+    else:
+        facing = facing_of(facer, head_crop(rgbd, pred["keypoints"], facer.size)[None])[0]
     return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts[take],
+            "facing": facing,
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
@@ -530,7 +551,7 @@ def _sigma(i, cfg: RefineConfig):
 def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     """One hypothesis aligned rigidly: `(root', transl', loss)`."""
     o, _ = _posed(body, betas, root, euler, transl)
-    v0, k0, j0 = o.vertices, smpl.keypoints(body, o), o.joints[0]
+    v0, k0, j0, f0 = o.vertices, smpl.keypoints(body, o), o.joints[0], o.transforms[HEAD_JOINT, :3, 2]
     n0 = _subset_normals(v0, np.asarray(body.faces), cfg.vertex_stride)
     tx = optax.scale_by_adam()
     lrs = {"r": cfg.lr_root * 2.0, "t": cfg.lr_transl * 2.0}
@@ -539,7 +560,7 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
         Rr = axis_angle_to_matrix(x["r"])
         v, k = (v0 - j0) @ Rr.T + j0 + x["t"], (k0 - j0) @ Rr.T + j0 + x["t"]
         vc = jax.lax.stop_gradient(v - x["t"]) + x["t"]
-        t, _ = _mesh_terms(v, k, euler, euler, betas, data, body, cfg, cfg.depth_sigma_start, vc, n0 @ Rr.T)
+        t, _ = _mesh_terms(v, k, euler, euler, betas, data, body, cfg, cfg.depth_sigma_start, vc, Rr @ f0, n0 @ Rr.T)
         return _total(t, cfg)
 
     def step(carry, _):
@@ -553,8 +574,8 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
 
 
-def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
-    data = _data(body, pred, rgbd, K, table, head, cfg)
+def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
+    data = _data(body, pred, rgbd, K, table, head, facer, cfg)
     roots, eulers = _hypotheses(dict(pred, table_normal=data["normal"]), cfg)
     x_pred = {"root": jnp.zeros(3), "euler": eulers[0], "betas": pred["betas"], "transl": pred["transl"]}
     start_pred = {"root": roots[0], "euler": eulers[0]}
@@ -591,7 +612,9 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
         starts = jax.tree.map(lambda a, b: jnp.stack([a, b]), start_pred, {"root": r_h[alt], "euler": eulers[alt]})
         xs, curves, sigmass, fit_terms = jax.vmap(fit)(x0s, starts)
         finals = fit_terms["total"]
-        k = jnp.argmin(finals)
+        # each start's pose prior is centred on that start: without it, the starts are compared on the
+        # terms they share (the data, the table, the limits and the betas prior)
+        k = jnp.argmin(finals if cfg.select_on_pose else finals - cfg.w_pose * fit_terms["pose"])
         best = jnp.where(k == 0, 0, alt)
         x, curve, sigmas = jax.tree.map(lambda a: a[k], (xs, curves, sigmass))
         start = jax.tree.map(lambda a: a[k], starts)
@@ -625,33 +648,36 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
            "fit_loss": finals, "fit_terms": fit_terms, "fit_keypoints3d": jax.vmap(fitted_keypoints)(xs, starts),
            "quality": quality, "quality_depth": q_depth, "covered": data["covered"], "covered_body": data["covered_body"], "quality_keypoints": q_kp, "thickness": data["thickness"],
            "surface": data["cell_class"], "samples": data["grid_points"], "contact": res["contact"],
-           "table_normal": data["normal"], "table_offset": data["offset"]}
+           "table_normal": data["normal"], "table_offset": data["offset"], "facing": data["facing"]}
     return out, aux
 
 
 TRACES = {"refine": 0}
 
 
-def _refine_impl(body, pred: dict, rgbd, K, table, head, cfg: RefineConfig):
+def _refine_impl(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
     TRACES["refine"] += 1
     tab_axis = None if table is None else (0, 0)
-    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, None))(body, pred, rgbd, K, table, head, cfg)
+    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, None, None))(body, pred, rgbd, K, table, head,
+                                                                                  facer, cfg)
 
 
-_refine_batch = jit(_refine_impl, static_argnums=(6,))
+_refine_batch = jit(_refine_impl, static_argnums=(7,))
 
 
 def refine_loss(model: smpl.BodyModel, prediction: Prediction, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,
-                config: RefineConfig = RefineConfig(), table: Any = None, surface_head: Any = None) -> dict:
+                config: RefineConfig = RefineConfig(), table: Any = None, surface_head: Any = None,
+                facing_head: Any = None) -> dict:
     """The objective's terms `{name: [B]}` (and `total`) at `prediction`, without fitting."""
     _, aux = refine(model, prediction, rgbd, intrinsics, dataclasses.replace(config, steps=0, orientations=1,
-                                                                             flips=False), table, surface_head)
+                                                                             flips=False), table, surface_head,
+                    facing_head)
     return aux["before"]
 
 
 def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: ArrayLike,
            intrinsics: ArrayLike | None = None, config: RefineConfig = RefineConfig(),
-           table: Any = None, surface_head: Any = None) -> tuple[Prediction, dict]:
+           table: Any = None, surface_head: Any = None, facing_head: Any = None) -> tuple[Prediction, dict]:
     """Fit SMPL to the depth (module docstring), starting from `prediction`.
 
     `model`: the body model `predict` used (`params.body`; a `PredictParams` is accepted).
@@ -660,7 +686,9 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     a `geometry.TablePlane` (a calibration), or a list of one per frame, for the table
     term and the depth's table cut; default: each frame's own mattress fit. `surface_head`:
     an `infer.surfaces.SurfaceHead` or the name or path of one (default the shipped
-    `surface-small`), used when `config.surfaces == "head"`.
+    `surface-small`), used when `config.surfaces == "head"`. `facing_head`: an
+    `infer.facing.FacingHead` or the name or path of one (default the shipped `facing-small`),
+    used when `config.w_facing > 0`.
 
     Returns `(refined, aux)`: a `Prediction` with pose, betas, transl, vertices, joints3d and
     keypoints3d refitted (the 2D keypoints, score, box are `predict`'s), and `aux` with the
@@ -674,8 +702,8 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     the covered share of each part `covered [B, J]` and of the body `covered_body [B]`, the cover
     `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
     2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
-    `contact [B, contact_vertices]` and the table plane `table_normal [B, 3]`,
-    `table_offset [B]`."""
+    `contact [B, contact_vertices]`, the table plane `table_normal [B, 3]`,
+    `table_offset [B]`, and the facing head's estimate `facing [B]` (0 when `w_facing` is 0)."""
     body = model.body if isinstance(model, PredictParams) else model
     if not isinstance(body, smpl.BodyModel):
         raise ValueError(f"refine: model must be an smpl.BodyModel (params.body) or PredictParams, got "
@@ -720,8 +748,17 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
         if head.grid != config.grid:
             raise ValueError(f"refine: the surface head was trained on a {head.grid} x {head.grid} grid, the config's "
                              f"grid is {config.grid}")
+    facer = None
+    if config.w_facing > 0:
+        if facing_head is None or isinstance(facing_head, (str, Path)):
+            facer = load_facing_head(facing_head or "facing-small")
+        elif isinstance(facing_head, FacingHead):
+            facer = facing_head
+        else:
+            raise ValueError(f"refine: facing_head must be a FacingHead, a name or a path, got "
+                             f"{type(facing_head).__name__}")
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
-    out, aux = _refine_batch(body, pred, x, K, tab, head, config)
+    out, aux = _refine_batch(body, pred, x, K, tab, head, facer, config)
     res = Prediction(**out)
     if not batched:
         res = jax.tree.map(lambda a: a[0], res)
