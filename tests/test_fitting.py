@@ -322,18 +322,23 @@ def test_the_facing_evidence_weighs_the_starts(scene, fitted):
     """The frame is supine (the face up, to the camera). A head that agrees keeps predict's start; one
     that says face down, weighted heavily, makes refine keep the start turned over (half a turn),
     although the depth fits predict's better. The term is (cos - estimate)^2, cos the fitted head's
-    forward axis against the table's normal, from a numpy rotation chain."""
+    forward axis against the table's normal, from a numpy rotation chain. With `select_on_pose` off,
+    the starts are compared on the objective less their pose priors."""
     from scipy.spatial.transform import Rotation
 
     body, rgbd, _ = scene
     start = fitted[0]
-    cfg = dataclasses.replace(CFG, w_facing=10.0)
+    cfg = dataclasses.replace(CFG, w_facing=10.0, select_on_pose=False)
     chain = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "Neck", "Head")]
     for value, turned in ((0.95, False), (-0.95, True)):
         out, aux = F.refine(body, start, rgbd, K, cfg, facing_head=_constant_facing_head(value))
         assert float(aux["facing"]) == pytest.approx(value, abs=1e-5)
         assert (int(aux["hypothesis"]) % cfg.orientations == cfg.orientations // 2) == turned, np.asarray(
             aux["fit_loss"])
+        # without select_on_pose the kept start is the lower objective less the pose prior
+        shared = np.asarray(aux["fit_loss"]) - cfg.w_pose * np.asarray(aux["fit_terms"]["pose"])
+        kept = int(np.argmin(shared))
+        np.testing.assert_allclose(np.asarray(aux["fit_keypoints3d"])[kept], np.asarray(out.keypoints3d), atol=1e-5)
         Rg = np.eye(3)
         for j in chain:
             Rg = Rg @ Rotation.from_rotvec(np.asarray(out.pose[j], np.float64)).as_matrix()
