@@ -122,6 +122,7 @@ def test_refine_lowers_its_own_loss(fitted):
     # the total is the weighted sum of the reported terms
     total = sum(getattr(CFG, "w_" + k) * float(aux["after"][k]) for k in F.TERMS)
     assert total == pytest.approx(float(aux["after"]["total"]), rel=1e-5)
+    assert CFG.w_facing == 0 and float(aux["after"]["facing"]) == 0.0  # no facing head: the term is 0
 
 
 def test_free_space_is_zero_behind_the_surface_and_positive_in_front():
@@ -291,7 +292,8 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     # both fitted starts are reported: the kept one (the other start, index 1) is the result, its
     # terms' weighted sum its final objective, and the start left turned over is far off
     fk = np.asarray(aux["fit_keypoints3d"])
-    assert fk.shape == (2, 14, 3) and int(np.argmin(aux["fit_loss"])) == 1
+    shared = np.asarray(aux["fit_loss"]) - CFG.w_pose * np.asarray(aux["fit_terms"]["pose"])  # select_on_pose off
+    assert fk.shape == (2, 14, 3) and int(np.argmin(shared if not CFG.select_on_pose else aux["fit_loss"])) == 1
     np.testing.assert_allclose(fk[1], np.asarray(out.keypoints3d), atol=1e-5)
     assert np.linalg.norm(fk[0] - np.asarray(out.keypoints3d), axis=-1).mean() > 0.1
     total = sum(getattr(CFG, "w_" + k) * np.asarray(aux["fit_terms"][k]) for k in F.TERMS)

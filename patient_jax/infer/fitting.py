@@ -87,11 +87,12 @@ body fitted the cover's bound as well and won on frames `predict` had right), ea
 mirrored left-right if `flips`, are each aligned rigidly (root rotation and translation,
 `rigid_steps` Adam steps at `depth_sigma_start`, the pose held). `predict`'s start and the best
 of the others by that rigid objective are both fitted in full (one batched fit), and the lower
-final objective is kept (with `select_on_pose` off, the objective less the pose prior: each
-start's prior is centred on its own start, so it says how far each fit moved, not which start
-is right) (`aux["hypothesis"]`, `aux["hypothesis_loss"]` the rigid objectives,
-`aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and `aux["fit_keypoints3d"]`
-their keypoints: what the start not kept would have given). Choosing on the rigid objective alone picked wrong
+final objective less the pose prior is kept (`select_on_pose` off, the default: each start's
+prior is centred on its own start, so it says how far each fit moved, not which start is right;
+on validation B the full objective's choice made the blanket's root-aligned MPJPE worse than
+`predict`'s). `aux["hypothesis"]` is the start kept, `aux["hypothesis_loss"]` the rigid
+objectives, `aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and
+`aux["fit_keypoints3d"]` their keypoints: what the start not kept would have given. Choosing on the rigid objective alone picked wrong
 starts on the validation split (RESULTS.md).
 
 **Fit quality** (`aux["quality"]`, in [0, 1]): the mean of the fraction of body samples within
@@ -181,7 +182,7 @@ class RefineConfig:
     orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
     rigid_steps: int = 10
-    select_on_pose: bool = True  # the two fitted starts compared with their pose priors (or without them)
+    select_on_pose: bool = False  # validation (issue 23): True, False; the fitted starts compared with their pose priors
     quality_depth: float = 0.03  # metres
     quality_px: float = 16.0
 
@@ -425,7 +426,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     # facing: the head's forward axis against the table's normal, beside the facing head's estimate of the
     # frame; without gradients: it weighs the starts (supine against prone), it does not turn the head
     fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
-    facing = (fac - data["facing"]) ** 2
+    facing = data["facing_on"] * (fac - data["facing"]) ** 2  # 0 without a facing head (w_facing 0)
     terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose,
              "limits": limits, "betas": betas_p, "table": table, "contact": contact, "sink": sink, "facing": facing}
     return terms, {"r2": r2, "e2": e2, "contact": low_idx}
@@ -535,7 +536,7 @@ def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
     else:
         facing = facing_of(facer, head_crop(rgbd, pred["keypoints"], facer.size)[None])[0]
     return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts[take],
-            "facing": facing,
+            "facing": facing, "facing_on": jnp.float32(facer is not None),
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
