@@ -156,7 +156,7 @@ class RefineConfig:
     w_table: float = 0.05
     w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
     w_sink: float = 0.03  # validation (issue 23): 0, 0.03, 0.1, 0.3, 1
-    w_facing: float = 0.0  # the facing head's estimate against each start's head (a choice between starts only)
+    w_facing: float = 0.0  # validation (issue 23): 0, 0.1, 0.3, 1; the facing head against each start's head
     depth_sigma: float = 0.02  # metres (the end of the fit)
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
@@ -604,7 +604,7 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
 
     if cfg.hypotheses > 1:
         # every hypothesis aligned rigidly; predict's start and the best of the others are then fitted
-        # in full, and the lower final objective wins
+        # in full, and the lower final objective (less the pose priors, unless select_on_pose) wins
         r_h, t_h, l_h = jax.vmap(lambda r, e: _rigid(body, pred["betas"], pred["transl"], r, e, data, cfg))(roots,
                                                                                                           eulers)
         alt = 1 + jnp.argmin(l_h[1:])
