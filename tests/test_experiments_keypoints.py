@@ -9,6 +9,7 @@ import dataclasses
 import io
 import json
 import re
+import shutil
 from pathlib import Path
 
 import jax
@@ -17,6 +18,7 @@ import pytest
 
 import smpl
 from data_synth import scene as S
+from data_synth.slp_layout import subject_dir
 from data_synth.slp import write_slp
 
 from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
@@ -30,6 +32,27 @@ def slp_root(tmp_path_factory):
     write_slp(root, smpl.load("open"), [1, 81, 82, 91], frames=2, seed=3, cfg=S.SceneConfig(), batch=2, progress=False,
               empty=True)
     return root
+
+
+def test_split_frames_checks_the_folder_and_its_split(slp_root, tmp_path):
+    from patient_jax.data.frames import split_frames
+
+    # subjects 1 (train), 81 and 82 (val), 91 (test): neither split holds all of them
+    with pytest.raises(ValueError, match=r"facing task data_root .* subjects \[81, 82, 91\] outside the train split"):
+        split_frames(slp_root, "danaLab", "train", "facing task data_root")
+    with pytest.raises(ValueError, match=r"subjects \[1, 91\] outside the val split"):
+        split_frames(slp_root, "danaLab", "val", "val_root")
+    with pytest.raises(FileNotFoundError, match=r"val_root: SLP: no danaLab/ folder under"):
+        split_frames(tmp_path, "danaLab", "val", "val_root")
+    (tmp_path / "danaLab").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"val_root: .*danaLab"):
+        split_frames(tmp_path, "danaLab", "val", "val_root")
+    val = tmp_path / "val"
+    for subject in (81, 82):  # the validation subjects alone pass
+        shutil.copytree(subject_dir(slp_root, "danaLab", subject), subject_dir(val, "danaLab", subject))
+    rows = split_frames(val, "danaLab", "val", "val_root")
+    assert sorted({(r["subject"], r["frame"], r["cover"]) for r in rows}) == [
+        (s, f, c) for s in (81, 82) for f in (1, 2) for c in range(3)]
 
 
 @pytest.fixture(scope="module")

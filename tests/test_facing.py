@@ -65,6 +65,21 @@ def test_head_crop_against_numpy(neck, top):
     np.testing.assert_allclose(got, want, atol=1e-5)
 
 
+def test_head_crop_and_facing_of_reject_bad_shapes():
+    rgbd, kp = _frame(), _keypoints((25.0, 30.0), (25.0, 20.0))
+    with pytest.raises(ValueError, match=r"rgbd must be \[H, W, 4\].*\(40, 50, 3\)"):
+        FA.head_crop(rgbd[..., :3], kp)
+    with pytest.raises(ValueError, match=r"keypoints must be \[K, 2\] with K >= 14.*\(13, 2\)"):
+        FA.head_crop(rgbd, kp[:13])
+    with pytest.raises(ValueError, match=r"keypoints must be .*\(14, 3\)"):
+        FA.head_crop(rgbd, np.zeros((14, 3)))
+    head = _constant_head(0.0)  # crops of 16 px
+    with pytest.raises(ValueError, match=r"crops must be \[\.\.\., 16, 16, 5\].*\(2, 32, 32, 5\)"):
+        FA.facing_of(head, np.zeros((2, 32, 32, 5), np.float32))
+    with pytest.raises(ValueError, match=r"crops must be"):
+        FA.facing_of(head, np.zeros((16, 5), np.float32))
+
+
 def test_head_crop_puts_the_head_top_in_row_0():
     # a bright patch at the head top, to the right of the neck: in the crop it lies a quarter of the
     # side down from the top (the crop spans twice the neck-to-head-top length), in the middle column

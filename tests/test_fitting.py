@@ -349,5 +349,7 @@ def test_the_facing_evidence_weighs_the_starts(scene, fitted):
         cos = Rg[:, 2] @ n
         assert (cos > 0.5) != turned, cos
         assert float(aux["after"]["facing"]) == pytest.approx((cos - value) ** 2, abs=1e-4)
-    with pytest.raises(ValueError, match="facing_head"):
+    with pytest.raises(ValueError, match="facing_head must be a FacingHead, a name or a path, got int"):
         F.refine(body, start, rgbd, K, cfg, facing_head=3)
+    with pytest.raises(ValueError, match="surface_head must be a SurfaceHead, a name or a path, got list"):
+        F.refine(body, start, rgbd, K, dataclasses.replace(cfg, surfaces="head"), surface_head=[])

@@ -10,7 +10,8 @@ Letters: N frames, H x W the depth frame, K = 14 keypoints.
   SLP or `patient-jax synth-slp`) -> `(rgbd, K, example)`.
 - `load_frames(root, lab, subjects)`: every frame of those subjects as rows (`rgbd`, `K`,
   `joints`, `cover`, ...; with `synth.npz`, the ground truth in the depth camera's frame),
-  and `stack_rows(rows, key)`.
+  and `stack_rows(rows, key)`; `split_frames(root, lab, split, what)` the same, checked to hold
+  frames of that split's subjects only (a training task's data and validation folders).
 """
 
 from __future__ import annotations
@@ -20,11 +21,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from data_synth.slp_layout import COVERS, DEPTH_K, SURFACES, frame_truth, surface_path
+from data_synth.slp_layout import COVERS, DEPTH_K, SURFACES, frame_truth, split_subjects, surface_path
 from patient_jax.data.readers import SLPDataset
 
 __all__ = ["read_rgbd", "read_depth", "read_intrinsics", "slp_rgbd", "example_rgbd", "load_frames", "stack_rows",
-           "read_surface", "label_row", "example_K"]
+           "read_surface", "label_row", "example_K", "split_frames"]
 
 
 def read_depth(path) -> np.ndarray:
@@ -144,6 +145,23 @@ def load_frames(root, lab: str = "danaLab", subjects=None) -> list[dict]:
         if sp.is_file():
             row["surface"] = read_surface(sp, rgbd.shape[:2])
         rows.append(row)
+    return rows
+
+
+def split_frames(root, lab: str, split: str, what: str) -> list[dict]:
+    """`load_frames(root, lab)`, checked: at least one frame (else FileNotFoundError), and for
+    danaLab only subjects of `split` (`data_synth.slp_layout.split_subjects`; else ValueError).
+    `what` names the folder in the messages (a task's config field: "facing task data_root")."""
+    try:
+        rows = load_frames(root, lab)
+    except FileNotFoundError as e:
+        raise FileNotFoundError(f"{what}: {e}") from None
+    if not rows:
+        raise FileNotFoundError(f"{what}: no {lab} frames under {root}")
+    if lab == "danaLab":
+        bad = sorted({r["subject"] for r in rows} - set(split_subjects("danaLab", split)))
+        if bad:
+            raise ValueError(f"{what} {root} holds {lab} subjects {bad[:5]} outside the {split} split")
     return rows
 
 

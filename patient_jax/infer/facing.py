@@ -45,6 +45,13 @@ def head_crop(rgbd: ArrayLike, keypoints: ArrayLike, size: int = 32) -> jax.Arra
     that frame) -> `[P, P, C]` (module docstring); outside the frame every channel is 0."""
     x = jnp.asarray(rgbd, jnp.float32)
     kp = jnp.asarray(keypoints, jnp.float32)
+    if x.ndim != 3 or x.shape[-1] != 4:
+        raise ValueError(f"head_crop: rgbd must be [H, W, 4] (RGB and depth), got shape {tuple(x.shape)}")
+    if kp.ndim != 2 or kp.shape[0] <= HEAD_TOP or kp.shape[1] != 2:
+        raise ValueError(f"head_crop: keypoints must be [K, 2] with K >= {HEAD_TOP + 1} (SLP's order: thorax "
+                         f"{NECK}, head top {HEAD_TOP}), got shape {tuple(kp.shape)}")
+    if int(size) < 1:
+        raise ValueError(f"head_crop: size must be a positive number of pixels, got {size}")
     H, W = x.shape[:2]
     neck, top = kp[NECK], kp[HEAD_TOP]
     up = top - neck
@@ -91,8 +98,13 @@ class FacingHead(flax.struct.PyTreeNode):
 
 
 def facing_of(head: FacingHead, crops: ArrayLike) -> jax.Array:
-    """`crops [..., P, P, C]` -> the estimated facing `[...]` in (-1, 1)."""
+    """`crops [..., P, P, C]` (`head_crop`'s at the head's `size`) -> the estimated facing `[...]`
+    in (-1, 1)."""
     x = jnp.asarray(crops, jnp.float32)
+    want = (head.size, head.size, FACING_CHANNELS)
+    if x.ndim < 3 or tuple(x.shape[-3:]) != want:
+        raise ValueError(f"facing_of: crops must be [..., {want[0]}, {want[1]}, {want[2]}] (head_crop at this "
+                         f"head's size {head.size}), got shape {tuple(x.shape)}")
     lead = x.shape[:-3]
     out, _ = head.module.apply({"params": head.params}, x.reshape((-1,) + x.shape[-3:]))
     return out.reshape(lead)

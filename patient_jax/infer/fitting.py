@@ -676,6 +676,16 @@ def refine_loss(model: smpl.BodyModel, prediction: Prediction, rgbd: ArrayLike, 
     return aux["before"]
 
 
+def _resolve_head(value, cls, loader, default: str, what: str):
+    """`refine`'s `surface_head=` / `facing_head=`: an instance of `cls`, or a name or path for
+    `loader` (None: the shipped `default`)."""
+    if value is None or isinstance(value, (str, Path)):
+        return loader(value or default)
+    if isinstance(value, cls):
+        return value
+    raise ValueError(f"refine: {what} must be a {cls.__name__}, a name or a path, got {type(value).__name__}")
+
+
 def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: ArrayLike,
            intrinsics: ArrayLike | None = None, config: RefineConfig = RefineConfig(),
            table: Any = None, surface_head: Any = None, facing_head: Any = None) -> tuple[Prediction, dict]:
@@ -739,25 +749,13 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
                jnp.asarray(np.array([t.offset for t in tables], np.float32)))
     head = None
     if config.surfaces == "head":
-        if surface_head is None or isinstance(surface_head, (str, Path)):
-            head = load_surface_head(surface_head or "surface-small")
-        elif isinstance(surface_head, SurfaceHead):
-            head = surface_head
-        else:
-            raise ValueError(f"refine: surface_head must be a SurfaceHead, a name or a path, got "
-                             f"{type(surface_head).__name__}")
+        head = _resolve_head(surface_head, SurfaceHead, load_surface_head, "surface-small", "surface_head")
         if head.grid != config.grid:
             raise ValueError(f"refine: the surface head was trained on a {head.grid} x {head.grid} grid, the config's "
                              f"grid is {config.grid}")
     facer = None
     if config.w_facing > 0:
-        if facing_head is None or isinstance(facing_head, (str, Path)):
-            facer = load_facing_head(facing_head or "facing-small")
-        elif isinstance(facing_head, FacingHead):
-            facer = facing_head
-        else:
-            raise ValueError(f"refine: facing_head must be a FacingHead, a name or a path, got "
-                             f"{type(facing_head).__name__}")
+        facer = _resolve_head(facing_head, FacingHead, load_facing_head, "facing-small", "facing_head")
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
     out, aux = _refine_batch(body, pred, x, K, tab, head, facer, config)
     res = Prediction(**out)

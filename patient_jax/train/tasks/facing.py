@@ -25,9 +25,9 @@ import jax.numpy as jnp
 import numpy as np
 
 import smpl
-from data_synth.slp_layout import COVERS, split_subjects
+from data_synth.slp_layout import COVERS
 from patient_jax import models as M
-from patient_jax.data.frames import load_frames, stack_rows
+from patient_jax.data.frames import split_frames, stack_rows
 from patient_jax.data.pipeline import ArraySource
 from patient_jax.infer.batching import batched_apply, predict_all
 from patient_jax.infer.bundles import load_pretrained
@@ -110,21 +110,10 @@ def facing_scores(pred: np.ndarray, truth: np.ndarray, cover: np.ndarray, prefix
     return res
 
 
-def _rows(root, lab, split, what):
-    rows = load_frames(root, lab)
-    allowed = set(split_subjects("danaLab", split)) if lab == "danaLab" else None
-    bad = sorted({r["subject"] for r in rows} - allowed) if allowed is not None else []
-    if not rows:
-        raise FileNotFoundError(f"facing task: no {lab} frames under {root} ({what})")
-    if bad:
-        raise ValueError(f"facing task: {what} {root} holds {lab} subjects {bad[:5]} outside the {split} split")
-    return rows
-
-
 def build_task(cfg: FacingConfig, workdir) -> Task:
     params = load_pretrained(cfg.weights)
-    train = crop_examples(_rows(cfg.data_root, cfg.lab, "train", "data_root"), params, cfg.size)
-    held = crop_examples(_rows(cfg.val_root, cfg.lab, "val", "val_root"), params, cfg.size)
+    train = crop_examples(split_frames(cfg.data_root, cfg.lab, "train", "facing task data_root"), params, cfg.size)
+    held = crop_examples(split_frames(cfg.val_root, cfg.lab, "val", "facing task val_root"), params, cfg.size)
     up = np.mean(train["facing"] > CLEAR), np.mean(train["facing"] < -CLEAR)
     print(f"facing: {len(train['facing'])} training crops, {up[0]:.2f} face up, {up[1]:.2f} face down",
           file=sys.stderr)

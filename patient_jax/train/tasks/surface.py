@@ -24,9 +24,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from data_synth.slp_layout import COVERS, SURFACES, split_subjects
+from data_synth.slp_layout import COVERS, SURFACES
 from patient_jax import models as M
-from patient_jax.data.frames import load_frames, stack_rows
+from patient_jax.data.frames import split_frames, stack_rows
 from patient_jax.data.pipeline import ArraySource
 from patient_jax.infer.batching import batched_apply, predict_all
 from patient_jax.infer.bundles import load_pretrained
@@ -121,21 +121,10 @@ def surface_scores(probs: np.ndarray, labels: np.ndarray, cover: np.ndarray, pre
     return res
 
 
-def _rows(root, lab, split, what):
-    rows = load_frames(root, lab)
-    allowed = set(split_subjects("danaLab", split)) if lab == "danaLab" else None
-    bad = sorted({r["subject"] for r in rows} - allowed) if allowed is not None else []
-    if not rows:
-        raise FileNotFoundError(f"surface task: no {lab} frames under {root} ({what})")
-    if bad:
-        raise ValueError(f"surface task: {what} {root} holds {lab} subjects {bad[:5]} outside the {split} split")
-    return rows
-
-
 def build_task(cfg: SurfaceConfig, workdir) -> Task:
     params = load_pretrained(cfg.weights)
-    train = grid_examples(_rows(cfg.data_root, cfg.lab, "train", "data_root"), params, cfg.grid)
-    held = grid_examples(_rows(cfg.val_root, cfg.lab, "val", "val_root"), params, cfg.grid)
+    train = grid_examples(split_frames(cfg.data_root, cfg.lab, "train", "surface task data_root"), params, cfg.grid)
+    held = grid_examples(split_frames(cfg.val_root, cfg.lab, "val", "surface task val_root"), params, cfg.grid)
     counts = np.bincount(train["labels"].ravel(), minlength=len(SURFACES)) / train["labels"].size
     print("surface: training samples " + ", ".join(f"{s} {c:.2f}" for s, c in zip(SURFACES, counts)), file=sys.stderr)
     net = M.SurfaceNet(width=cfg.width)
