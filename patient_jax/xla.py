@@ -145,10 +145,11 @@ def compiler_options(backend: str | None = None) -> dict[str, Any] | None:
 class _Jitted:
     """`jax.jit(fun, **kwargs)` made at the first call (or attribute access, e.g. `.lower`), so
     that a module-level `jit(...)` does not start JAX's backend at import time
-    (`jax.distributed.initialize` must come first)."""
+    (`jax.distributed.initialize` must come first). Called on tracers (under `jax.grad` or an
+    outer jit) it is a plain `jax.jit`: compiler options are for the top level only."""
 
     def __init__(self, fun: Callable, kwargs: dict):
-        self._fun, self._kwargs, self._jitted = fun, kwargs, None
+        self._fun, self._kwargs, self._jitted, self._nested = fun, kwargs, None, None
         self.__wrapped__ = fun
         self.__name__ = getattr(fun, "__name__", "jitted")
         self.__doc__ = getattr(fun, "__doc__", None)
@@ -163,6 +164,12 @@ class _Jitted:
         return self._jitted
 
     def __call__(self, *args, **kwargs):
+        if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs))):
+            # inside another transformation (jax.grad, an outer jit): JAX takes compiler options
+            # only at the top level, so the nested call is a plain jax.jit
+            if self._nested is None:
+                self._nested = jax.jit(self._fun, **self._kwargs)
+            return self._nested(*args, **kwargs)
         return self._get()(*args, **kwargs)
 
     def __getattr__(self, name):

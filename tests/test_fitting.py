@@ -228,20 +228,37 @@ def test_the_cover_bound_by_hand():
     np.testing.assert_allclose(F.cover_bound(0.2, np.array([0.3, 0.1]), 0.0), [0.0, 0.1], atol=1e-7)
 
 
-def test_the_sink_term_by_hand(scene):
+def test_the_sink_and_table_terms_by_hand(scene):
     """The trunk's 4 lowest vertices may sink at most table_margin into the table: 0 for the body
     resting on the mattress (on its heels: the knees are bent, the trunk a few cm up), and for the
-    trunk sunk 5 cm the Charbonnier of the excess (cm), from numpy heights and a numpy trunk mask."""
+    trunk sunk 5 cm the Charbonnier of the excess (cm), from numpy heights and a numpy trunk mask.
+    The table term, the body sunk 15 cm: the mean over the fit's vertices of the squared excess
+    below `table_margin` (cm); with `table_gradient` "limbs_transl" its gradient reaches the
+    limbs' rotations and the translation, never the root's orientation, the spine or the betas
+    (differentiated through `refine_loss`: one compile for both terms)."""
     body, rgbd, truth = scene
+    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl")
     R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
     table = table_from_extrinsics(R, -R @ np.array([0, CAM_HEIGHT, 0], np.float32))
     lw = np.asarray(body.lbs_weights)
     trunk = lw[:, [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]].sum(-1) >= 0.5
-    drop = 0.0
-    for case in ("resting", "sunk"):
+
+    def at(drop):
         transl = truth["transl"] + np.array([0, 0, drop], np.float32)  # the camera looks down: +z is down
         pred = _prediction(body, truth["pose"], truth["betas"], transl, truth["kp2"])
-        terms = F.refine_loss(body, pred, rgbd, K, CFG, table=table)
+
+        def table_term(pose, transl, betas):
+            terms = F.refine_loss(body, dataclasses.replace(pred, pose=pose, transl=transl, betas=betas), rgbd, K,
+                                  cfg, table=table)
+            return terms["table"], terms
+
+        (_, terms), grads = jax.value_and_grad(table_term, argnums=(0, 1, 2), has_aux=True)(
+            pred.pose, pred.transl, pred.betas)
+        return pred, terms, [np.asarray(g) for g in grads]
+
+    drop = 0.0
+    for case in ("resting", "sunk"):
+        pred, terms, _ = at(drop)
         h = CAM_HEIGHT - np.asarray(pred.vertices, np.float64)[:, 2]
         low = np.sort(h[trunk])[:CFG.contact_vertices].mean()
         ref = np.sqrt(1.0 + (max(-low - CFG.table_margin, 0.0) / 0.01) ** 2) - 1.0
@@ -251,6 +268,17 @@ def test_the_sink_term_by_hand(scene):
         else:
             assert low == pytest.approx(-0.05, abs=1e-4) and ref > 2.0  # 4 cm beyond the margin
             assert float(terms["sink"]) == pytest.approx(ref, rel=1e-3)
+    pred, terms, (g_pose, g_transl, g_betas) = at(0.15)
+    h = CAM_HEIGHT - np.asarray(pred.vertices, np.float64)[::CFG.vertex_stride, 2]
+    ref = np.mean((np.maximum(-h - CFG.table_margin, 0.0) / 0.01) ** 2)
+    value = float(terms["table"])
+    assert ref > 1.0 and value == pytest.approx(ref, rel=1e-3)
+    g = np.abs(g_pose).sum(-1)
+    assert np.all(g[[smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]] == 0.0), g
+    assert np.all(g_betas == 0.0)
+    limbs = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("L_Hip", "R_Hip", "L_Shoulder", "R_Shoulder")]
+    assert g[limbs].max() > 1e-3 * value, g
+    assert g_transl[2] > 1e-3 * value, g_transl  # the term falls as the body rises (up is -z in this camera)
 
 
 def test_mirror_pose_swaps_the_sides_and_is_an_involution():

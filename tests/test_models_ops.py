@@ -171,6 +171,11 @@ def test_xla_jit_options_and_results():
     f = lambda x: jnp.tanh(x) @ x.T  # noqa: E731
     x = jnp.arange(12.0).reshape(3, 4) / 10
     np.testing.assert_allclose(np.asarray(xla.jit(f)(x)), np.asarray(jax.jit(f)(x)), rtol=1e-6)
+    # under jax.grad and an outer jit (compiler options are for the top level only): the analytic gradient
+    g = lambda x: jnp.sum(jnp.sin(x) ** 2)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(jax.grad(xla.jit(g))(x)), np.sin(2 * np.asarray(x)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(xla.jit(lambda y: xla.jit(g)(y) + 1.0)(x)),
+                               np.sum(np.sin(np.asarray(x)) ** 2) + 1.0, rtol=1e-5)
 
 
 def test_heatmap_cross_entropy_against_numpy_and_the_softmax_head():

@@ -57,7 +57,14 @@ The objective, every term a mean weighted in `RefineConfig`:
   covered share of the body (of `predict`'s vertices on body or cover samples, the share on cover
   samples) times the mean squared distance to `predict`'s betas: under a cover the shape comes
   from the regressor's prior, not from the cover's outline.
-- **table**: no vertex more than `table_margin` below the table plane (squared, in cm).
+- **table**: no vertex more than `table_margin` below the table plane (squared, in cm). What its
+  gradient moves is `table_gradient`: "all" the parameters; "limbs" the limbs', neck's and head's
+  rotations only (the root's orientation, the spine, `TABLE_LOCKED`, the translation and the
+  betas held for it, by a second forward pass with those stopped), so that a limb through the
+  table is bent back up, not used to tilt the trunk and head away from their depth;
+  "limbs_transl" those and the translation (a limb held by a cover's pose prior lifts the whole
+  body instead). In the rigid stage, which moves only the root and the translation, "limbs"
+  weighs the starts without moving them and "limbs_transl" moves the translation.
 - **contact**: the patient rests on the table: the mean height of the `contact_vertices`
   lowest vertices of the current pose (whichever part lies lowest: the back of a supine
   patient, the front of a prone one, the side of a lateral one, or a limb) may float no more
@@ -127,11 +134,13 @@ from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
-           "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask"]
+           "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
+           "TABLE_LOCKED"]
 
 TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact",
          "sink", "facing")
 SURFACE_MODES = ("head", "height")
+TABLE_GRADIENTS = ("all", "limbs", "limbs_transl")  # what the table term moves (`RefineConfig.table_gradient`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +163,7 @@ class RefineConfig:
     w_betas: float = 0.01
     betas_cover: float = 100.0  # validation (issue 23): 0, 10, 100, 1000; the pull to predict's betas, x covered share
     w_table: float = 0.05
+    table_gradient: str = "all"  # validation (issue 23): "all", "limbs", "limbs_transl" (a tie); what the table term moves
     w_contact: float = 0.0  # validation (issue 23): 0 against 0.02
     w_sink: float = 0.03  # validation (issue 23): 0, 0.03, 0.1, 0.3, 1
     w_facing: float = 0.0  # validation (issue 23): 0, 0.1, 0.3, 1; the facing head against each start's head
@@ -195,6 +205,9 @@ class RefineConfig:
                              f"{self.vertex_stride}")
         if self.surfaces not in SURFACE_MODES:
             raise ValueError(f"RefineConfig: surfaces must be one of {SURFACE_MODES}, got {self.surfaces!r}")
+        if self.table_gradient not in TABLE_GRADIENTS:
+            raise ValueError(f"RefineConfig: table_gradient must be one of {TABLE_GRADIENTS}, got "
+                             f"{self.table_gradient!r}")
         if self.orientations not in (1, 2, 4):
             raise ValueError(f"RefineConfig: orientations must be 1, 2 or 4, got {self.orientations}")
         if self.cover_window < 0:
@@ -336,6 +349,7 @@ for _a, _b in _PAIRS:
 
 
 TRUNK_JOINTS = ("Pelvis", "Spine1", "Spine2", "Spine3")  # the back and buttocks: the sink term's trunk
+TABLE_LOCKED = TRUNK_JOINTS  # the joints whose rotations the table term does not move (`table_gradient`)
 
 
 def trunk_mask(body: smpl.BodyModel) -> jax.Array:
@@ -354,12 +368,13 @@ def mirror_pose(pose: ArrayLike) -> jax.Array:
 
 
 def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyModel, cfg: RefineConfig, sigma,
-                contact_verts, head_forward, normals=None):
+                contact_verts, head_forward, normals=None, table_verts=None):
     """The objective's terms on a posed mesh `verts [V, 3]` (camera frame) and its keypoints
     `kp3 [K, 3]`; also the residuals `quality` and the contact vertices use. `contact_verts`:
     `verts` with gradients through the translation only; `head_forward [3]`: the head joint's
     forward axis (camera frame); `normals [V', 3]`: the fit vertices' normals when known (the
-    rigid stage rotates them), else computed."""
+    rigid stage rotates them), else computed; `table_verts [V, 3]`: `verts` with the table term's
+    gradients (`table_gradient`), default `verts`."""
     K = data["K"]
     sg = jax.lax.stop_gradient
     sub = verts[::cfg.vertex_stride]
@@ -413,7 +428,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     # is not the body's; `betas_cover` times the covered share of the body predict's mesh shows)
     to_start = jnp.mean((betas - data["start_betas"]) ** 2)
     betas_p = jnp.mean(betas**2) + cfg.betas_cover * data["covered_body"] * to_start
-    table = jnp.mean((jnp.maximum(-h - cfg.table_margin, 0.0) / 0.01) ** 2)
+    ht = h if table_verts is None else table_verts[::cfg.vertex_stride] @ data["normal"] + data["offset"]
+    table = jnp.mean((jnp.maximum(-ht - cfg.table_margin, 0.0) / 0.01) ** 2)
     # contact: the lowest vertices of the current pose, their heights differentiated through the
     # translation only (`contact_verts`), so that resting on the table lifts or lowers the body, never bends it
     hc = contact_verts @ data["normal"] + data["offset"]  # every vertex: a subset misses the lowest
@@ -487,8 +503,14 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
     betas, rot, transl = _unpack(x, start)
     o = smpl.forward(body, betas, rot, transl)
     vc = jax.lax.stop_gradient(o.vertices - transl) + transl
+    vt = None
+    if cfg.table_gradient != "all":
+        sg = jax.lax.stop_gradient
+        lock = jnp.asarray(np.isin(body.joint_names, TABLE_LOCKED))
+        vt = smpl.forward(body, sg(betas), jnp.where(lock[:, None, None], sg(rot), rot),
+                          transl if cfg.table_gradient == "limbs_transl" else sg(transl)).vertices
     return _mesh_terms(o.vertices, smpl.keypoints(body, o), x["euler"], start["euler"], betas, data, body, cfg, sigma,
-                       vc, o.transforms[HEAD_JOINT, :3, 2])
+                       vc, o.transforms[HEAD_JOINT, :3, 2], table_verts=vt)
 
 
 def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
@@ -561,7 +583,9 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
         Rr = axis_angle_to_matrix(x["r"])
         v, k = (v0 - j0) @ Rr.T + j0 + x["t"], (k0 - j0) @ Rr.T + j0 + x["t"]
         vc = jax.lax.stop_gradient(v - x["t"]) + x["t"]
-        t, _ = _mesh_terms(v, k, euler, euler, betas, data, body, cfg, cfg.depth_sigma_start, vc, Rr @ f0, n0 @ Rr.T)
+        vt = {"all": None, "limbs": jax.lax.stop_gradient(v), "limbs_transl": vc}[cfg.table_gradient]
+        t, _ = _mesh_terms(v, k, euler, euler, betas, data, body, cfg, cfg.depth_sigma_start, vc, Rr @ f0, n0 @ Rr.T,
+                           vt)
         return _total(t, cfg)
 
     def step(carry, _):
