@@ -235,7 +235,8 @@ def test_the_sink_and_table_terms_by_hand(scene):
     The table term, the body sunk 15 cm: the mean over the fit's vertices of the squared excess
     below `table_margin` (cm); with `table_gradient` "limbs_transl" its gradient reaches the
     limbs' rotations and the translation, never the root's orientation, the spine or the betas
-    (differentiated through `refine_loss`: one compile for both terms)."""
+    (differentiated through `refine_loss`: one compile for the three terms). `free_head`: the
+    body lifted toward the camera, the free-space Charbonnier's mean over the head's vertices."""
     body, rgbd, truth = scene
     cfg = dataclasses.replace(CFG, table_gradient="limbs_transl")
     R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
@@ -279,6 +280,23 @@ def test_the_sink_and_table_terms_by_hand(scene):
     limbs = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("L_Hip", "R_Hip", "L_Shoulder", "R_Shoulder")]
     assert g[limbs].max() > 1e-3 * value, g
     assert g_transl[2] > 1e-3 * value, g_transl  # the term falls as the body rises (up is -z in this camera)
+    # free_head: the body lifted 10 cm towards the camera; the head's vertices (skinned at least half to
+    # the neck and head) in front of the nearest valid depth within free_window px, from numpy and scipy
+    pred, terms, _ = at(-0.10)
+    lw_head = lw[:, [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Neck", "Head")]].sum(-1) >= 0.5
+    v = np.asarray(pred.vertices, np.float64)[::CFG.vertex_stride]
+    head = lw_head[::CFG.vertex_stride]
+    d = rgbd[..., 3]
+    near = minimum_filter(np.where(d > 0, d, np.inf), size=2 * CFG.free_window + 1, mode="constant", cval=np.inf)
+    u = np.round(K[0, 0] * v[:, 0] / v[:, 2] + K[0, 2]).astype(int)
+    w = np.round(K[1, 1] * v[:, 1] / v[:, 2] + K[1, 2]).astype(int)
+    obs = near[np.clip(w, 0, H - 1), np.clip(u, 0, W - 1)]
+    ok = (u >= 0) & (u < W) & (w >= 0) & (w < H) & np.isfinite(obs)
+    ahead = np.where(ok, np.maximum(np.where(ok, obs, 0) - v[:, 2] - CFG.free_margin, 0.0), 0.0)
+    charb = np.sqrt(1.0 + (ahead / CFG.free_sigma) ** 2) - 1.0
+    assert head.sum() > 50 and ahead[head].mean() > 0.05  # most of the head stands in front
+    assert float(terms["free_head"]) == pytest.approx(charb[head].mean(), rel=1e-3)
+    assert float(terms["free_space"]) == pytest.approx(charb.mean(), rel=1e-3)
 
 
 def test_mirror_pose_swaps_the_sides_and_is_an_involution():

@@ -180,7 +180,7 @@ REFINE_SWEEPS = (("surfaces", "head,height"), ("orientations", "1,2,4"), ("flips
                  ("pose_cover", "20,100,300,1000"), ("w_pose", "0.05,0.2"), ("w_cover_rest", "0,0.2,0.5"),
                  ("w_sink", "0,0.03,0.1,0.3,1"), ("betas_cover", "0,10,100,1000"), ("select_on_pose", "1,0"),
                  ("table_gradient", "all,limbs,limbs_transl"), ("w_facing", "0,0.1,0.3,1"), ("w_table", "0.05,0,0.01"),
-                 ("w_free_space", "0.005,0.02,0.05"))
+                 ("w_free_space", "0.005,0.02,0.05"), ("w_free_head", "0,0.01,0.02,0.05"))
 
 
 def plan_refine(out: Path) -> list[Step]:
@@ -219,7 +219,7 @@ def plan_refine(out: Path) -> list[Step]:
                              "--frames", "2", "--tie", "0.5", "--no-progress",
                              *[a for f, v in REFINE_SWEEPS for a in ("--sweep", f"{f}={v}")]),
              "refine's settings on the validation frames, by the isocentering error, among those no worse than "
-             "predict on every mesh metric under every cover", 75),
+             "predict on every mesh metric under every cover", 80),
         Step("refine_study", ("experiments/evaluate_isocenter.py", "--out", str(out / "isocenter"), "--no-progress"),
              "the study, once: 40 held-out patients x 3 covers, predict against predict + refine", 8),
     ]

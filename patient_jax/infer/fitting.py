@@ -43,6 +43,10 @@ The objective, every term a mean weighted in `RefineConfig`:
   limbs or drapes to the mattress it lets go.
 - **free space**: no mesh vertex may be nearer to the camera than the depth measured at its
   pixel: `max(0, d - z - free_margin)`, Charbonnier-penalised (`free_sigma`).
+- **free_head**: the same over the head's vertices alone (skinned at least half to
+  `HEAD_JOINTS`), their own mean: in `free_space`'s mean over every vertex a head standing
+  10 cm in front of the depth (a prone patient's head pitched up off the pillow) is diluted
+  twenty-fold.
 - **keypoints**: the model's 14 keypoints projected, against `predict`'s fused 2D
   keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
   confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
@@ -135,9 +139,9 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
            "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
-           "TABLE_LOCKED"]
+           "TABLE_LOCKED", "HEAD_JOINTS", "head_mask"]
 
-TERMS = ("depth", "cover", "cover_rest", "free_space", "keypoints", "pose", "limits", "betas", "table", "contact",
+TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table", "contact",
          "sink", "facing")
 SURFACE_MODES = ("head", "height")
 TABLE_GRADIENTS = ("all", "limbs", "limbs_transl")  # what the table term moves (`RefineConfig.table_gradient`)
@@ -157,6 +161,7 @@ class RefineConfig:
     w_cover: float = 1.0
     w_cover_rest: float = 0.0
     w_free_space: float = 0.005  # validation (issue 21): 0.02 -> 0.005
+    w_free_head: float = 0.02  # validation (issue 23): 0, 0.01, 0.02, 0.05 (pooled over B and C)
     w_keypoints: float = 0.05  # validation (issue 21): 0.2 -> 0.05
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
@@ -352,6 +357,15 @@ TRUNK_JOINTS = ("Pelvis", "Spine1", "Spine2", "Spine3")  # the back and buttocks
 TABLE_LOCKED = TRUNK_JOINTS  # the joints whose rotations the table term does not move (`table_gradient`)
 
 
+HEAD_JOINTS = ("Neck", "Head")  # the free_head term's vertices (the isocentre's head part)
+
+
+def head_mask(body: smpl.BodyModel) -> jax.Array:
+    """`[V]` bool: the vertices skinned at least half to `HEAD_JOINTS` (the `free_head` term's)."""
+    names = list(body.joint_names)
+    return jnp.sum(jnp.asarray(body.lbs_weights)[:, jnp.asarray([names.index(n) for n in HEAD_JOINTS])], -1) >= 0.5
+
+
 def trunk_mask(body: smpl.BodyModel) -> jax.Array:
     """`[V]` bool: the vertices skinned at least half to `TRUNK_JOINTS` (the `sink` term's trunk)."""
     names = list(body.joint_names)
@@ -416,7 +430,10 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     gap = jnp.maximum(below_cover - h, 0.0)
     rest = jnp.sum(_gm(gap**2, cfg.depth_sigma) * top) / jnp.maximum(jnp.sum(top), 1.0)
     ahead = free_space(sub, data["near_depth"], K, cfg.free_margin)
-    free = jnp.mean(jnp.sqrt(1.0 + (ahead / cfg.free_sigma) ** 2) - 1.0)
+    free_v = jnp.sqrt(1.0 + (ahead / cfg.free_sigma) ** 2) - 1.0
+    free = jnp.mean(free_v)
+    hw = data["head"].astype(jnp.float32)
+    free_head = jnp.sum(free_v * hw) / jnp.maximum(jnp.sum(hw), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
@@ -443,7 +460,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     # frame; without gradients: it weighs the starts (supine against prone), it does not turn the head
     fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
     facing = data["facing_on"] * (fac - data["facing"]) ** 2  # 0 without a facing head (w_facing 0)
-    terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "keypoints": kps, "pose": pose,
+    terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "free_head": free_head,
+             "keypoints": kps, "pose": pose,
              "limits": limits, "betas": betas_p, "table": table, "contact": contact, "sink": sink, "facing": facing}
     return terms, {"r2": r2, "e2": e2, "contact": low_idx}
 
@@ -563,7 +581,8 @@ def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
             "thickness": thick, "grid_points": pts, "covered": covered, "start_betas": pred["betas"],
-            "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1), "trunk": trunk_mask(body)}
+            "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1), "trunk": trunk_mask(body),
+            "head": head_mask(body)[::cfg.vertex_stride]}
 
 
 def _sigma(i, cfg: RefineConfig):
