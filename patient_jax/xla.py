@@ -164,13 +164,16 @@ class _Jitted:
         return self._jitted
 
     def __call__(self, *args, **kwargs):
-        if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves((args, kwargs))):
-            # inside another transformation (jax.grad, an outer jit): JAX takes compiler options
-            # only at the top level, so the nested call is a plain jax.jit
-            if self._nested is None:
-                self._nested = jax.jit(self._fun, **self._kwargs)
-            return self._nested(*args, **kwargs)
-        return self._get()(*args, **kwargs)
+        try:
+            return self._get()(*args, **kwargs)
+        except ValueError as e:
+            if "compiler_options" not in str(e) or "top-level" not in str(e):
+                raise
+        # inside a staging transformation (jax.grad, an outer jit): JAX takes compiler options only
+        # at the top level, so the nested call is a plain jax.jit
+        if self._nested is None:
+            self._nested = jax.jit(self._fun, **self._kwargs)
+        return self._nested(*args, **kwargs)
 
     def __getattr__(self, name):
         if name.startswith("__"):
