@@ -141,8 +141,8 @@ __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_s
            "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
            "TABLE_LOCKED", "HEAD_JOINTS", "head_mask"]
 
-TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table", "contact",
-         "sink", "facing")
+TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table",
+         "contact", "sink", "facing")
 SURFACE_MODES = ("head", "height")
 TABLE_GRADIENTS = ("all", "limbs", "limbs_transl")  # what the table term moves (`RefineConfig.table_gradient`)
 
@@ -360,16 +360,20 @@ TABLE_LOCKED = TRUNK_JOINTS  # the joints whose rotations the table term does no
 HEAD_JOINTS = ("Neck", "Head")  # the free_head term's vertices (the isocentre's head part)
 
 
+def _skinned_to(body: smpl.BodyModel, joints: tuple[str, ...]) -> jax.Array:
+    """`[V]` bool: the vertices skinned at least half to `joints`."""
+    names = list(body.joint_names)
+    return jnp.sum(jnp.asarray(body.lbs_weights)[:, jnp.asarray([names.index(n) for n in joints])], -1) >= 0.5
+
+
 def head_mask(body: smpl.BodyModel) -> jax.Array:
     """`[V]` bool: the vertices skinned at least half to `HEAD_JOINTS` (the `free_head` term's)."""
-    names = list(body.joint_names)
-    return jnp.sum(jnp.asarray(body.lbs_weights)[:, jnp.asarray([names.index(n) for n in HEAD_JOINTS])], -1) >= 0.5
+    return _skinned_to(body, HEAD_JOINTS)
 
 
 def trunk_mask(body: smpl.BodyModel) -> jax.Array:
     """`[V]` bool: the vertices skinned at least half to `TRUNK_JOINTS` (the `sink` term's trunk)."""
-    names = list(body.joint_names)
-    return jnp.sum(jnp.asarray(body.lbs_weights)[:, jnp.asarray([names.index(n) for n in TRUNK_JOINTS])], -1) >= 0.5
+    return _skinned_to(body, TRUNK_JOINTS)
 
 
 def mirror_pose(pose: ArrayLike) -> jax.Array:
