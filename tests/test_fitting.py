@@ -16,6 +16,7 @@ import smpl
 from data_synth import render
 from data_synth.poses import euler_to_matrix
 from patient_jax.infer import fitting as F
+from patient_jax.xla import jit
 from patient_jax.geometry.camera import keypoint_box
 from patient_jax.geometry.table import table_from_extrinsics
 from patient_jax.infer.types import Prediction
@@ -84,6 +85,12 @@ def fitted(scene):
     n0 = F.TRACES["refine"]
     out, aux = F.refine(body, start, rgbd, K, CFG)
     out2, _ = F.refine(body, start, rgbd, K, CFG)  # the same shapes and config: no new trace
+    # another weight and learning rate (values, not structure: no new trace either), which the fit uses
+    other = dataclasses.replace(CFG, w_keypoints=0.5, lr_pose=0.01)
+    out3, aux3 = F.refine(body, start, rgbd, K, other)
+    total = sum(getattr(other, "w_" + k) * float(aux3["after"][k]) for k in F.TERMS)
+    assert total == pytest.approx(float(aux3["after"]["total"]), rel=1e-5)
+    assert np.abs(np.asarray(out3.vertices) - np.asarray(out.vertices)).max() > 1e-4
     return start, out, aux, F.TRACES["refine"] - n0, out2
 
 
@@ -106,7 +113,8 @@ def test_refine_recovers_a_perturbed_start_on_a_noiseless_frame(scene, fitted):
     # its outputs are consistent: smplx semantics, as predict's
     o = smpl.forward(body, out.betas, out.pose, out.transl)
     np.testing.assert_allclose(o.vertices, out.vertices, atol=2e-4)
-    # a second call of the same shapes did not trace again, and gives the same result
+    # a second call of the same shapes did not trace again, and gives the same result; nor did a
+    # config that differs in its values only
     assert traces == 1
     np.testing.assert_allclose(out2.vertices, out.vertices, atol=1e-6)
 
@@ -162,6 +170,8 @@ def test_refine_bad_inputs(scene, fitted):
         F.refine(body, start, np.stack([rgbd, rgbd]), K)
     with pytest.raises(ValueError, match="4 channels"):
         F.refine(body, start, rgbd[..., :3], K)
+    with pytest.raises(ValueError, match="rgbd must be a concrete array"):  # its values cannot be checked
+        jax.jit(lambda x: F.refine(body, start, x, K)[1]["points"])(rgbd)
     with pytest.raises(ValueError, match="intrinsics"):
         F.refine(body, start, rgbd, np.eye(2))
     bad = dataclasses.replace(start, vertices=start.vertices[:100])
@@ -244,17 +254,18 @@ def test_the_sink_and_table_terms_by_hand(scene):
     lw = np.asarray(body.lbs_weights)
     trunk = lw[:, [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3")]].sum(-1) >= 0.5
 
+    def table_term(pose, transl, betas, pred):
+        terms = F.refine_loss(body, dataclasses.replace(pred, pose=pose, transl=transl, betas=betas), rgbd, K, cfg,
+                              table=table)
+        return terms["table"], terms
+
+    # one jit over the value and the gradient: every drop below reuses its one compile
+    value_and_grad = jit(jax.value_and_grad(table_term, argnums=(0, 1, 2), has_aux=True))
+
     def at(drop):
         transl = truth["transl"] + np.array([0, 0, drop], np.float32)  # the camera looks down: +z is down
         pred = _prediction(body, truth["pose"], truth["betas"], transl, truth["kp2"])
-
-        def table_term(pose, transl, betas):
-            terms = F.refine_loss(body, dataclasses.replace(pred, pose=pose, transl=transl, betas=betas), rgbd, K,
-                                  cfg, table=table)
-            return terms["table"], terms
-
-        (_, terms), grads = jax.value_and_grad(table_term, argnums=(0, 1, 2), has_aux=True)(
-            pred.pose, pred.transl, pred.betas)
+        (_, terms), grads = value_and_grad(pred.pose, pred.transl, pred.betas, pred)
         return pred, terms, [np.asarray(g) for g in grads]
 
     drop = 0.0
@@ -336,17 +347,16 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     assert int(aux["hypothesis"]) % CFG.orientations == CFG.orientations // 2, np.asarray(aux["hypothesis_loss"])
     assert aligned(np.asarray(out.joints3d)) < 0.03
     # both fitted starts are reported: the kept one (the other start, index 1) is the result, its
-    # terms' weighted sum its final objective, and the start left turned over is far off
+    # terms' weighted sum its final objective; the first is the local fit from predict's start
+    # alone (what refine without hypotheses returns), and it stays turned over, far off
     fk = np.asarray(aux["fit_keypoints3d"])
     shared = np.asarray(aux["fit_loss"]) - CFG.w_pose * np.asarray(aux["fit_terms"]["pose"])  # select_on_pose off
     assert fk.shape == (2, 14, 3) and int(np.argmin(shared if not CFG.select_on_pose else aux["fit_loss"])) == 1
     np.testing.assert_allclose(fk[1], np.asarray(out.keypoints3d), atol=1e-5)
-    assert np.linalg.norm(fk[0] - np.asarray(out.keypoints3d), axis=-1).mean() > 0.1
+    k_true = np.asarray(smpl.keypoints(body, smpl.forward(body, truth["betas"], truth["pose"], truth["transl"])))
+    assert np.linalg.norm((fk[0] - fk[0].mean(0)) - (k_true - k_true.mean(0)), axis=-1).mean() > 0.1
     total = sum(getattr(CFG, "w_" + k) * np.asarray(aux["fit_terms"][k]) for k in F.TERMS)
     np.testing.assert_allclose(total, np.asarray(aux["fit_loss"]), rtol=1e-5)
-    # without the hypotheses the local fit stays turned over
-    solo, _ = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, orientations=1, flips=False))
-    assert aligned(np.asarray(solo.joints3d)) > 0.1
     # a start mirrored left-right (the arms' and legs' poses swapped) ends near the truth too
     m = np.asarray(F.mirror_pose(start.pose))
     om = smpl.forward(body, start.betas, m, start.transl)

@@ -139,7 +139,7 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
            "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
-           "TABLE_LOCKED", "HEAD_JOINTS", "head_mask"]
+           "TABLE_LOCKED", "HEAD_JOINTS", "head_mask", "VALUE_FIELDS"]
 
 TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table",
          "contact", "sink", "facing")
@@ -150,7 +150,10 @@ TABLE_GRADIENTS = ("all", "limbs", "limbs_transl")  # what the table term moves 
 @dataclasses.dataclass(frozen=True)
 class RefineConfig:
     """`refine`'s weights and settings (the module docstring). The values marked "validation"
-    were chosen on the validation split (`experiments/tune_refine.py`, RESULTS.md)."""
+    were chosen on the validation split (`experiments/tune_refine.py`, RESULTS.md). The
+    real-valued fields (`VALUE_FIELDS`: weights, learning rates, kernels, margins) are arguments
+    of the compiled fit, so configs that differ in them alone share one compile; the counts,
+    switches and modes are static."""
 
     steps: int = 60  # validation (issue 23): 60 against 100
     lr_transl: float = 0.01  # metres per Adam step (before the cosine decay)
@@ -531,8 +534,12 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
         lock = jnp.asarray(np.isin(body.joint_names, TABLE_LOCKED))
         vt = smpl.forward(body, sg(betas), jnp.where(lock[:, None, None], sg(rot), rot),
                           transl if cfg.table_gradient == "limbs_transl" else sg(transl)).vertices
-    return _mesh_terms(o.vertices, smpl.keypoints(body, o), x["euler"], start["euler"], betas, data, body, cfg, sigma,
-                       vc, o.transforms[HEAD_JOINT, :3, 2], table_verts=vt)
+    kp3 = smpl.keypoints(body, o)
+    terms, res = _mesh_terms(o.vertices, kp3, x["euler"], start["euler"], betas, data, body, cfg, sigma, vc,
+                             o.transforms[HEAD_JOINT, :3, 2], table_verts=vt)
+    res = dict(res, pose=matrix_to_axis_angle(rot), betas=betas, transl=transl, vertices=o.vertices, joints3d=o.joints,
+               keypoints3d=kp3)
+    return terms, res
 
 
 def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
@@ -646,8 +653,13 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
             return (x, opt), (l, sigma)
 
         (x, _), (curve, sigmas) = jax.lax.scan(step, (x0, tx.init(x0)), jnp.arange(cfg.steps, dtype=jnp.float32))
-        after, _ = _terms(x, start, data, body, cfg, cfg.depth_sigma)
-        return x, curve, sigmas, {**after, "total": _total(after, cfg)}
+        # the start and the fitted result through one (vmapped) evaluation: the terms before and after,
+        # the residuals and the mesh (one copy of the objective's graph instead of several)
+        ends, res = jax.vmap(lambda xi: _terms(xi, start, data, body, cfg, cfg.depth_sigma))(
+            jax.tree.map(lambda a, b: jnp.stack([a, b]), x0, x))
+        ends = {**ends, "total": _total(ends, cfg)}
+        before, after = (jax.tree.map(lambda a, i=i: a[i], ends) for i in (0, 1))
+        return curve, sigmas, after, before, jax.tree.map(lambda a: a[1], res)
 
     if cfg.hypotheses > 1:
         # every hypothesis aligned rigidly; predict's start and the best of the others are then fitted
@@ -658,28 +670,21 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
         x0s = jax.tree.map(lambda a, b: jnp.stack([a, b]), x_pred,
                            {"root": jnp.zeros(3), "euler": eulers[alt], "betas": pred["betas"], "transl": t_h[alt]})
         starts = jax.tree.map(lambda a, b: jnp.stack([a, b]), start_pred, {"root": r_h[alt], "euler": eulers[alt]})
-        xs, curves, sigmass, fit_terms = jax.vmap(fit)(x0s, starts)
+        curves, sigmass, fit_terms, befores, ress = jax.vmap(fit)(x0s, starts)
         finals = fit_terms["total"]
         # each start's pose prior is centred on that start: without it, the starts are compared on the
         # terms they share (the data, the table, the limits and the betas prior)
         k = jnp.argmin(finals if cfg.select_on_pose else finals - cfg.w_pose * fit_terms["pose"])
         best = jnp.where(k == 0, 0, alt)
-        x, curve, sigmas = jax.tree.map(lambda a: a[k], (xs, curves, sigmass))
-        start = jax.tree.map(lambda a: a[k], starts)
+        curve, sigmas, after, res = jax.tree.map(lambda a: a[k], (curves, sigmass, fit_terms, ress))
+        before = jax.tree.map(lambda a: a[0], befores)  # predict's start (the first), as it came
     else:
         l_h, best = jnp.zeros(1), jnp.int32(0)
-        start = start_pred
-        x, curve, sigmas, fit_terms = fit(x_pred, start_pred)
-        fit_terms = jax.tree.map(lambda a: a[None], fit_terms)
-        xs, starts = jax.tree.map(lambda a: a[None], (x, start))
+        curve, sigmas, after, before, res = fit(x_pred, start_pred)
+        fit_terms, ress = jax.tree.map(lambda a: a[None], (after, res))
         finals = fit_terms["total"]
-    before, _ = _terms(x_pred, start_pred, data, body, cfg, cfg.depth_sigma)
-    after, res = _terms(x, start, data, body, cfg, cfg.depth_sigma)
-    betas, rot, transl = _unpack(x, start)
-    o = smpl.forward(body, betas, rot, transl)
     out = dict(pred)
-    out.update(pose=matrix_to_axis_angle(rot), betas=betas, transl=transl, vertices=o.vertices,
-               joints3d=o.joints, keypoints3d=smpl.keypoints(body, o))
+    out.update({f: res[f] for f in ("pose", "betas", "transl", "vertices", "joints3d", "keypoints3d")})
     vw = data["valid"].astype(jnp.float32)
     nb = jnp.sum(vw)
     q_depth = jnp.sum((res["r2"] < cfg.quality_depth**2) * vw) / jnp.maximum(nb, 1.0)
@@ -687,13 +692,9 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
     q_kp = jnp.sum((res["e2"] < cfg.quality_px**2) * cw) / jnp.maximum(jnp.sum(cw), 1e-6)
     quality = jnp.where(nb > 0, 0.5 * (q_depth + q_kp), q_kp)
 
-    def fitted_keypoints(xi, si):
-        b, r, t = _unpack(xi, si)
-        return smpl.keypoints(body, smpl.forward(body, b, r, t))
-
-    aux = {"before": {**before, "total": _total(before, cfg)}, "after": {**after, "total": _total(after, cfg)},
+    aux = {"before": before, "after": after,
            "curve": curve, "sigma": sigmas, "points": nb, "hypothesis": best, "hypothesis_loss": l_h,
-           "fit_loss": finals, "fit_terms": fit_terms, "fit_keypoints3d": jax.vmap(fitted_keypoints)(xs, starts),
+           "fit_loss": finals, "fit_terms": fit_terms, "fit_keypoints3d": ress["keypoints3d"],
            "quality": quality, "quality_depth": q_depth, "covered": data["covered"], "covered_body": data["covered_body"], "quality_keypoints": q_kp, "thickness": data["thickness"],
            "surface": data["cell_class"], "samples": data["grid_points"], "contact": res["contact"],
            "table_normal": data["normal"], "table_offset": data["offset"], "facing": data["facing"]}
@@ -702,15 +703,40 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
 
 TRACES = {"refine": 0}
 
+# RefineConfig's real-valued fields (weights, learning rates, kernels, margins): arguments of the
+# jitted fit, so that a weight sweep (`experiments/tune_refine.py`) compiles once; the rest (counts,
+# switches, modes) shape the computation and are static
+VALUE_FIELDS = tuple(f.name for f in dataclasses.fields(RefineConfig) if f.type in (float, "float"))
 
-def _refine_impl(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
+
+class _Settings:
+    """A RefineConfig inside the jit: its `VALUE_FIELDS` from `values` (traced scalars), every
+    other field and property from the static config."""
+
+    def __init__(self, static: RefineConfig, values: dict):
+        self._static, self._values = static, values
+
+    def __getattr__(self, name):
+        values = self.__dict__["_values"]
+        return values[name] if name in values else getattr(self.__dict__["_static"], name)
+
+
+def _split_config(cfg: RefineConfig) -> tuple[dict, RefineConfig]:
+    """`cfg` -> `(values {field: f32 scalar}, static)`: the static part with every value field at a
+    placeholder (0.5, valid for each), so that configs differing only in values share one compile."""
+    values = {f: jnp.float32(getattr(cfg, f)) for f in VALUE_FIELDS}
+    return values, dataclasses.replace(cfg, **{f: 0.5 for f in VALUE_FIELDS})
+
+
+def _refine_impl(body, pred: dict, rgbd, K, table, head, facer, values, static: RefineConfig):
     TRACES["refine"] += 1
+    cfg = _Settings(static, values)
     tab_axis = None if table is None else (0, 0)
     return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, None, None))(body, pred, rgbd, K, table, head,
                                                                                   facer, cfg)
 
 
-_refine_batch = jit(_refine_impl, static_argnums=(7,))
+_refine_batch = jit(_refine_impl, static_argnums=(8,))
 
 
 def refine_loss(model: smpl.BodyModel, prediction: Prediction, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,
@@ -804,7 +830,7 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     if config.w_facing > 0:
         facer = _resolve_head(facing_head, FacingHead, load_facing_head, "facing-small", "facing_head")
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
-    out, aux = _refine_batch(body, pred, x, K, tab, head, facer, config)
+    out, aux = _refine_batch(body, pred, x, K, tab, head, facer, *_split_config(config))
     res = Prediction(**out)
     if not batched:
         res = jax.tree.map(lambda a: a[0], res)

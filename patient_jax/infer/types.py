@@ -133,8 +133,13 @@ def check_input(rgbd, intrinsics, what: str = "predict"):
     if x.dtype == np.uint8:
         raise ValueError(f"{what}: a uint8 rgbd array cannot hold depth in metres; pass float32 with RGB "
                          "as uint8 values (0-255) or floats in [0, 1]")
-    x = jnp.asarray(x, jnp.float32)
-    depth = np.asarray(x[..., 3])
+    # checked and scaled on the host, so that a caller may trace through (refine_loss under jax.jit
+    # or jax.grad with the frame a constant); a traced rgbd cannot be checked and is refused here
+    if isinstance(x, jax.core.Tracer):
+        raise ValueError(f"{what}: rgbd must be a concrete array (its values are checked), not a traced one; "
+                         "close over the frame instead of passing it through a transformation")
+    x = np.asarray(x, np.float32)
+    depth = x[..., 3]
     if not np.all(np.isfinite(depth)):
         raise ValueError(f"{what}: depth (channel 3) has non-finite values; mark missing depth with 0")
     if np.any(depth < 0):
@@ -143,14 +148,14 @@ def check_input(rgbd, intrinsics, what: str = "predict"):
     empty = [i for i in range(len(depth)) if not np.any(depth[i] > 0)]
     if empty:
         raise ValueError(f"{what}: all depth is missing (0) in frame(s) {empty}")
-    rgb = np.asarray(x[..., :3])
+    rgb = x[..., :3]
     if not np.all(np.isfinite(rgb)):
         raise ValueError(f"{what}: RGB (channels 0-2) has non-finite values")
     if rgb.min() < 0 or rgb.max() > 255:
         raise ValueError(f"{what}: RGB must be in [0, 1] (floats) or [0, 255] (uint8 values), got "
                          f"[{rgb.min():.3g}, {rgb.max():.3g}]")
     if rgb.max() > 1.0:  # uint8 values in a float array
-        x = x.at[..., :3].divide(255.0)
+        x = np.concatenate([rgb / np.float32(255.0), x[..., 3:]], -1)
     B = x.shape[0]
     K = DEPTH_K if intrinsics is None else np.asarray(intrinsics, np.float32)
     if K.shape == (3, 3):
@@ -159,4 +164,4 @@ def check_input(rgbd, intrinsics, what: str = "predict"):
         raise ValueError(f"{what}: intrinsics must be [3, 3] or [B, 3, 3] with B = {B}, got {K.shape}")
     if not np.all(np.isfinite(K)) or np.any(K[:, 0, 0] <= 0) or np.any(K[:, 1, 1] <= 0):
         raise ValueError(f"{what}: intrinsics must be finite with positive focal lengths")
-    return x, jnp.asarray(K), batched
+    return jnp.asarray(x), jnp.asarray(K), batched
