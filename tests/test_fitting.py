@@ -379,7 +379,7 @@ def _constant_facing_head(value: float):
 def test_the_facing_evidence_weighs_the_starts(scene, fitted):
     """The frame is supine (the face up, to the camera). A head that agrees keeps predict's start; one
     that says face down, weighted heavily, makes refine keep the start turned over (half a turn),
-    although the depth fits predict's better. The term is (cos - estimate)^2, cos the fitted head's
+    although the depth fits predict's better; the caller's own estimate (`facing=`) acts the same. The term is (cos - estimate)^2, cos the fitted head's
     forward axis against the table's normal, from a numpy rotation chain. With `select_on_pose` off,
     the starts are compared on the objective less their pose priors."""
     from scipy.spatial.transform import Rotation
@@ -388,6 +388,7 @@ def test_the_facing_evidence_weighs_the_starts(scene, fitted):
     start = fitted[0]
     cfg = dataclasses.replace(CFG, w_facing=10.0, select_on_pose=False)
     chain = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Pelvis", "Spine1", "Spine2", "Spine3", "Neck", "Head")]
+    n0 = F.TRACES["refine"]
     for value, turned in ((0.95, False), (-0.95, True)):
         out, aux = F.refine(body, start, rgbd, K, cfg, facing_head=_constant_facing_head(value))
         assert float(aux["facing"]) == pytest.approx(value, abs=1e-5)
@@ -405,6 +406,15 @@ def test_the_facing_evidence_weighs_the_starts(scene, fitted):
         cos = Rg[:, 2] @ n
         assert (cos > 0.5) != turned, cos
         assert float(aux["after"]["facing"]) == pytest.approx((cos - value) ** 2, abs=1e-4)
+        # the same estimate given by the caller (a patient position from the scanner): the same fit
+        own, aux_own = F.refine(body, start, rgbd, K, cfg, facing=value)
+        assert int(aux_own["hypothesis"]) == int(aux["hypothesis"]) and float(aux_own["facing"]) == pytest.approx(value)
+        np.testing.assert_allclose(np.asarray(own.vertices), np.asarray(out.vertices), atol=1e-5)
+    # the estimate is data, not structure: with the fixture's shapes and switches, no compile beyond its own
+    assert F.TRACES["refine"] == n0
+    for bad in (1.5, [0.5, 0.5], float("nan")):
+        with pytest.raises(ValueError, match=r"facing must be one number in \[-1, 1\]"):
+            F.refine(body, start, rgbd, K, cfg, facing=bad)
     with pytest.raises(ValueError, match="facing_head must be a FacingHead, a name or a path, got int"):
         F.refine(body, start, rgbd, K, cfg, facing_head=3)
     with pytest.raises(ValueError, match="surface_head must be a SurfaceHead, a name or a path, got list"):

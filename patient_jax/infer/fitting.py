@@ -86,8 +86,10 @@ The objective, every term a mean weighted in `RefineConfig`:
   over every vertex is diluted by the many that are well above the plane.
 - **facing**: which way the head faces, `(cos - f)^2`: `cos` the fitted head's forward axis (the
   face's) against the table's normal, `f` the facing head's estimate from an RGB-D crop around
-  `predict`'s head keypoints (`infer.facing`, the shipped `facing-small`; 1 face up, -1 face down).
-  Without gradients: it weighs the starts (a supine body against the same body turned over and
+  `predict`'s head keypoints (`infer.facing`, the shipped `facing-small`; 1 face up, -1 face down),
+  or the caller's own (`refine(..., facing=...)`: the scanner's patient position, say). The
+  estimate is computed before the fit and enters it as data, so the fit compiles the same with
+  or without it. Without gradients: it weighs the starts (a supine body against the same body turned over and
   mirrored, which the 2D keypoints cannot tell apart), it never turns the head. Under a cover the
   head is what stays bare; the face against the hair tells the two apart where the depth does not.
 
@@ -542,7 +544,7 @@ def _terms(x, start, data, body: smpl.BodyModel, cfg: RefineConfig, sigma):
     return terms, res
 
 
-def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
+def _data(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
     depth = rgbd[..., 3]
     if table is None:
         coef = mattress_plane(depth, PredictConfig().plane_stride)
@@ -582,12 +584,8 @@ def _data(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
     k = 2 * cfg.cover_window + 1
     ch = jnp.where(cover_s, h, -jnp.inf).reshape(cfg.grid, cfg.grid)
     ch = jax.lax.reduce_window(ch, -jnp.inf, jax.lax.max, (k, k), (1, 1), "SAME").reshape(-1)
-    if facer is None:
-        facing = jnp.float32(0.0)
-    else:
-        facing = facing_of(facer, head_crop(rgbd, pred["keypoints"], facer.size)[None])[0]
     return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts[take],
-            "facing": facing, "facing_on": jnp.float32(facer is not None),
+            "facing": facing[0], "facing_on": facing[1],
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
@@ -629,8 +627,8 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
 
 
-def _fit_one(body, pred: dict, rgbd, K, table, head, facer, cfg: RefineConfig):
-    data = _data(body, pred, rgbd, K, table, head, facer, cfg)
+def _fit_one(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
+    data = _data(body, pred, rgbd, K, table, head, facing, cfg)
     roots, eulers = _hypotheses(dict(pred, table_normal=data["normal"]), cfg)
     x_pred = {"root": jnp.zeros(3), "euler": eulers[0], "betas": pred["betas"], "transl": pred["transl"]}
     start_pred = {"root": roots[0], "euler": eulers[0]}
@@ -728,24 +726,30 @@ def _split_config(cfg: RefineConfig) -> tuple[dict, RefineConfig]:
     return values, dataclasses.replace(cfg, **{f: 0.5 for f in VALUE_FIELDS})
 
 
-def _refine_impl(body, pred: dict, rgbd, K, table, head, facer, values, static: RefineConfig):
+def _refine_impl(body, pred: dict, rgbd, K, table, head, facing, values, static: RefineConfig):
     TRACES["refine"] += 1
     cfg = _Settings(static, values)
     tab_axis = None if table is None else (0, 0)
-    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, None, None))(body, pred, rgbd, K, table, head,
-                                                                                  facer, cfg)
+    return jax.vmap(_fit_one, in_axes=(None, 0, 0, 0, tab_axis, None, 0, None))(body, pred, rgbd, K, table, head,
+                                                                               facing, cfg)
 
 
 _refine_batch = jit(_refine_impl, static_argnums=(8,))
 
 
+@jit
+def _facing_estimates(facer: FacingHead, rgbd, keypoints):
+    """The facing head on each frame's head crop: `rgbd [B, H, W, 4]`, `keypoints [B, K, 2]` -> `[B]`."""
+    return facing_of(facer, jax.vmap(lambda x, k: head_crop(x, k, facer.size))(rgbd, keypoints))
+
+
 def refine_loss(model: smpl.BodyModel, prediction: Prediction, rgbd: ArrayLike, intrinsics: ArrayLike | None = None,
                 config: RefineConfig = RefineConfig(), table: Any = None, surface_head: Any = None,
-                facing_head: Any = None) -> dict:
+                facing_head: Any = None, facing: ArrayLike | None = None) -> dict:
     """The objective's terms `{name: [B]}` (and `total`) at `prediction`, without fitting."""
     _, aux = refine(model, prediction, rgbd, intrinsics, dataclasses.replace(config, steps=0, orientations=1,
                                                                              flips=False), table, surface_head,
-                    facing_head)
+                    facing_head, facing)
     return aux["before"]
 
 
@@ -761,7 +765,8 @@ def _resolve_head(value, cls, loader, default: str, what: str):
 
 def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: ArrayLike,
            intrinsics: ArrayLike | None = None, config: RefineConfig = RefineConfig(),
-           table: Any = None, surface_head: Any = None, facing_head: Any = None) -> tuple[Prediction, dict]:
+           table: Any = None, surface_head: Any = None, facing_head: Any = None,
+           facing: ArrayLike | None = None) -> tuple[Prediction, dict]:
     """Fit SMPL to the depth (module docstring), starting from `prediction`.
 
     `model`: the body model `predict` used (`params.body`; a `PredictParams` is accepted).
@@ -772,7 +777,10 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     an `infer.surfaces.SurfaceHead` or the name or path of one (default the shipped
     `surface-small`), used when `config.surfaces == "head"`. `facing_head`: an
     `infer.facing.FacingHead` or the name or path of one (default the shipped `facing-small`),
-    used when `config.w_facing > 0`.
+    used when `config.w_facing > 0` and no `facing` is given. `facing`: the caller's own estimate of
+    which way each patient faces, one number or one a frame `[B]` in [-1, 1] (1 face up, -1 face
+    down: a supine or prone patient position from the scanner), instead of the facing head's;
+    weighted by `config.w_facing` like the head's.
 
     Returns `(refined, aux)`: a `Prediction` with pose, betas, transl, vertices, joints3d and
     keypoints3d refitted (the 2D keypoints, score, box are `predict`'s), and `aux` with the
@@ -787,7 +795,8 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
     2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
     `contact [B, contact_vertices]`, the table plane `table_normal [B, 3]`,
-    `table_offset [B]`, and the facing head's estimate `facing [B]` (0 when `w_facing` is 0)."""
+    `table_offset [B]`, and the facing estimate used `facing [B]` (the caller's, else the
+    head's; 0 when neither is used)."""
     body = model.body if isinstance(model, PredictParams) else model
     if not isinstance(body, smpl.BodyModel):
         raise ValueError(f"refine: model must be an smpl.BodyModel (params.body) or PredictParams, got "
@@ -826,11 +835,21 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
         if head.grid != config.grid:
             raise ValueError(f"refine: the surface head was trained on a {head.grid} x {head.grid} grid, the config's "
                              f"grid is {config.grid}")
-    facer = None
-    if config.w_facing > 0:
+    if facing is not None:
+        f = np.asarray(facing, np.float32)
+        f = np.broadcast_to(f, (B,)) if f.ndim == 0 else f
+        if f.shape != (B,) or not np.all(np.isfinite(f)) or np.any(np.abs(f) > 1):
+            raise ValueError(f"refine: facing must be one number in [-1, 1] (1 face up, -1 face down) or one a "
+                             f"frame [{B}], got shape {np.shape(facing)}"
+                             + (f", range [{f.min():.3g}, {f.max():.3g}]" if f.size else ""))
+        est = (jnp.asarray(f), jnp.ones(B, jnp.float32))
+    elif config.w_facing > 0:
         facer = _resolve_head(facing_head, FacingHead, load_facing_head, "facing-small", "facing_head")
+        est = (_facing_estimates(facer, x, jnp.asarray(pred["keypoints"], jnp.float32)), jnp.ones(B, jnp.float32))
+    else:
+        est = (jnp.zeros(B, jnp.float32), jnp.zeros(B, jnp.float32))
     pred = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), pred)
-    out, aux = _refine_batch(body, pred, x, K, tab, head, facer, *_split_config(config))
+    out, aux = _refine_batch(body, pred, x, K, tab, head, est, *_split_config(config))
     res = Prediction(**out)
     if not batched:
         res = jax.tree.map(lambda a: a[0], res)
