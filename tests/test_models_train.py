@@ -200,13 +200,14 @@ def test_transfer_widens_a_stem_to_more_input_channels():
     x = jax.random.normal(jax.random.key(3), (2, 64, 64, 1))
     extra = jax.random.uniform(jax.random.key(4), (2, 64, 64, 1))
     net = M.HRNetTiny(num_joints=14)
-    src = net.init(jax.random.key(1), x)
-    dst = net.init(jax.random.key(2), jnp.concatenate([x, extra], -1))
+    src = init_variables(net, jax.random.key(1), x)  # jitted (op by op, HRNet compiles each op apart)
+    dst = init_variables(net, jax.random.key(2), jnp.concatenate([x, extra], -1))
     new, rep = M.transfer_params(src, dst, widen_inputs=True)
     assert rep.widened == [("params/stem1/conv/kernel", (3, 3, 1, 16), (3, 3, 2, 16))] and not rep.shape_mismatch
     assert not rep.missing and "widened" in str(rep)
-    want, _ = net.apply(src, x)
-    got, _ = net.apply(new, jnp.concatenate([x, extra], -1))
+    apply = jit(net.apply)
+    want, _ = apply(src, x)
+    got, _ = apply(new, jnp.concatenate([x, extra], -1))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-5)
     _, plain = M.transfer_params(src, dst)  # without it, the stem is a mismatch left as it was
     assert plain.shape_mismatch == rep.widened and not plain.widened
