@@ -357,6 +357,16 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     assert np.linalg.norm((fk[0] - fk[0].mean(0)) - (k_true - k_true.mean(0)), axis=-1).mean() > 0.1
     total = sum(getattr(CFG, "w_" + k) * np.asarray(aux["fit_terms"][k]) for k in F.TERMS)
     np.testing.assert_allclose(total, np.asarray(aux["fit_loss"]), rtol=1e-5)
+    # start_margin: the other start must be lower than (1 - margin) x predict's; the fits do not depend on
+    # it (a value: no new compile), so a margin past their ratio keeps predict's start, one short of it the other
+    ratio = shared[1] / shared[0]
+    assert ratio < 0.8, shared  # measured 0.61
+    for margin, kept in ((1.0 - 0.9 * ratio, 0), (1.0 - 1.1 * ratio, 1)):
+        o_m, a_m = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, start_margin=margin))
+        assert (int(a_m["hypothesis"]) != 0) == bool(kept), (margin, np.asarray(a_m["fit_loss"]))
+        np.testing.assert_allclose(np.asarray(o_m.keypoints3d), fk[kept], atol=1e-4)
+    with pytest.raises(ValueError, match="start_margin"):
+        F.RefineConfig(start_margin=1.0)
     # a start mirrored left-right (the arms' and legs' poses swapped) ends near the truth too
     m = np.asarray(F.mirror_pose(start.pose))
     om = smpl.forward(body, start.betas, m, start.transl)

@@ -103,7 +103,8 @@ of the others by that rigid objective are both fitted in full (one batched fit),
 final objective less the pose prior is kept (`select_on_pose` off, the default: each start's
 prior is centred on its own start, so it says how far each fit moved, not which start is right;
 on validation B the full objective's choice made the blanket's root-aligned MPJPE worse than
-`predict`'s). `aux["hypothesis"]` is the start kept, `aux["hypothesis_loss"]` the rigid
+`predict`'s); the other start must be lower by more than `start_margin` of predict's (0: any
+amount). `aux["hypothesis"]` is the start kept, `aux["hypothesis_loss"]` the rigid
 objectives, `aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and
 `aux["fit_keypoints3d"]` their keypoints: what the start not kept would have given. Choosing on the rigid objective alone picked wrong
 starts on the validation split (RESULTS.md).
@@ -203,6 +204,7 @@ class RefineConfig:
     flips: bool = True  # and each mirrored left-right
     rigid_steps: int = 10
     select_on_pose: bool = False  # validation (issue 23): True, False; the fitted starts compared with their pose priors
+    start_margin: float = 0.0  # the other start is kept only if its objective is below (1 - this) x predict's start's
     quality_depth: float = 0.03  # metres
     quality_px: float = 16.0
 
@@ -224,6 +226,8 @@ class RefineConfig:
             raise ValueError(f"RefineConfig: cover_window must be >= 0, got {self.cover_window}")
         if self.contact_vertices < 1:
             raise ValueError(f"RefineConfig: contact_vertices must be >= 1, got {self.contact_vertices}")
+        if not 0 <= self.start_margin < 1:
+            raise ValueError(f"RefineConfig: start_margin must be in [0, 1), got {self.start_margin}")
         if not 0 < self.thickness_quantile < 1:
             raise ValueError(f"RefineConfig: thickness_quantile must be in (0, 1), got {self.thickness_quantile}")
         for f in dataclasses.fields(self):
@@ -671,8 +675,10 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
         curves, sigmass, fit_terms, befores, ress = jax.vmap(fit)(x0s, starts)
         finals = fit_terms["total"]
         # each start's pose prior is centred on that start: without it, the starts are compared on the
-        # terms they share (the data, the table, the limits and the betas prior)
-        k = jnp.argmin(finals if cfg.select_on_pose else finals - cfg.w_pose * fit_terms["pose"])
+        # terms they share (the data, the table, the limits and the betas prior); the other start wins
+        # only by more than `start_margin` of predict's (every term is >= 0)
+        crit = finals if cfg.select_on_pose else finals - cfg.w_pose * fit_terms["pose"]
+        k = jnp.where(crit[1] < (1.0 - cfg.start_margin) * crit[0], 1, 0)
         best = jnp.where(k == 0, 0, alt)
         curve, sigmas, after, res = jax.tree.map(lambda a: a[k], (curves, sigmass, fit_terms, ress))
         before = jax.tree.map(lambda a: a[0], befores)  # predict's start (the first), as it came
