@@ -40,10 +40,12 @@ def rng():
 # to the workers in collection order. The slowest files go first, so that neither worker is
 # left alone with a long one at the end (xdist's own reordering, by test count, would send
 # these few-but-long files last).
-_SLOWEST_FIRST = ("test_experiments_keypoints.py", "test_pretrained.py", "test_experiments_regressor.py",
-                  "test_inference.py", "test_fitting.py", "test_synth_pairs.py",
-                  "test_training.py", "test_models_train.py", "test_smpl_forward.py", "test_scene.py",
-                  "test_conventions.py", "test_models_arch.py", "test_open_model.py")
+# About (seconds, from one full run's durations, 2026-12-23): 540, 270, 260 (its subprocesses), 135, 125, 115,
+# 105, 100, 100, 70, 60, 40, 30; the rest under 30 each.
+_SLOWEST_FIRST = ("test_experiments_keypoints.py", "test_pretrained.py", "test_serving.py", "test_synth_pairs.py",
+                  "test_scene.py", "test_fitting.py", "test_training.py", "test_models_train.py", "test_inference.py",
+                  "test_smpl_forward.py", "test_experiments_regressor.py", "test_support.py", "test_conventions.py",
+                  "test_models_arch.py", "test_open_model.py")
 
 
 def pytest_collection_modifyitems(items):
