@@ -204,7 +204,7 @@ class RefineConfig:
     flips: bool = True  # and each mirrored left-right
     rigid_steps: int = 10
     select_on_pose: bool = False  # validation (issue 23): True, False; the fitted starts compared with their pose priors
-    start_margin: float = 0.0  # the other start is kept only if its objective is below (1 - this) x predict's start's
+    start_margin: float = 0.0  # validation (issue 23): 0, 0.05, 0.1, 0.2, 0.4; the other start wins only below (1 - this) x predict's
     quality_depth: float = 0.03  # metres
     quality_px: float = 16.0
 
