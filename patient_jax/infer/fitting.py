@@ -726,8 +726,9 @@ class _Settings:
 
 
 def _split_config(cfg: RefineConfig) -> tuple[dict, RefineConfig]:
-    """`cfg` -> `(values {field: f32 scalar}, static)`: the static part with every value field at a
-    placeholder (0.5, valid for each), so that configs differing only in values share one compile."""
+    """`cfg` -> `(values {field: f32 scalar}, static)`: the static part with every value field set
+    to 0.5 (a value each field's check accepts, never read inside the fit: `_Settings` answers
+    those names from `values`), so that configs differing only in values share one compile."""
     values = {f: jnp.float32(getattr(cfg, f)) for f in VALUE_FIELDS}
     return values, dataclasses.replace(cfg, **{f: 0.5 for f in VALUE_FIELDS})
 
