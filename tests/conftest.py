@@ -7,6 +7,19 @@ os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # the CLI's persistent compilation cache stays out of the user's home during tests (test_serving
 # turns it on in its own folders)
 os.environ.setdefault("PATIENT_JAX_CACHE_DIR", "off")
+# One JAX compilation cache for the whole run, shared by both xdist workers and every subprocess
+# (they inherit the environment): a computation that several files compile with the same shapes
+# (predict on the shipped bundle, the scene renderer, refine on the open body) is compiled once.
+# The controller makes it before the workers start and removes it at the end; a folder already
+# set in JAX_COMPILATION_CACHE_DIR is kept (and left in place).
+if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    import atexit
+    import shutil
+    import tempfile
+
+    _CACHE = tempfile.mkdtemp(prefix="patient-jax-test-xla-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 import numpy as np
 import pytest

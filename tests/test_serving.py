@@ -66,7 +66,8 @@ def setup(tmp_path_factory):
 
 
 def _env(cache, **extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS",)}
+    # the CLI's own cache folder, not the suite's shared JAX cache (conftest)
+    env = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", "JAX_COMPILATION_CACHE_DIR")}
     env.update(PYTHONPATH=str(ROOT), JAX_PLATFORMS="cpu", PATIENT_JAX_CACHE_DIR=str(cache), **extra)
     return env
 

@@ -23,7 +23,7 @@ from patient_jax.infer.bundles import PRETRAINED, load_pretrained
 from patient_jax.infer.pipeline import predict_core
 from patient_jax.infer.types import Prediction, PredictParams
 from patient_jax.version import __version__
-from patient_jax.xla import compiler_options
+from patient_jax.xla import compiler_options, default_cache_dir
 
 __all__ = ["export_predict", "OUTPUTS", "cached_predict"]
 
@@ -73,9 +73,10 @@ def cached_predict(weights, size: tuple[int, int], batch: int = 1) -> ExportedPr
     bundle path) for `batch` frames of `size` `(H, W)`, exported once into the persistent
     compilation cache's folder (`exports/`, keyed by the weights file's bytes, the shapes, the
     backend and the versions) and loaded from there afterwards, so that a second run neither
-    traces `predict` nor (XLA's cache) compiles it. None when the cache is off."""
+    traces `predict` nor (XLA's cache) compiles it. None when the cache is off: no JAX cache
+    folder, or `PATIENT_JAX_CACHE_DIR=off` (JAX's own folder, set elsewhere, then gets no exports)."""
     folder = jax.config.jax_compilation_cache_dir
-    if not folder:
+    if not folder or default_cache_dir() is None:
         return None
     key = str(weights)
     src = PRETRAINED[key] if key in PRETRAINED else Path(weights)
