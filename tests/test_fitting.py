@@ -361,18 +361,34 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     # it (a value: no new compile), so a margin past their ratio keeps predict's start, one short of it the other
     ratio = shared[1] / shared[0]
     assert ratio < 0.8, shared  # measured 0.61
-    for margin, kept in ((1.0 - 0.9 * ratio, 0), (1.0 - 1.1 * ratio, 1)):
-        o_m, a_m = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, start_margin=margin))
-        assert (int(a_m["hypothesis"]) != 0) == bool(kept), (margin, np.asarray(a_m["fit_loss"]))
-        np.testing.assert_allclose(np.asarray(o_m.keypoints3d), fk[kept], atol=1e-4)
-    with pytest.raises(ValueError, match="start_margin"):
-        F.RefineConfig(start_margin=1.0)
+    # the other start here is turned (half a turn), so turn_margin counts the same way
+    for field in ("start_margin", "turn_margin"):
+        for margin, kept in ((1.0 - 0.9 * ratio, 0), (1.0 - 1.1 * ratio, 1)):
+            o_m, a_m = F.refine(body, turned, rgbd, K, dataclasses.replace(CFG, **{field: margin}))
+            assert (int(a_m["hypothesis"]) != 0) == bool(kept), (field, margin, np.asarray(a_m["fit_loss"]))
+            np.testing.assert_allclose(np.asarray(o_m.keypoints3d), fk[kept], atol=1e-4)
+    for bad in ({"start_margin": 1.0}, {"turn_margin": -0.1}, {"turn_margin": float("nan")}):
+        with pytest.raises(ValueError, match="start_margin and turn_margin"):
+            F.RefineConfig(**bad)
     # a start mirrored left-right (the arms' and legs' poses swapped) ends near the truth too
     m = np.asarray(F.mirror_pose(start.pose))
     om = smpl.forward(body, start.betas, m, start.transl)
     mirrored = dataclasses.replace(start, pose=jnp.asarray(m), vertices=om.vertices, joints3d=om.joints,
                                    keypoints3d=smpl.keypoints(body, om))
     assert aligned(np.asarray(F.refine(body, mirrored, rgbd, K, CFG)[0].joints3d)) < 0.03
+
+
+def test_start_kept_by_hand():
+    """The other start against predict's, with hand values: it must be below (1 - start_margin)
+    x predict's, and (1 - start_margin - turn_margin) x when it is turned (orientations 2:
+    hypotheses 1 and 3 are turned, 2 is mirrored only)."""
+    crit = [1.0, 0.7]
+    for alt, sm, tm, want in ((2, 0.0, 0.0, 1), (1, 0.0, 0.0, 1), (2, 0.0, 0.5, 1), (1, 0.0, 0.5, 0), (3, 0.0, 0.5, 0),
+                              (3, 0.0, 0.25, 1), (2, 0.31, 0.0, 0), (2, 0.29, 0.0, 1), (1, 0.2, 0.2, 0),
+                              (1, 0.2, 0.05, 1)):
+        assert int(F.start_kept(crit, alt, 2, sm, tm)) == want, (alt, sm, tm)
+    assert int(F.start_kept(crit, 1, 4, 0.0, 0.5)) == 0 and int(F.start_kept(crit, 4, 4, 0.0, 0.5)) == 1
+    assert int(F.start_kept([1.0, 1.0], 2, 2, 0.0, 0.0)) == 0  # a tie keeps predict's
 
 
 def _constant_facing_head(value: float):

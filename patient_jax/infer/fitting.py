@@ -104,7 +104,9 @@ final objective less the pose prior is kept (`select_on_pose` off, the default: 
 prior is centred on its own start, so it says how far each fit moved, not which start is right;
 on validation B the full objective's choice made the blanket's root-aligned MPJPE worse than
 `predict`'s); the other start must be lower by more than `start_margin` of predict's (0: any
-amount). `aux["hypothesis"]` is the start kept, `aux["hypothesis_loss"]` the rigid
+amount), and a start turned about the long axis by `turn_margin` more (on validation B at
+`turn_margin` 0, the turned starts were kept on 9 of 180 frames and ended over 200 mm off on 4 of
+them; the mirrored ones on 4 of 45). `aux["hypothesis"]` is the start kept, `aux["hypothesis_loss"]` the rigid
 objectives, `aux["fit_loss"]` the two final ones, `aux["fit_terms"]` their terms and
 `aux["fit_keypoints3d"]` their keypoints: what the start not kept would have given. Choosing on the rigid objective alone picked wrong
 starts on the validation split (RESULTS.md).
@@ -140,8 +142,8 @@ from patient_jax.infer.types import PredictConfig, PredictParams, Prediction, ch
 from patient_jax.xla import jit
 from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
-__all__ = ["RefineConfig", "refine", "refine_loss", "euler_from_matrix", "free_space", "nearest_depth", "TERMS",
-           "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
+__all__ = ["RefineConfig", "refine", "refine_loss", "start_kept", "euler_from_matrix", "free_space", "nearest_depth",
+           "TERMS", "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
            "TABLE_LOCKED", "HEAD_JOINTS", "head_mask", "VALUE_FIELDS"]
 
 TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table",
@@ -205,6 +207,7 @@ class RefineConfig:
     rigid_steps: int = 10
     select_on_pose: bool = False  # validation (issue 23): True, False; the fitted starts compared with their pose priors
     start_margin: float = 0.0  # validation (issue 23): 0, 0.05, 0.1, 0.2, 0.4; the other start wins only below (1 - this) x predict's
+    turn_margin: float = 0.0  # validation (issue 23): 0, 0.1, 0.2, 0.3, 0.5; a start turned about the long axis needs this much more
     quality_depth: float = 0.03  # metres
     quality_px: float = 16.0
 
@@ -226,8 +229,9 @@ class RefineConfig:
             raise ValueError(f"RefineConfig: cover_window must be >= 0, got {self.cover_window}")
         if self.contact_vertices < 1:
             raise ValueError(f"RefineConfig: contact_vertices must be >= 1, got {self.contact_vertices}")
-        if not 0 <= self.start_margin < 1:
-            raise ValueError(f"RefineConfig: start_margin must be in [0, 1), got {self.start_margin}")
+        if not (0 <= self.start_margin < 1 and 0 <= self.turn_margin < 1):  # a sum of 1 or more: never turned
+            raise ValueError(f"RefineConfig: start_margin and turn_margin must be in [0, 1), got {self.start_margin}, "
+                             f"{self.turn_margin}")
         if not 0 < self.thickness_quantile < 1:
             raise ValueError(f"RefineConfig: thickness_quantile must be in (0, 1), got {self.thickness_quantile}")
         for f in dataclasses.fields(self):
@@ -631,6 +635,18 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
 
 
+def start_kept(crit: ArrayLike, alt: ArrayLike, orientations: int, start_margin: ArrayLike,
+               turn_margin: ArrayLike) -> jax.Array:
+    """Which of the two fitted starts `refine` keeps: 0 (`predict`'s) or 1 (hypothesis `alt`).
+    `crit [2]`: their final objectives (less the pose priors unless `select_on_pose`). The other
+    start wins only below `(1 - start_margin)` x predict's, and below `(1 - start_margin -
+    turn_margin)` x predict's when it is turned about the long axis (`alt` not a multiple of
+    `orientations`; hypothesis `k + orientations * m` is turned by k steps, mirrored if m)."""
+    crit = jnp.asarray(crit)
+    margin = start_margin + jnp.where(jnp.asarray(alt) % orientations != 0, turn_margin, 0.0)
+    return jnp.where(crit[1] < (1.0 - margin) * crit[0], 1, 0)
+
+
 def _fit_one(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
     data = _data(body, pred, rgbd, K, table, head, facing, cfg)
     roots, eulers = _hypotheses(dict(pred, table_normal=data["normal"]), cfg)
@@ -676,9 +692,10 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
         finals = fit_terms["total"]
         # each start's pose prior is centred on that start: without it, the starts are compared on the
         # terms they share (the data, the table, the limits and the betas prior); the other start wins
-        # only by more than `start_margin` of predict's (every term is >= 0)
+        # only by more than `start_margin` of predict's, one turned about the long axis (index not a
+        # multiple of orientations) by `turn_margin` more (every term is >= 0)
         crit = finals if cfg.select_on_pose else finals - cfg.w_pose * fit_terms["pose"]
-        k = jnp.where(crit[1] < (1.0 - cfg.start_margin) * crit[0], 1, 0)
+        k = start_kept(crit, alt, cfg.orientations, cfg.start_margin, cfg.turn_margin)
         best = jnp.where(k == 0, 0, alt)
         curve, sigmas, after, res = jax.tree.map(lambda a: a[k], (curves, sigmass, fit_terms, ress))
         before = jax.tree.map(lambda a: a[0], befores)  # predict's start (the first), as it came
