@@ -3,10 +3,12 @@
 The whole `predict` with trained weights is tested in test_pretrained.py (the shipped
 weights) and test_experiments_keypoints.py (a bundle of smoke runs, the CLI)."""
 
+import dataclasses
 import json
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -320,7 +322,6 @@ def test_a_bundle_part_as_a_training_init(tiny, tmp_path):
 def test_rebundle_sets_predict_settings_and_refuses_bad_ones(tiny, tmp_path):
     """`infer.runs.rebundle` with settings only: the config changes in those fields, every
     weight stays; a network-shaping field, a non-number, NaN and a fractional count are refused."""
-    import dataclasses
 
     from patient_jax.infer.runs import rebundle
 
@@ -383,3 +384,28 @@ def test_the_mesh_is_placed_along_the_rays_by_the_depth_under_the_torso():
                    jax.numpy.asarray(verts), jax.numpy.asarray(kp3d), jax.numpy.array([1.0, 0, 0]),
                    jax.numpy.array([0.0, 0.0, 100.0]))
     np.testing.assert_allclose(np.asarray(t), t_true, atol=1e-4)
+
+
+def test_variable_shapes_depend_on_the_shape_fields_only(tiny):
+    """`variable_shapes` is cached by `SHAPE_FIELDS`: every other field must leave the networks'
+    variables alone (checked against a direct `eval_shape` of `init`), and every PredictConfig
+    field is on one side or the other (a new field has to be classified here)."""
+    from patient_jax.infer.networks import SHAPE_FIELDS, networks, variable_shapes
+
+    settings = {"regressor_sigma", "regressor_padding", "regressor_conf_ref", "crop_padding", "passes", "body_model",
+                "fg_height", "fg_box_scale", "fg_min_fraction", "plane_stride", "plane_below", "depth_window"}
+    fields = {f.name for f in dataclasses.fields(I.PredictConfig)}
+    assert fields == set(SHAPE_FIELDS) | settings and not settings & set(SHAPE_FIELDS)
+    cfg = dataclasses.replace(tiny.config, passes=2, regressor_sigma=2.0, plane_below=0.4, depth_window=5)
+    got = variable_shapes(cfg)
+    rgb, depth, fusion, reg = networks(cfg)
+    key, S = jax.random.PRNGKey(0), cfg.input_size
+    x = jnp.zeros((1, S, S, 3))
+    want_rgb = jax.eval_shape(rgb.init, key, x)
+    want_reg = jax.eval_shape(reg.init, key, jnp.zeros((1, cfg.regressor_heatmap_size, cfg.regressor_heatmap_size, 14)))
+    for a, b in ((got[0], want_rgb), (got[3], want_reg)):
+        assert jax.tree.structure(a) == jax.tree.structure(b)
+        assert [(s.shape, s.dtype) for s in jax.tree.leaves(a)] == [(s.shape, s.dtype) for s in jax.tree.leaves(b)]
+    # a shape field does change them (the cache is keyed by it)
+    wide = variable_shapes(dataclasses.replace(cfg, fusion_dim=32))
+    assert [s.shape for s in jax.tree.leaves(wide[2])] != [s.shape for s in jax.tree.leaves(got[2])]

@@ -8,6 +8,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,7 +19,7 @@ from patient_jax import models as M
 from patient_jax.data.inputs import depth_channels
 from patient_jax.infer.types import PredictConfig, PredictParams
 
-__all__ = ["networks", "variable_shapes", "init_params"]
+__all__ = ["networks", "variable_shapes", "init_params", "SHAPE_FIELDS"]
 
 
 def networks(cfg: PredictConfig):
@@ -46,8 +48,21 @@ def _fill(shapes, seed: int):
     return jax.tree_util.tree_map_with_path(one, shapes)
 
 
+# the PredictConfig fields that shape the networks' variables (the rest are settings and data)
+SHAPE_FIELDS = ("input_size", "rgb_arch", "depth_arch", "depth_input", "head", "fusion_dim", "fusion_heads",
+                "fusion_grid", "fusion_hidden", "regressor_arch", "regressor_heatmap_size")
+
+
 def variable_shapes(config: PredictConfig, dtype=jnp.float32):
-    """The four networks' variables as shapes (`jax.ShapeDtypeStruct` trees)."""
+    """The four networks' variables as shapes (`jax.ShapeDtypeStruct` trees). Traced once per
+    `SHAPE_FIELDS` and dtype in a process (a bundle and its re-bundled copies share it)."""
+    shapes = _variable_shapes(tuple(getattr(config, f) for f in SHAPE_FIELDS), jnp.dtype(dtype).name)
+    return jax.tree.map(lambda s: s, shapes)  # a fresh tree: the cached one stays as it was
+
+
+@functools.lru_cache(maxsize=8)
+def _variable_shapes(fields: tuple, dtype: str):
+    config = PredictConfig(**dict(zip(SHAPE_FIELDS, fields)))
     rgb, depth, fusion, reg = networks(config)
     S, h = config.input_size, config.regressor_heatmap_size
     key = jax.random.PRNGKey(0)
