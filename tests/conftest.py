@@ -11,7 +11,9 @@ os.environ.setdefault("PATIENT_JAX_CACHE_DIR", "off")
 # (they inherit the environment): a computation that several files compile with the same shapes
 # (predict on the shipped bundle, the scene renderer, refine on the open body) is compiled once.
 # The controller makes it before the workers start and removes it at the end; a folder already
-# set in JAX_COMPILATION_CACHE_DIR is kept (and left in place).
+# set in JAX_COMPILATION_CACHE_DIR is kept (and left in place). JAX writes an entry without a lock; a
+# read that races the other worker's write of the same entry fails to deserialise, and JAX then warns
+# and compiles, so the race costs a compile, never a wrong program.
 if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import atexit
     import shutil
