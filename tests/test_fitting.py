@@ -378,6 +378,32 @@ def test_a_start_turned_over_is_recovered_by_the_hypotheses(scene, fitted):
     assert aligned(np.asarray(F.refine(body, mirrored, rgbd, K, CFG)[0].joints3d)) < 0.03
 
 
+def test_lift_start_moves_a_sunk_start_out_of_the_table(scene, fitted):
+    """`lift_start` 1: each start is moved up along the table's normal, before the fit, by the depth its
+    trunk's lowest vertices sink. A start moved 15 cm down into the table (its sink measured here by hand
+    from its mesh) then fits to a lower objective; the rigidly aligned other start, already on the table,
+    fits exactly as without the lift; `before` stays the start as given."""
+    body, rgbd, truth = scene
+    start = fitted[0]
+    _, aux0 = F.refine(body, start, rgbd, K, CFG)
+    n = np.asarray(aux0["table_normal"], np.float64)
+    sunk_start = dataclasses.replace(start, transl=jnp.asarray(np.asarray(start.transl) - 0.15 * n, jnp.float32))
+    o = smpl.forward(body, sunk_start.betas, sunk_start.pose, sunk_start.transl)
+    h = np.asarray(o.vertices) @ n + float(aux0["table_offset"])
+    trunk = np.asarray(F.trunk_mask(body))
+    assert -np.sort(h[trunk])[:CFG.contact_vertices].mean() - CFG.table_margin > 0.05  # its trunk sinks > 5 cm
+    _, a0 = F.refine(body, sunk_start, rgbd, K, CFG)
+    _, a1 = F.refine(body, sunk_start, rgbd, K, dataclasses.replace(CFG, lift_start=1.0))
+    for k in a0["before"]:
+        np.testing.assert_allclose(np.asarray(a0["before"][k]), np.asarray(a1["before"][k]), rtol=1e-5, atol=1e-7)
+    assert float(a0["before"]["sink"]) > 1.0 and float(a0["before"]["table"]) > 1.0  # the start is penalised
+    f0, f1 = np.asarray(a0["fit_loss"]), np.asarray(a1["fit_loss"])
+    assert f1[0] < 0.95 * f0[0], (f0, f1)  # measured 0.402 -> 0.343
+    np.testing.assert_allclose(f1[1], f0[1], rtol=1e-5)
+    with pytest.raises(ValueError, match="lift_start"):
+        F.RefineConfig(lift_start=1.5)
+
+
 def test_start_kept_by_hand():
     """The other start against predict's, with hand values: it must be below (1 - start_margin)
     x predict's, and (1 - start_margin - turn_margin) x when it is turned (orientations 2:

@@ -83,7 +83,9 @@ The objective, every term a mean weighted in `RefineConfig`:
   (Charbonnier, in cm). A limb through the table is `table`'s to bend back: lifting the whole
   body by it (the lowest vertices of any part, tried first) wrecked the uncovered fits. Under a
   cover nothing else holds the body up: the cover only bounds it from above, and `table`'s mean
-  over every vertex is diluted by the many that are well above the plane.
+  over every vertex is diluted by the many that are well above the plane. `lift_start` (0 off, 1
+  all of it) moves each start up along the normal by that depth before the fit; `aux["before"]`
+  is still predict's start as it came, `aux["curve"][0]` the lifted start's objective.
 - **facing**: which way the head faces, `(cos - f)^2`: `cos` the fitted head's forward axis (the
   face's) against the table's normal, `f` the facing head's estimate from an RGB-D crop around
   `predict`'s head keypoints (`infer.facing`, the shipped `facing-small`; 1 face up, -1 face down),
@@ -188,6 +190,7 @@ class RefineConfig:
     pose_sigma: float = 0.5  # radians
     pose_cover: float = 1000.0  # validation (issue 23, resting scenes): 20, 100, 300, 1000; the prior on a covered part is (1 + pose_cover) x
     table_margin: float = 0.01  # metres a vertex may sink below the table plane
+    lift_start: float = 0.0  # validation (issue 23): 0, 1; each start lifted by this x its trunk's sink before the fit
     contact_margin: float = 0.01  # metres the lowest vertices' mean height may float above the table
     contact_vertices: int = 4  # how many of the lowest vertices rest on the table
     cover_sigma: float = 0.01  # metres
@@ -232,6 +235,8 @@ class RefineConfig:
         if not (0 <= self.start_margin < 1 and 0 <= self.turn_margin < 1):  # a sum of 1 or more: never turned
             raise ValueError(f"RefineConfig: start_margin and turn_margin must be in [0, 1), got {self.start_margin}, "
                              f"{self.turn_margin}")
+        if not 0 <= self.lift_start <= 1:
+            raise ValueError(f"RefineConfig: lift_start must be in [0, 1], got {self.lift_start}")
         if not 0 < self.thickness_quantile < 1:
             raise ValueError(f"RefineConfig: thickness_quantile must be in (0, 1), got {self.thickness_quantile}")
         for f in dataclasses.fields(self):
@@ -635,6 +640,17 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
 
 
+def _lifted(x, start, data, body, cfg):
+    """The start `x` moved along the table's normal by `lift_start` x how far its trunk sinks (the
+    `sink` term's depth: the mean height of the `contact_vertices` lowest trunk vertices, below
+    `table_margin`); `lift_start` 0 leaves it as it is."""
+    betas, rot, transl = _unpack(x, start)
+    hc = smpl.forward(body, betas, rot, transl).vertices @ data["normal"] + data["offset"]
+    _, idx = jax.lax.top_k(jnp.where(data["trunk"], -hc, -jnp.inf), cfg.contact_vertices)
+    sunk = jnp.maximum(-jnp.mean(hc[idx]) - cfg.table_margin, 0.0)
+    return {**x, "transl": x["transl"] + cfg.lift_start * sunk * data["normal"]}
+
+
 def start_kept(crit: ArrayLike, alt: ArrayLike, orientations: int, start_margin: ArrayLike,
                turn_margin: ArrayLike) -> jax.Array:
     """Which of the two fitted starts `refine` keeps: 0 (`predict`'s) or 1 (hypothesis `alt`).
@@ -670,7 +686,8 @@ def _fit_one(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
             x = jax.tree.map(lambda p, d, lr: p - lr * d, x, u, lrs)
             return (x, opt), (l, sigma)
 
-        (x, _), (curve, sigmas) = jax.lax.scan(step, (x0, tx.init(x0)), jnp.arange(cfg.steps, dtype=jnp.float32))
+        x1 = _lifted(x0, start, data, body, cfg)
+        (x, _), (curve, sigmas) = jax.lax.scan(step, (x1, tx.init(x1)), jnp.arange(cfg.steps, dtype=jnp.float32))
         # the start and the fitted result through one (vmapped) evaluation: the terms before and after,
         # the residuals and the mesh (one copy of the objective's graph instead of several)
         ends, res = jax.vmap(lambda xi: _terms(xi, start, data, body, cfg, cfg.depth_sigma))(
