@@ -384,8 +384,7 @@ def test_lift_start_moves_a_sunk_start_out_of_the_table(scene, fitted):
     from its mesh) then fits to a lower objective; the rigidly aligned other start, already on the table,
     fits exactly as without the lift; `before` stays the start as given."""
     body, rgbd, truth = scene
-    start = fitted[0]
-    _, aux0 = F.refine(body, start, rgbd, K, CFG)
+    start, aux0 = fitted[0], fitted[2]  # the fixture's fit of this start: its table plane
     n = np.asarray(aux0["table_normal"], np.float64)
     sunk_start = dataclasses.replace(start, transl=jnp.asarray(np.asarray(start.transl) - 0.15 * n, jnp.float32))
     o = smpl.forward(body, sunk_start.betas, sunk_start.pose, sunk_start.transl)
