@@ -476,8 +476,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     lowest = jnp.mean(hc[low_idx])
     contact = jnp.sqrt(1.0 + (jnp.maximum(lowest - cfg.contact_margin, 0.0) / 0.01) ** 2) - 1.0
     # and the other side: the trunk's lowest vertices may not sink more than `table_margin` into the table
-    _, trunk_idx = jax.lax.top_k(jnp.where(data["trunk"], -sg(hc), -jnp.inf), cfg.contact_vertices)
-    sink = jnp.sqrt(1.0 + (jnp.maximum(-jnp.mean(hc[trunk_idx]) - cfg.table_margin, 0.0) / 0.01) ** 2) - 1.0
+    sink = jnp.sqrt(1.0 + (_sink_depth(hc, data["trunk"], cfg) / 0.01) ** 2) - 1.0
     # facing: the head's forward axis against the table's normal, beside the facing head's estimate of the
     # frame; without gradients: it weighs the starts (supine against prone), it does not turn the head
     fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
@@ -640,14 +639,20 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
     return axis_angle_to_matrix(x["r"]) @ root, transl + x["t"], loss(x)
 
 
+def _sink_depth(heights, trunk, cfg):
+    """How far (metres, >= 0) the mean of the `contact_vertices` lowest trunk vertices' `heights [V]`
+    lies below `-table_margin`; the vertices are chosen without gradient."""
+    _, idx = jax.lax.top_k(jnp.where(trunk, -jax.lax.stop_gradient(heights), -jnp.inf), cfg.contact_vertices)
+    return jnp.maximum(-jnp.mean(heights[idx]) - cfg.table_margin, 0.0)
+
+
 def _lifted(x, start, data, body, cfg):
     """The start `x` moved along the table's normal by `lift_start` x how far its trunk sinks (the
     `sink` term's depth: the mean height of the `contact_vertices` lowest trunk vertices, below
     `table_margin`); `lift_start` 0 leaves it as it is."""
     betas, rot, transl = _unpack(x, start)
     hc = smpl.forward(body, betas, rot, transl).vertices @ data["normal"] + data["offset"]
-    _, idx = jax.lax.top_k(jnp.where(data["trunk"], -hc, -jnp.inf), cfg.contact_vertices)
-    sunk = jnp.maximum(-jnp.mean(hc[idx]) - cfg.table_margin, 0.0)
+    sunk = _sink_depth(hc, data["trunk"], cfg)
     return {**x, "transl": x["transl"] + cfg.lift_start * sunk * data["normal"]}
 
 
