@@ -196,6 +196,9 @@ def test_refine_bad_inputs(scene, fitted):
         F.RefineConfig(betas_cover=-1.0)
     with pytest.raises(ValueError, match="w_sink"):
         F.RefineConfig(w_sink=float("nan"))
+    for name in ("cover_window", "free_window", "free_head_window"):
+        with pytest.raises(ValueError, match=f"{name} must be >= 0"):
+            F.RefineConfig(**{name: -1})
 
 
 def test_the_kernel_is_annealed_as_documented(fitted):
@@ -245,10 +248,11 @@ def test_the_sink_and_table_terms_by_hand(scene):
     The table term, the body sunk 15 cm: the mean over the fit's vertices of the squared excess
     below `table_margin` (cm); with `table_gradient` "limbs_transl" its gradient reaches the
     limbs' rotations and the translation, never the root's orientation, the spine or the betas
-    (differentiated through `refine_loss`: one compile for the three terms). `free_head`: the
-    body lifted toward the camera, the free-space Charbonnier's mean over the head's vertices."""
+    (differentiated through `refine_loss`: one compile for the three terms). `free_space` and
+    `free_head`: the body lifted toward the camera and moved sideways, the free-space Charbonnier's
+    mean over every vertex, and over the head's against its own, wider window."""
     body, rgbd, truth = scene
-    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl")
+    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6)
     R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
     table = table_from_extrinsics(R, -R @ np.array([0, CAM_HEIGHT, 0], np.float32))
     lw = np.asarray(body.lbs_weights)
@@ -262,8 +266,8 @@ def test_the_sink_and_table_terms_by_hand(scene):
     # one jit over the value and the gradient: every drop below reuses its one compile
     value_and_grad = jit(jax.value_and_grad(table_term, argnums=(0, 1, 2), has_aux=True))
 
-    def at(drop):
-        transl = truth["transl"] + np.array([0, 0, drop], np.float32)  # the camera looks down: +z is down
+    def at(drop, side=0.0):
+        transl = truth["transl"] + np.array([side, 0, drop], np.float32)  # the camera looks down: +z is down
         pred = _prediction(body, truth["pose"], truth["betas"], transl, truth["kp2"])
         (_, terms), grads = value_and_grad(pred.pose, pred.transl, pred.betas, pred)
         return pred, terms, [np.asarray(g) for g in grads]
@@ -291,22 +295,31 @@ def test_the_sink_and_table_terms_by_hand(scene):
     limbs = [smpl.SMPL_JOINT_NAMES.index(n) for n in ("L_Hip", "R_Hip", "L_Shoulder", "R_Shoulder")]
     assert g[limbs].max() > 1e-3 * value, g
     assert g_transl[2] > 1e-3 * value, g_transl  # the term falls as the body rises (up is -z in this camera)
-    # free_head: the body lifted 10 cm towards the camera; the head's vertices (skinned at least half to
-    # the neck and head) in front of the nearest valid depth within free_window px, from numpy and scipy
-    pred, terms, _ = at(-0.10)
+    # free_space and free_head: the body lifted 10 cm towards the camera and moved 6 cm sideways; each
+    # vertex in front of the nearest valid depth within free_window px (free_head: its own
+    # free_head_window, over the head's vertices, skinned at least half to the neck and head), from
+    # numpy and scipy
+    pred, terms, _ = at(-0.10, 0.06)
     lw_head = lw[:, [smpl.SMPL_JOINT_NAMES.index(n) for n in ("Neck", "Head")]].sum(-1) >= 0.5
     v = np.asarray(pred.vertices, np.float64)[::CFG.vertex_stride]
     head = lw_head[::CFG.vertex_stride]
     d = rgbd[..., 3]
-    near = minimum_filter(np.where(d > 0, d, np.inf), size=2 * CFG.free_window + 1, mode="constant", cval=np.inf)
     u = np.round(K[0, 0] * v[:, 0] / v[:, 2] + K[0, 2]).astype(int)
     w = np.round(K[1, 1] * v[:, 1] / v[:, 2] + K[1, 2]).astype(int)
-    obs = near[np.clip(w, 0, H - 1), np.clip(u, 0, W - 1)]
-    ok = (u >= 0) & (u < W) & (w >= 0) & (w < H) & np.isfinite(obs)
-    ahead = np.where(ok, np.maximum(np.where(ok, obs, 0) - v[:, 2] - CFG.free_margin, 0.0), 0.0)
-    charb = np.sqrt(1.0 + (ahead / CFG.free_sigma) ** 2) - 1.0
+
+    def charbonnier_ahead(window):
+        near = minimum_filter(np.where(d > 0, d, np.inf), size=2 * window + 1, mode="constant", cval=np.inf)
+        obs = near[np.clip(w, 0, H - 1), np.clip(u, 0, W - 1)]
+        ok = (u >= 0) & (u < W) & (w >= 0) & (w < H) & np.isfinite(obs)
+        ahead = np.where(ok, np.maximum(np.where(ok, obs, 0) - v[:, 2] - CFG.free_margin, 0.0), 0.0)
+        return ahead, np.sqrt(1.0 + (ahead / CFG.free_sigma) ** 2) - 1.0
+
+    ahead, charb = charbonnier_ahead(cfg.free_window)
+    _, charb_head = charbonnier_ahead(cfg.free_head_window)
     assert head.sum() > 50 and ahead[head].mean() > 0.05  # most of the head stands in front
-    assert float(terms["free_head"]) == pytest.approx(charb[head].mean(), rel=1e-3)
+    # the wider window spares the rim moved off the head over the table (its depth 10 cm and more behind)
+    assert charb_head[head].mean() < 0.8 * charb[head].mean()
+    assert float(terms["free_head"]) == pytest.approx(charb_head[head].mean(), rel=1e-3)
     assert float(terms["free_space"]) == pytest.approx(charb.mean(), rel=1e-3)
 
 

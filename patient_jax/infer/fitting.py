@@ -46,7 +46,9 @@ The objective, every term a mean weighted in `RefineConfig`:
 - **free_head**: the same over the head's vertices alone (skinned at least half to
   `HEAD_JOINTS`), their own mean: in `free_space`'s mean over every vertex a head standing
   10 cm in front of the depth (a prone patient's head pitched up off the pillow) is diluted
-  twenty-fold.
+  twenty-fold. Against the nearest valid depth within `free_head_window` px (`free_space`'s
+  within `free_window`): the rim of a bare head a little wider or off to the side projects onto
+  the pillow below it, and pushing it behind the pillow sinks the whole head.
 - **keypoints**: the model's 14 keypoints projected, against `predict`'s fused 2D
   keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
   confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
@@ -171,7 +173,7 @@ class RefineConfig:
     w_cover: float = 1.0
     w_cover_rest: float = 0.0
     w_free_space: float = 0.005  # validation (issue 21): 0.02 -> 0.005
-    w_free_head: float = 0.02  # validation (issue 23): 0, 0.01, 0.02, 0.05 (pooled over B and C)
+    w_free_head: float = 0.02  # validation (issue 23): 0, 0.005, 0.01, 0.02, 0.05 (pooled over B and C)
     w_keypoints: float = 0.05  # validation (issue 21): 0.2 -> 0.05
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
@@ -204,6 +206,7 @@ class RefineConfig:
     grid: int = 64  # the grid's side (grid^2 candidate pixels; the head's grid)
     vertex_stride: int = 4  # the fit uses every n-th vertex
     free_window: int = 2  # px: the free-space test uses the nearest depth within this radius (silhouette edges)
+    free_head_window: int = 2  # validation (issue 23): 2, 4, 8, 12; px: the same radius for free_head (a head's rim beside the pillow)
     fit_betas: bool = True
     orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
@@ -228,8 +231,9 @@ class RefineConfig:
                              f"{self.table_gradient!r}")
         if self.orientations not in (1, 2, 4):
             raise ValueError(f"RefineConfig: orientations must be 1, 2 or 4, got {self.orientations}")
-        if self.cover_window < 0:
-            raise ValueError(f"RefineConfig: cover_window must be >= 0, got {self.cover_window}")
+        for name in ("cover_window", "free_window", "free_head_window"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"RefineConfig: {name} must be >= 0, got {getattr(self, name)}")
         if self.contact_vertices < 1:
             raise ValueError(f"RefineConfig: contact_vertices must be >= 1, got {self.contact_vertices}")
         if not (0 <= self.start_margin < 1 and 0 <= self.turn_margin < 1):  # a sum of 1 or more: never turned
@@ -455,7 +459,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     free_v = jnp.sqrt(1.0 + (ahead / cfg.free_sigma) ** 2) - 1.0
     free = jnp.mean(free_v)
     hw = data["head"].astype(jnp.float32)
-    free_head = jnp.sum(free_v * hw) / jnp.maximum(jnp.sum(hw), 1.0)
+    ahead_h = free_space(sub, data["near_depth_head"], K, cfg.free_margin)
+    free_head = jnp.sum((jnp.sqrt(1.0 + (ahead_h / cfg.free_sigma) ** 2) - 1.0) * hw) / jnp.maximum(jnp.sum(hw), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
@@ -596,7 +601,8 @@ def _data(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
     k = 2 * cfg.cover_window + 1
     ch = jnp.where(cover_s, h, -jnp.inf).reshape(cfg.grid, cfg.grid)
     ch = jax.lax.reduce_window(ch, -jnp.inf, jax.lax.max, (k, k), (1, 1), "SAME").reshape(-1)
-    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), "K": K, "points": pts[take],
+    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window),
+            "near_depth_head": nearest_depth(depth, cfg.free_head_window), "K": K, "points": pts[take],
             "facing": facing[0], "facing_on": facing[1],
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
