@@ -455,12 +455,14 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     top = on_cover * sg(facing).astype(jnp.float32)
     gap = jnp.maximum(below_cover - h, 0.0)
     rest = jnp.sum(_gm(gap**2, cfg.depth_sigma) * top) / jnp.maximum(jnp.sum(top), 1.0)
-    ahead = free_space(sub, data["near_depth"], K, cfg.free_margin)
-    free_v = jnp.sqrt(1.0 + (ahead / cfg.free_sigma) ** 2) - 1.0
+    def free_charbonnier(near):
+        return jnp.sqrt(1.0 + (free_space(sub, near, K, cfg.free_margin) / cfg.free_sigma) ** 2) - 1.0
+
+    free_v = free_charbonnier(data["near_depth"])
     free = jnp.mean(free_v)
     hw = data["head"].astype(jnp.float32)
-    ahead_h = free_space(sub, data["near_depth_head"], K, cfg.free_margin)
-    free_head = jnp.sum((jnp.sqrt(1.0 + (ahead_h / cfg.free_sigma) ** 2) - 1.0) * hw) / jnp.maximum(jnp.sum(hw), 1.0)
+    free_hv = free_v if "near_depth_head" not in data else free_charbonnier(data["near_depth_head"])
+    free_head = jnp.sum(free_hv * hw) / jnp.maximum(jnp.sum(hw), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
@@ -601,8 +603,11 @@ def _data(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
     k = 2 * cfg.cover_window + 1
     ch = jnp.where(cover_s, h, -jnp.inf).reshape(cfg.grid, cfg.grid)
     ch = jax.lax.reduce_window(ch, -jnp.inf, jax.lax.max, (k, k), (1, 1), "SAME").reshape(-1)
-    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window),
-            "near_depth_head": nearest_depth(depth, cfg.free_head_window), "K": K, "points": pts[take],
+    # free_head's own nearest depth only where its window differs (static): else free_space's, not made twice
+    near_head = {} if cfg.free_head_window == cfg.free_window else {
+        "near_depth_head": nearest_depth(depth, cfg.free_head_window)}
+    return {"depth": depth, "near_depth": nearest_depth(depth, cfg.free_window), **near_head, "K": K,
+            "points": pts[take],
             "facing": facing[0], "facing_on": facing[1],
             "cover_height": jnp.where(cover_s, ch, h),
             "valid": rank < n, "normal": normal, "offset": offset, "keypoints": pred["keypoints"],
