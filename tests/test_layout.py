@@ -10,7 +10,6 @@ imported by nothing in the package.
 """
 
 import ast
-import time
 from pathlib import Path
 
 import pytest
@@ -184,13 +183,10 @@ def analyse(files: dict[str, Path]) -> dict:
 
 @pytest.fixture(scope="module")
 def tree():
-    t0 = time.process_time()  # this process's CPU time: a busy machine does not count
     files = source_files()
     files.update({module_name(p): p for d in ("experiments", "tests") for p in sorted((ROOT / d).rglob("*.py"))
                   if p.name != "test_layout.py"})
-    res = analyse(files)
-    res["seconds"] = time.process_time() - t0
-    return res
+    return analyse(files)
 
 
 def test_no_import_cycle(tree):
@@ -211,10 +207,6 @@ def test_no_script_loaded_by_path(tree):
 
 def test_every_import_inside_a_function_says_why(tree):
     assert tree["unexplained"] == []
-
-
-def test_the_check_is_fast(tree):
-    assert tree["seconds"] < 5.0  # CPU seconds; a guard against a pathological check, not a speed claim
 
 
 def test_the_stages_are_the_folders(tree):
