@@ -13,7 +13,11 @@ os.environ.setdefault("PATIENT_JAX_CACHE_DIR", "off")
 # The controller makes it before the workers start and removes it at the end; a folder already
 # set in JAX_COMPILATION_CACHE_DIR is kept (and left in place). JAX writes an entry without a lock; a
 # read that races the other worker's write of the same entry fails to deserialise, and JAX then warns
-# and compiles, so the race costs a compile, never a wrong program.
+# and compiles, so the race costs a compile, never a wrong program. Every compile is kept, the small
+# ones too (JAX's default keeps those over 1 s): the suite makes about 4,000 compiles under 0.2 s
+# (eager operations, small helpers; 200 s of the 1,100 s it spends compiling), many of them again in
+# the other worker or a subprocess. Measured on five files (test_training, test_conventions,
+# test_smpl_forward, test_models_ops, test_synth_pairs): 210 s -> 172 s.
 if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     import atexit
     import shutil
@@ -21,6 +25,8 @@ if "PYTEST_XDIST_WORKER" not in os.environ and "JAX_COMPILATION_CACHE_DIR" not i
 
     _CACHE = tempfile.mkdtemp(prefix="patient-jax-test-xla-")
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _CACHE
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
     atexit.register(shutil.rmtree, _CACHE, ignore_errors=True)
 
 import numpy as np

@@ -121,13 +121,10 @@ def test_a_second_process_loads_the_compiled_predict_from_the_cache(setup, refer
     assert _records(setup / "again" / "predictions.jsonl") == reference[0]
 
 
-def test_a_disabled_cache_writes_nothing(setup, tmp_path, monkeypatch):
+def test_the_cache_folder_from_the_environment(tmp_path, monkeypatch):
+    """(A run with --no-cache writing nothing: the two-device run below.)"""
     from patient_jax.xla import default_cache_dir
 
-    home = tmp_path / "home"
-    env = _env("x", HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"))
-    del env["PATIENT_JAX_CACHE_DIR"]  # the default folder, under this HOME, but --no-cache
-    _run(setup, tmp_path / "o", "--no-cache", env=env)
     # the environment's switch and folders, by hand
     for off in ("off", "0", "none", ""):
         monkeypatch.setenv("PATIENT_JAX_CACHE_DIR", off)
@@ -137,8 +134,6 @@ def test_a_disabled_cache_writes_nothing(setup, tmp_path, monkeypatch):
     monkeypatch.delenv("PATIENT_JAX_CACHE_DIR")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     assert default_cache_dir() == tmp_path / "xdg" / "patient-jax" / "xla"
-    assert not (home / ".cache" / "patient-jax").exists()
-    assert not any(p.name.endswith("-cache") for p in home.rglob("*")) if home.exists() else True
 
 
 def test_a_run_killed_with_sigkill_resumes_to_the_uninterrupted_records(setup, reference):
@@ -187,9 +182,16 @@ def _close(a, b):
 
 
 def test_two_devices_and_two_processes_equal_one(setup, reference):
-    # with --refine too: its fields come beside predict's, which must not change
-    _run(setup, setup / "dev2", "--refine", "--refine-steps", "2",
-         env=_env(setup / "cache", XLA_FLAGS="--xla_force_host_platform_device_count=2"))
+    # with --refine too: its fields come beside predict's, which must not change. And with --no-cache
+    # (this run compiles from scratch anyway: two devices): nothing written, in the default folder
+    # under this HOME either
+    home = setup / "home"
+    env = _env("x", HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"),
+               XLA_FLAGS="--xla_force_host_platform_device_count=2")
+    del env["PATIENT_JAX_CACHE_DIR"]
+    _run(setup, setup / "dev2", "--refine", "--refine-steps", "2", "--no-cache", env=env)
+    assert not (home / ".cache" / "patient-jax").exists()
+    assert not any(p.name.endswith("-cache") for p in home.rglob("*")) if home.exists() else True
     assert json.loads((setup / "dev2" / "summary.json").read_text())["devices"] == 2
     dev2 = _records(setup / "dev2" / "predictions.jsonl")
     _close(dev2, reference[0])
