@@ -367,6 +367,28 @@ def test_bundle_of_smoke_runs_predict_and_the_cli(keypoint_runs, fusion_run, reg
     assert cli.main([*base, "--protocol", "head", "--calibration", str(tmp_path / "none.json"), "--out",
                      str(io_)]) == 2
 
+    # patient-jax predict-all --refine on two frames, one at a time with the rig's calibration: the
+    # quickstart's refine (the same shapes and config), the refined fit beside predict's fields, which
+    # equal a run without --refine
+    from patient_jax.infer import fitting
+
+    sel = ["predict-all", "--slp", str(slp_root), "--subjects", "91-91", "--covers", "cover1", "--weights", str(out),
+           "--batch", "1", "--no-progress"]
+    n0 = fitting.TRACES["refine"]
+    assert cli.main([*sel, "--out", str(tmp_path / "pa_r"), "--refine", "--calibration",
+                     str(tmp_path / "cal.json")]) == 0
+    assert fitting.TRACES["refine"] == n0  # no new trace: the quickstart's compile
+    assert cli.main([*sel, "--out", str(tmp_path / "pa")]) == 0
+    recs = {k: [json.loads(x) for x in (tmp_path / k / "predictions.jsonl").read_text().splitlines()]
+            for k in ("pa", "pa_r")}
+    assert len(recs["pa"]) == 2 and [r["frame"] for r in recs["pa"]] == [r["frame"] for r in recs["pa_r"]]
+    for a, b in zip(recs["pa"], recs["pa_r"]):
+        fit = b.pop("refined")
+        assert 0.0 <= fit["fit_quality"] <= 1.0 and np.shape(fit["pose_axis_angle"]) == (24, 3)
+        assert np.shape(fit["keypoints3d_m"]) == (14, 3) and fit["hypothesis"] >= 0
+        a.pop("timing_s"), b.pop("timing_s")
+        assert a == b
+
 
 def test_measured_finder_and_detector_errors_feed_the_crop_jitter_and_the_regressor_noise(
         keypoint_runs, fusion_run, regressor_run, slp_root, tmp_path):

@@ -182,22 +182,18 @@ def _close(a, b):
 
 
 def test_two_devices_and_two_processes_equal_one(setup, reference):
-    # with --refine too: its fields come beside predict's, which must not change. And with --no-cache
-    # (this run compiles from scratch anyway: two devices): nothing written, in the default folder
-    # under this HOME either
+    # with --no-cache (this run compiles from scratch anyway: two devices): nothing written, in the
+    # default folder under this HOME either. (`predict-all --refine`: test_experiments_keypoints, in
+    # the process that compiled the quickstart's refine)
     home = setup / "home"
     env = _env("x", HOME=str(home), XDG_CACHE_HOME=str(home / ".cache"),
                XLA_FLAGS="--xla_force_host_platform_device_count=2")
     del env["PATIENT_JAX_CACHE_DIR"]
-    _run(setup, setup / "dev2", "--refine", "--refine-steps", "2", "--no-cache", env=env)
+    _run(setup, setup / "dev2", "--no-cache", env=env)
     assert not (home / ".cache" / "patient-jax").exists()
     assert not any(p.name.endswith("-cache") for p in home.rglob("*")) if home.exists() else True
     assert json.loads((setup / "dev2" / "summary.json").read_text())["devices"] == 2
-    dev2 = _records(setup / "dev2" / "predictions.jsonl")
-    _close(dev2, reference[0])
-    for r in dev2:
-        q = r["refined"]["fit_quality"]
-        assert 0.0 <= q <= 1.0 and np.shape(r["refined"]["pose_axis_angle"]) == (24, 3)
+    _close(_records(setup / "dev2" / "predictions.jsonl"), reference[0])
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
