@@ -199,6 +199,9 @@ def test_refine_bad_inputs(scene, fitted):
     for name in ("cover_window", "free_window", "free_head_window"):
         with pytest.raises(ValueError, match=f"{name} must be >= 0"):
             F.RefineConfig(**{name: -1})
+    for bad in (1.5, -2.0, float("nan")):
+        with pytest.raises(ValueError, match=r"free_head_facing is a cosine, in \[-1, 1\]"):
+            F.RefineConfig(free_head_facing=bad)
 
 
 def test_the_kernel_is_annealed_as_documented(fitted):
@@ -250,9 +253,10 @@ def test_the_sink_and_table_terms_by_hand(scene):
     limbs' rotations and the translation, never the root's orientation, the spine or the betas
     (differentiated through `refine_loss`: one compile for the three terms). `free_space` and
     `free_head`: the body lifted toward the camera and moved sideways, the free-space Charbonnier's
-    mean over every vertex, and over the head's against its own, wider window."""
+    mean over every vertex, and over the head's against its own, wider window (the head's vertices
+    turned toward the camera, `free_head_facing`, by numpy's area-weighted normals)."""
     body, rgbd, truth = scene
-    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6)
+    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6, free_head_facing=0.3)
     R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
     table = table_from_extrinsics(R, -R @ np.array([0, CAM_HEIGHT, 0], np.float32))
     lw = np.asarray(body.lbs_weights)
@@ -319,7 +323,21 @@ def test_the_sink_and_table_terms_by_hand(scene):
     assert head.sum() > 50 and ahead[head].mean() > 0.05  # most of the head stands in front
     # the wider window spares the rim moved off the head over the table (its depth 10 cm and more behind)
     assert charb_head[head].mean() < 0.8 * charb[head].mean()
-    assert float(terms["free_head"]) == pytest.approx(charb_head[head].mean(), rel=1e-3)
+    # the head's vertices whose area-weighted normal (every face's cross product summed at its corners)
+    # has a cosine to the camera of at least free_head_facing
+    vf = np.asarray(pred.vertices, np.float64)
+    f = np.asarray(body.faces)
+    fn = np.cross(vf[f[:, 1]] - vf[f[:, 0]], vf[f[:, 2]] - vf[f[:, 0]])
+    vn = np.zeros_like(vf)
+    for c in range(3):
+        np.add.at(vn, f[:, c], fn)
+    vn = vn[::CFG.vertex_stride]
+    toward = -np.sum(vn * v, -1) / (np.linalg.norm(vn, axis=-1) * np.linalg.norm(v, axis=-1))
+    turned = head & (toward >= cfg.free_head_facing)
+    assert 20 < turned.sum() < head.sum() - 20  # the threshold leaves out the head's rim and underside
+    # (4% here: 10x the tolerance below, so the unmasked mean fails it)
+    assert abs(charb_head[turned].mean() - charb_head[head].mean()) > 0.01 * charb_head[head].mean()
+    assert float(terms["free_head"]) == pytest.approx(charb_head[turned].mean(), rel=1e-3)
     assert float(terms["free_space"]) == pytest.approx(charb.mean(), rel=1e-3)
 
 

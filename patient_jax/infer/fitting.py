@@ -207,6 +207,7 @@ class RefineConfig:
     vertex_stride: int = 4  # the fit uses every n-th vertex
     free_window: int = 2  # px: the free-space test uses the nearest depth within this radius (silhouette edges)
     free_head_window: int = 2  # validation (issue 23): 2, 4, 8, 12; px: the same radius for free_head (a head's rim beside the pillow)
+    free_head_facing: float = -1.0  # validation (issue 23): -1, 0, 0.3, 0.6; free_head counts the head vertices whose normal's cosine to the camera is at least this (-1: all)
     fit_betas: bool = True
     orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
@@ -253,6 +254,8 @@ class RefineConfig:
                 raise ValueError(f"RefineConfig: {name} must be > 0, got {getattr(self, name)}")
         if not (np.isfinite(self.betas_cover) and self.betas_cover >= 0):
             raise ValueError(f"RefineConfig: betas_cover must be finite and >= 0, got {self.betas_cover}")
+        if not -1.0 <= self.free_head_facing <= 1.0:
+            raise ValueError(f"RefineConfig: free_head_facing is a cosine, in [-1, 1], got {self.free_head_facing}")
         if not self.cover_thickness >= 0:
             raise ValueError(f"RefineConfig: cover_thickness must be >= 0, got {self.cover_thickness}")
 
@@ -421,7 +424,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     if normals is None:
         normals = _subset_normals(verts, np.asarray(body.faces), cfg.vertex_stride)
     normals = sg(normals)
-    facing = jnp.sum(normals * sub, -1) < 0.0  # the normal points at the camera (at the origin)
+    toward = -jnp.sum(normals * sub, -1) / jnp.maximum(jnp.linalg.norm(sub, axis=-1), 1e-9)  # cosine to the camera
+    facing = toward > 0.0  # the normal points at the camera (at the origin)
     pts, valid = data["points"], data["valid"]
     # the correspondences (nearest neighbours) are found without gradients, then the residuals are
     # differentiated through small gathers: no [P, V'] array in the backward pass
@@ -460,7 +464,9 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
 
     free_v = free_charbonnier(data["near_depth"])
     free = jnp.mean(free_v)
-    hw = data["head"].astype(jnp.float32)
+    # the head's vertices, those turned toward the camera at least free_head_facing: a rim vertex's normal
+    # grazes its ray, and pushing it back along the ray (off the pillow beside the head) sinks the head
+    hw = (data["head"] & (toward >= cfg.free_head_facing)).astype(jnp.float32)
     free_hv = free_v if "near_depth_head" not in data else free_charbonnier(data["near_depth_head"])
     free_head = jnp.sum(free_hv * hw) / jnp.maximum(jnp.sum(hw), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
