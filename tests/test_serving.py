@@ -177,7 +177,7 @@ def _close(a, b):
             if isinstance(v, (list, float)):
                 np.testing.assert_allclose(np.asarray(v, float), np.asarray(y[k], float), rtol=1e-4, atol=2e-3,
                                            err_msg=k)
-            elif k != "refined":
+            else:
                 assert v == y[k], k
 
 

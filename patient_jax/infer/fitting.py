@@ -459,6 +459,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     top = on_cover * sg(facing).astype(jnp.float32)
     gap = jnp.maximum(below_cover - h, 0.0)
     rest = jnp.sum(_gm(gap**2, cfg.depth_sigma) * top) / jnp.maximum(jnp.sum(top), 1.0)
+
     def free_charbonnier(near):
         return jnp.sqrt(1.0 + (free_space(sub, near, K, cfg.free_margin) / cfg.free_sigma) ** 2) - 1.0
 
