@@ -202,6 +202,9 @@ def test_refine_bad_inputs(scene, fitted):
     for bad in (1.5, -2.0, float("nan")):
         with pytest.raises(ValueError, match=r"free_head_facing is a cosine, in \[-1, 1\]"):
             F.RefineConfig(free_head_facing=bad)
+    for bad in (-0.01, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="free_head_reach must be finite and >= 0"):
+            F.RefineConfig(free_head_reach=bad)
 
 
 def test_the_kernel_is_annealed_as_documented(fitted):
@@ -254,9 +257,11 @@ def test_the_sink_and_table_terms_by_hand(scene):
     (differentiated through `refine_loss`: one compile for the three terms). `free_space` and
     `free_head`: the body lifted toward the camera and moved sideways, the free-space Charbonnier's
     mean over every vertex, and over the head's against its own, wider window (the head's vertices
-    turned toward the camera, `free_head_facing`, by numpy's area-weighted normals)."""
+    turned toward the camera, `free_head_facing`, by numpy's area-weighted normals; their excess
+    saturated at `free_head_reach`)."""
     body, rgbd, truth = scene
-    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6, free_head_facing=0.3)
+    cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6, free_head_facing=0.3,
+                              free_head_reach=0.05)
     R = np.array([[1, 0, 0], [0, 0, 1], [0, -1, 0]], np.float32)
     table = table_from_extrinsics(R, -R @ np.array([0, CAM_HEIGHT, 0], np.float32))
     lw = np.asarray(body.lbs_weights)
@@ -311,15 +316,18 @@ def test_the_sink_and_table_terms_by_hand(scene):
     u = np.round(K[0, 0] * v[:, 0] / v[:, 2] + K[0, 2]).astype(int)
     w = np.round(K[1, 1] * v[:, 1] / v[:, 2] + K[1, 2]).astype(int)
 
-    def charbonnier_ahead(window):
+    def charbonnier_ahead(window, reach=None):
         near = minimum_filter(np.where(d > 0, d, np.inf), size=2 * window + 1, mode="constant", cval=np.inf)
         obs = near[np.clip(w, 0, H - 1), np.clip(u, 0, W - 1)]
         ok = (u >= 0) & (u < W) & (w >= 0) & (w < H) & np.isfinite(obs)
         ahead = np.where(ok, np.maximum(np.where(ok, obs, 0) - v[:, 2] - CFG.free_margin, 0.0), 0.0)
+        if reach is not None:  # free_head_reach: the excess saturated, reach * tanh(excess / reach)
+            ahead = reach * np.tanh(ahead / reach)
         return ahead, np.sqrt(1.0 + (ahead / CFG.free_sigma) ** 2) - 1.0
 
     ahead, charb = charbonnier_ahead(cfg.free_window)
     _, charb_head = charbonnier_ahead(cfg.free_head_window)
+    _, charb_reach = charbonnier_ahead(cfg.free_head_window, cfg.free_head_reach)
     assert head.sum() > 50 and ahead[head].mean() > 0.05  # most of the head stands in front
     # the wider window spares the rim moved off the head over the table (its depth 10 cm and more behind)
     assert charb_head[head].mean() < 0.8 * charb[head].mean()
@@ -337,7 +345,9 @@ def test_the_sink_and_table_terms_by_hand(scene):
     assert 20 < turned.sum() < head.sum() - 20  # the threshold leaves out the head's rim and underside
     # (4% here: 10x the tolerance below, so the unmasked mean fails it)
     assert abs(charb_head[turned].mean() - charb_head[head].mean()) > 0.01 * charb_head[head].mean()
-    assert float(terms["free_head"]) == pytest.approx(charb_head[turned].mean(), rel=1e-3)
+    # the saturation at free_head_reach (5 cm, the head 10 cm in front): a quarter and more off the plain mean
+    assert charb_reach[turned].mean() < 0.75 * charb_head[turned].mean()
+    assert float(terms["free_head"]) == pytest.approx(charb_reach[turned].mean(), rel=1e-3)
     assert float(terms["free_space"]) == pytest.approx(charb.mean(), rel=1e-3)
 
 

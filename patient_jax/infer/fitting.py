@@ -48,7 +48,11 @@ The objective, every term a mean weighted in `RefineConfig`:
   10 cm in front of the depth (a prone patient's head pitched up off the pillow) is diluted
   twenty-fold. Against the nearest valid depth within `free_head_window` px (`free_space`'s
   within `free_window`): the rim of a bare head a little wider or off to the side projects onto
-  the pillow below it, and pushing it behind the pillow sinks the whole head.
+  the pillow below it, and pushing it behind the pillow sinks the whole head. With
+  `free_head_reach` > 0 a head vertex's excess `e` counts as `reach * tanh(e / reach)`: one that
+  stands far in front of what it sees (a head a few centimetres off sideways sees the pillow's
+  far side or the floor beyond the bed) stops pushing, where a prone head pitched up a few
+  centimetres keeps its push.
 - **keypoints**: the model's 14 keypoints projected, against `predict`'s fused 2D
   keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
   confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
@@ -208,6 +212,7 @@ class RefineConfig:
     free_window: int = 2  # px: the free-space test uses the nearest depth within this radius (silhouette edges)
     free_head_window: int = 2  # validation (issue 23): 2, 4, 8, 12; px: the same radius for free_head (a head's rim beside the pillow)
     free_head_facing: float = -1.0  # validation (issue 23): -1, 0, 0.3, 0.6; free_head counts the head vertices whose normal's cosine to the camera is at least this (-1: all)
+    free_head_reach: float = 0.0  # validation (issue 23): 0, 0.02, 0.05, 0.1; metres; > 0: free_head's excess e counts as reach * tanh(e / reach), saturated (0: as free_space)
     fit_betas: bool = True
     orientations: int = 2  # validation (issue 23, resting scenes): 1, 2, 4; rotations about the long axis by k * 360 / orientations degrees
     flips: bool = True  # and each mirrored left-right
@@ -254,6 +259,9 @@ class RefineConfig:
                 raise ValueError(f"RefineConfig: {name} must be > 0, got {getattr(self, name)}")
         if not (np.isfinite(self.betas_cover) and self.betas_cover >= 0):
             raise ValueError(f"RefineConfig: betas_cover must be finite and >= 0, got {self.betas_cover}")
+        if not (np.isfinite(self.free_head_reach) and self.free_head_reach >= 0):
+            raise ValueError(f"RefineConfig: free_head_reach must be finite and >= 0 (metres; 0: off), got "
+                             f"{self.free_head_reach}")
         if not -1.0 <= self.free_head_facing <= 1.0:
             raise ValueError(f"RefineConfig: free_head_facing is a cosine, in [-1, 1], got {self.free_head_facing}")
         if not self.cover_thickness >= 0:
@@ -460,16 +468,20 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     gap = jnp.maximum(below_cover - h, 0.0)
     rest = jnp.sum(_gm(gap**2, cfg.depth_sigma) * top) / jnp.maximum(jnp.sum(top), 1.0)
 
-    def free_charbonnier(near):
-        return jnp.sqrt(1.0 + (free_space(sub, near, K, cfg.free_margin) / cfg.free_sigma) ** 2) - 1.0
+    def free_charbonnier(excess):
+        return jnp.sqrt(1.0 + (excess / cfg.free_sigma) ** 2) - 1.0
 
-    free_v = free_charbonnier(data["near_depth"])
-    free = jnp.mean(free_v)
+    ahead = free_space(sub, data["near_depth"], K, cfg.free_margin)
+    free = jnp.mean(free_charbonnier(ahead))
     # the head's vertices, those turned toward the camera at least free_head_facing: a rim vertex's normal
     # grazes its ray, and pushing it back along the ray (off the pillow beside the head) sinks the head
     hw = (data["head"] & (toward >= cfg.free_head_facing)).astype(jnp.float32)
-    free_hv = free_v if "near_depth_head" not in data else free_charbonnier(data["near_depth_head"])
-    free_head = jnp.sum(free_hv * hw) / jnp.maximum(jnp.sum(hw), 1.0)
+    ahead_h = ahead if "near_depth_head" not in data else free_space(sub, data["near_depth_head"], K, cfg.free_margin)
+    # saturated at free_head_reach (> 0): a head vertex far in front of what it sees (the pillow's far side,
+    # the floor beyond the bed: the head is off sideways) stops pushing the head back along the ray
+    reach = jnp.maximum(cfg.free_head_reach, 1e-9)
+    ahead_h = jnp.where(cfg.free_head_reach > 0, reach * jnp.tanh(ahead_h / reach), ahead_h)
+    free_head = jnp.sum(free_charbonnier(ahead_h) * hw) / jnp.maximum(jnp.sum(hw), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
