@@ -10,7 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from scipy.ndimage import minimum_filter
+from scipy.ndimage import distance_transform_edt, map_coordinates, minimum_filter
 
 import smpl
 from data_synth import render
@@ -192,6 +192,10 @@ def test_refine_bad_inputs(scene, fitted):
         F.RefineConfig(steps=-1)
     with pytest.raises(ValueError, match="depth_sigma"):
         F.RefineConfig(depth_sigma=0.0)
+    with pytest.raises(ValueError, match="outline_sigma must be > 0"):
+        F.RefineConfig(outline_sigma=0.0)
+    with pytest.raises(ValueError, match="w_outline must be finite and >= 0"):
+        F.RefineConfig(w_outline=-0.1)
     with pytest.raises(ValueError, match="betas_cover"):
         F.RefineConfig(betas_cover=-1.0)
     with pytest.raises(ValueError, match="w_sink"):
@@ -240,6 +244,36 @@ def test_the_keypoint_term_counts_only_confident_keypoints(scene, fitted):
     assert ka == pytest.approx(gm[conf > 0].mean(), rel=2e-3)
 
 
+def test_the_outline_distance_against_scipy():
+    """`distance_to_mask` is scipy's exact Euclidean distance transform of the mask's complement;
+    `outline_distance` samples it bilinearly at each projection on the box's grid (scipy's
+    `map_coordinates`, order 1, clamped), in px; its gradient moves a vertex toward the mask."""
+    rng = np.random.default_rng(11)
+    mask = np.zeros((23, 31), bool)
+    mask[5:12, 8:20] = True
+    mask[rng.random(mask.shape) < 0.03] = True
+    d = np.asarray(F.distance_to_mask(mask))
+    np.testing.assert_allclose(d, distance_transform_edt(~mask), atol=1e-4)
+    assert np.all(np.asarray(F.distance_to_mask(np.zeros((4, 5), bool))) == 9.0)  # empty: G + W everywhere
+    G = 16
+    grid_mask = np.zeros((G, G), bool)
+    grid_mask[4:10, 6:12] = True
+    dist = F.distance_to_mask(grid_mask)
+    box = np.array([30.0, 20.0, 64.0], np.float32)  # 4 px a cell
+    uv = rng.uniform([25, 15], [100, 90], (40, 2)).astype(np.float32)  # some beyond the box: clamped
+    z = rng.uniform(1.5, 2.5, 40).astype(np.float32)
+    verts = np.concatenate([(uv - K[:2, 2]) / K[[0, 1], [0, 1]] * z[:, None], z[:, None]], -1)
+    got = np.asarray(F.outline_distance(verts, dist, K, box))
+    g = np.clip((uv - (box[:2] - 0.5)) / box[2] * G - 0.5, 0, G - 1)
+    ref = map_coordinates(distance_transform_edt(~grid_mask), [g[:, 1], g[:, 0]], order=1, mode="nearest") * box[2] / G
+    assert ref.max() > 20.0 and np.sum(ref == 0) > 0  # points both inside and well outside
+    np.testing.assert_allclose(got, ref, rtol=1e-4, atol=1e-3)
+    # a vertex to the mask's right, in the box: moving it left (-x in this camera) brings it in
+    v = np.array([[(30 + 4 * 14.5 - K[0, 2]) / K[0, 0] * 2.0, (20 + 4 * 7 - K[1, 2]) / K[1, 1] * 2.0, 2.0]], np.float32)
+    grad = np.asarray(jax.grad(lambda x: F.outline_distance(x, dist, K, box).sum())(jnp.asarray(v)))
+    assert grad[0, 0] > 0 and abs(grad[0, 1]) < 1e-3 * grad[0, 0]
+
+
 def test_the_cover_bound_by_hand():
     # a blanket at 15 cm above the table, 2.5 cm thick: the body may reach 12.5 cm
     h = np.array([0.10, 0.125, 0.13, 0.20], np.float32)
@@ -258,7 +292,8 @@ def test_the_sink_and_table_terms_by_hand(scene):
     `free_head`: the body lifted toward the camera and moved sideways, the free-space Charbonnier's
     mean over every vertex, and over the head's against its own, wider window (the head's vertices
     turned toward the camera, `free_head_facing`, by numpy's area-weighted normals; their excess
-    saturated at `free_head_reach`)."""
+    saturated at `free_head_reach`). `outline`: the vertices beyond the patient's cells of the box's
+    grid, by scipy's distance transform."""
     body, rgbd, truth = scene
     cfg = dataclasses.replace(CFG, table_gradient="limbs_transl", free_head_window=6, free_head_facing=0.3,
                               free_head_reach=0.05)
@@ -349,6 +384,28 @@ def test_the_sink_and_table_terms_by_hand(scene):
     assert charb_reach[turned].mean() < 0.75 * charb_head[turned].mean()
     assert float(terms["free_head"]) == pytest.approx(charb_reach[turned].mean(), rel=1e-3)
     assert float(terms["free_space"]) == pytest.approx(charb.mean(), rel=1e-3)
+    # outline: the box's sample grid (cell centres, rounded to pixels), the patient's cells those more
+    # than fg_height above the table (surfaces "height") or without depth, scipy's distance transform of
+    # the rest, sampled bilinearly at each fit vertex, in px less one cell, Charbonnier (outline_sigma)
+    G, box = cfg.grid, np.asarray(pred.box, np.float64)
+    c = box[:2, None] - 0.5 + (np.arange(G) + 0.5) / G * box[2]  # [2, G]
+    ix, iy = np.meshgrid(np.round(c[0]).astype(int), np.round(c[1]).astype(int))
+    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    z = np.where(inside, d[np.clip(iy, 0, H - 1), np.clip(ix, 0, W - 1)], 0.0)
+    pts = np.stack([(ix - K[0, 2]) / K[0, 0] * z, (iy - K[1, 2]) / K[1, 1] * z, z], -1)
+    hgt = pts @ np.asarray(table.normal, np.float64) + table.offset
+    valid = inside & (z > 0)
+    shows = (valid & (hgt > cfg.fg_height) & (hgt < 1.0)) | ~valid
+    uv = np.stack([K[0, 0] * v[:, 0] / v[:, 2] + K[0, 2], K[1, 1] * v[:, 1] / v[:, 2] + K[1, 2]], -1)
+    g = np.clip((uv - (box[:2] - 0.5)) / box[2] * G - 0.5, 0, G - 1)
+    off = map_coordinates(distance_transform_edt(~shows), [g[:, 1], g[:, 0]], order=1, mode="nearest") * box[2] / G
+    off = np.maximum(off - box[2] / G, 0.0)
+    assert 0.05 < np.mean(off > 0) < 0.5  # moved 6 cm sideways: the body's edge on that side hangs out
+    ref = np.mean(np.sqrt(1.0 + (off / cfg.outline_sigma) ** 2) - 1.0)
+    assert float(terms["outline"]) == pytest.approx(ref, rel=1e-3)
+    ref_head = np.mean((np.sqrt(1.0 + (off / cfg.outline_sigma) ** 2) - 1.0)[head])
+    assert abs(ref_head - ref) > 0.05 * ref  # the head's own mean, not the body's
+    assert float(terms["outline_head"]) == pytest.approx(ref_head, rel=1e-3)
 
 
 def test_mirror_pose_swaps_the_sides_and_is_an_involution():

@@ -183,6 +183,7 @@ REFINE_SWEEPS = (("surfaces", "head,height"), ("orientations", "1,2,4"), ("flips
                  ("w_free_space", "0.005,0.02,0.05"), ("w_free_head", "0,0.005,0.01,0.02,0.05"),
                  ("free_head_window", "2,4,8,12"), ("free_head_facing", "-1,0,0.3,0.6"),
                  ("free_head_reach", "0,0.02,0.05,0.1"),
+                 ("w_outline", "0,0.1,0.3,1"), ("w_outline_head", "0,0.1,0.3,1,3"),
                  ("start_margin", "0,0.05,0.1,0.2,0.4"), ("turn_margin", "0,0.1,0.2,0.3,0.5"), ("lift_start", "0,0.5,1"))
 
 

@@ -53,6 +53,13 @@ The objective, every term a mean weighted in `RefineConfig`:
   stands far in front of what it sees (a head a few centimetres off sideways sees the pillow's
   far side or the floor beyond the bed) stops pushing, where a prone head pitched up a few
   centimetres keeps its push.
+- **outline**: every fit vertex projects inside what the frame shows of the patient: the
+  sample grid's body and cover cells (and those without depth), `distance_to_mask`. A vertex's
+  distance from there in px (`outline_distance`, bilinear, so that its gradient moves the
+  projection sideways), less one cell of slack, Charbonnier-penalised (`outline_sigma`), the
+  mean over the fit's vertices (**outline_head**: the same over the head's vertices alone,
+  `HEAD_JOINTS`, their own mean). The depth tests (`free_space`, `free_head`) can only push a
+  vertex back along its ray; a head off sideways over the pillow is moved back in by this.
 - **keypoints**: the model's 14 keypoints projected, against `predict`'s fused 2D
   keypoints, weighted by their confidence; Geman-McClure in px (`keypoint_sigma`): the
   confidence-weighted mean, so a zero-confidence keypoint counts for nothing.
@@ -152,10 +159,10 @@ from smpl.rotations import axis_angle_to_matrix, matrix_to_axis_angle
 
 __all__ = ["RefineConfig", "refine", "refine_loss", "start_kept", "euler_from_matrix", "free_space", "nearest_depth",
            "TERMS", "cover_bound", "mirror_pose", "SURFACE_MODES", "TRUNK_JOINTS", "trunk_mask", "TABLE_GRADIENTS",
-           "TABLE_LOCKED", "HEAD_JOINTS", "head_mask", "VALUE_FIELDS"]
+           "TABLE_LOCKED", "HEAD_JOINTS", "head_mask", "VALUE_FIELDS", "distance_to_mask", "outline_distance"]
 
-TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "keypoints", "pose", "limits", "betas", "table",
-         "contact", "sink", "facing")
+TERMS = ("depth", "cover", "cover_rest", "free_space", "free_head", "outline", "outline_head", "keypoints", "pose",
+         "limits", "betas", "table", "contact", "sink", "facing")
 SURFACE_MODES = ("head", "height")
 TABLE_GRADIENTS = ("all", "limbs", "limbs_transl")  # what the table term moves (`RefineConfig.table_gradient`)
 
@@ -178,6 +185,8 @@ class RefineConfig:
     w_cover_rest: float = 0.0
     w_free_space: float = 0.005  # validation (issue 21): 0.02 -> 0.005
     w_free_head: float = 0.02  # validation (issue 23): 0, 0.005, 0.01, 0.02, 0.05 (pooled over B and C)
+    w_outline: float = 0.0  # validation (issue 23): 0, 0.1, 0.3, 1 (B better, C worse: a split)
+    w_outline_head: float = 3.0  # validation (issue 23): 0, 0.1, 0.3, 1, 3 (pooled over B and C; 1 and 3 a tie, 3 the lower max)
     w_keypoints: float = 0.05  # validation (issue 21): 0.2 -> 0.05
     w_pose: float = 0.05
     w_limits: float = 1.0  # squared radians outside the joint limits, in units of 0.1 rad
@@ -192,6 +201,7 @@ class RefineConfig:
     depth_sigma_start: float = 0.1  # annealed from this to depth_sigma over the first half of the steps
     free_sigma: float = 0.01  # metres
     free_margin: float = 0.005  # metres a vertex may stand in front of the measured depth
+    outline_sigma: float = 4.0  # px: the outline term's Charbonnier scale
     keypoint_sigma: float = 8.0  # px
     pose_sigma: float = 0.5  # radians
     pose_cover: float = 1000.0  # validation (issue 23, resting scenes): 20, 100, 300, 1000; the prior on a covered part is (1 + pose_cover) x
@@ -254,7 +264,7 @@ class RefineConfig:
             if f.name.startswith(("w_", "lr_")) and not (np.isfinite(v) and v >= 0):
                 raise ValueError(f"RefineConfig: {f.name} must be finite and >= 0, got {v}")
         for name in ("depth_sigma", "depth_sigma_start", "free_sigma", "keypoint_sigma", "pose_sigma", "cover_sigma",
-                     "quality_depth", "quality_px"):
+                     "outline_sigma", "quality_depth", "quality_px"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"RefineConfig: {name} must be > 0, got {getattr(self, name)}")
         if not (np.isfinite(self.betas_cover) and self.betas_cover >= 0):
@@ -372,6 +382,42 @@ def _argmin(d, axis):
     return jnp.min(jnp.where(d <= m, iota, n), axis).clip(0, n - 1)
 
 
+def distance_to_mask(mask: ArrayLike) -> jax.Array:
+    """`mask [G, W]` bool -> `[G, W]` the Euclidean distance, in cells, from each cell to the
+    nearest cell of the mask (0 on it; `G + W` everywhere when the mask is empty). Exact, in two
+    separable passes (a column pass, then a row pass over its squared distances), `[G, G, W]`
+    and `[G, W, W]` intermediates."""
+    m = jnp.asarray(mask, bool)
+    G, W = m.shape
+    big = float((G + W) ** 2)
+    i = jnp.arange(G, dtype=jnp.float32)
+    j = jnp.arange(W, dtype=jnp.float32)
+    col = jnp.min(jnp.where(m[None, :, :], (i[:, None, None] - i[None, :, None]) ** 2, big), 1)  # [G, W]
+    d2 = jnp.min(col[:, None, :] + (j[:, None] - j[None, :])[None] ** 2, -1)  # [G, W]
+    return jnp.sqrt(jnp.minimum(d2, big))
+
+
+def outline_distance(vertices: ArrayLike, distance: ArrayLike, K: ArrayLike, box: ArrayLike) -> jax.Array:
+    """`vertices [N, 3]` (camera frame), `distance [G, G]` (`distance_to_mask` of the sample
+    grid over `box` (x0, y0, side px), cells) -> `[N]` px: each vertex's distance from its
+    projection to the mask, bilinear between the cells' centres (differentiable in the
+    projection; clamped at the grid's border)."""
+    v = jnp.asarray(vertices)
+    d = jnp.asarray(distance)
+    G = d.shape[0]
+    z = jnp.maximum(v[:, 2], 1e-3)
+    u = K[0, 0] * v[:, 0] / z + K[0, 2]
+    w = K[1, 1] * v[:, 1] / z + K[1, 2]
+    # the grid's cells: [box0 - 0.5 + c * side / G, ... + side / G) (`grid_cells`); centres at c + 0.5
+    gu = jnp.clip((u - (box[0] - 0.5)) / box[2] * G - 0.5, 0.0, G - 1.0)
+    gv = jnp.clip((w - (box[1] - 0.5)) / box[2] * G - 0.5, 0.0, G - 1.0)
+    u0 = jnp.clip(jnp.floor(gu), 0, G - 2).astype(jnp.int32)
+    v0 = jnp.clip(jnp.floor(gv), 0, G - 2).astype(jnp.int32)
+    fu, fv = gu - u0, gv - v0
+    val = ((1 - fv) * ((1 - fu) * d[v0, u0] + fu * d[v0, u0 + 1]) + fv * ((1 - fu) * d[v0 + 1, u0] + fu * d[v0 + 1, u0 + 1]))
+    return val * box[2] / G
+
+
 def cover_bound(height: ArrayLike, cover_height: ArrayLike, thickness: ArrayLike) -> jax.Array:
     """How far (metres, >= 0) a vertex at `height` above the table stands above what a cover
     at `cover_height` allows, the body lying at or below the cover less its `thickness`:
@@ -482,6 +528,13 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     reach = jnp.maximum(cfg.free_head_reach, 1e-9)
     ahead_h = jnp.where(cfg.free_head_reach > 0, reach * jnp.tanh(ahead_h / reach), ahead_h)
     free_head = jnp.sum(free_charbonnier(ahead_h) * hw) / jnp.maximum(jnp.sum(hw), 1.0)
+    # outline: every vertex projects inside what the frame shows of the patient (body, cover or no
+    # depth), beyond one cell of slack; a head off sideways over the pillow is moved back in, not down
+    off = jnp.maximum(outline_distance(sub, data["outline"], K, data["box"]) - data["box"][2] / cfg.grid, 0.0)
+    off_c = jnp.sqrt(1.0 + (off / cfg.outline_sigma) ** 2) - 1.0
+    outline = jnp.mean(off_c)
+    head_w = data["head"].astype(jnp.float32)
+    outline_head = jnp.sum(off_c * head_w) / jnp.maximum(jnp.sum(head_w), 1.0)
     zs = jnp.maximum(kp3[:, 2:], 1e-3)
     uv = kp3[:, :2] / zs * jnp.stack([K[0, 0], K[1, 1]]) + K[:2, 2]
     e2 = jnp.sum((uv - data["keypoints"]) ** 2, -1)
@@ -508,7 +561,7 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
     facing = data["facing_on"] * (fac - data["facing"]) ** 2  # 0 without a facing head (w_facing 0)
     terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "free_head": free_head,
-             "keypoints": kps, "pose": pose,
+             "outline": outline, "outline_head": outline_head, "keypoints": kps, "pose": pose,
              "limits": limits, "betas": betas_p, "table": table, "contact": contact, "sink": sink, "facing": facing}
     return terms, {"r2": r2, "e2": e2, "contact": low_idx}
 
@@ -633,7 +686,8 @@ def _data(body, pred: dict, rgbd, K, table, head, facing, cfg: RefineConfig):
             "confidence": pred["confidence"], "box": pred["box"], "cell_class": cell_class, "cell_height": h,
             "thickness": thick, "grid_points": pts, "covered": covered, "start_betas": pred["betas"],
             "covered_body": jnp.sum(vcls == 2) / jnp.maximum(jnp.sum(vcls > 0), 1), "trunk": trunk_mask(body),
-            "head": head_mask(body)[::cfg.vertex_stride]}
+            "head": head_mask(body)[::cfg.vertex_stride],
+            "outline": distance_to_mask(((cell_class > 0) | ~valid).reshape(cfg.grid, cfg.grid))}
 
 
 def _sigma(i, cfg: RefineConfig):
