@@ -272,6 +272,12 @@ def test_the_outline_distance_against_scipy():
     v = np.array([[(30 + 4 * 14.5 - K[0, 2]) / K[0, 0] * 2.0, (20 + 4 * 7 - K[1, 2]) / K[1, 1] * 2.0, 2.0]], np.float32)
     grad = np.asarray(jax.grad(lambda x: F.outline_distance(x, dist, K, box).sum())(jnp.asarray(v)))
     assert grad[0, 0] > 0 and abs(grad[0, 1]) < 1e-3 * grad[0, 0]
+    with pytest.raises(ValueError, match=r"mask must be \[rows, cols\]"):
+        F.distance_to_mask(np.zeros((2, 3, 4), bool))
+    with pytest.raises(ValueError, match=r"need vertices \[N, 3\] and a square distance grid"):
+        F.outline_distance(verts[:, :2], dist, K, box)
+    with pytest.raises(ValueError, match=r"need vertices \[N, 3\] and a square distance grid"):
+        F.outline_distance(verts, dist[:, :5], K, box)
 
 
 def test_the_cover_bound_by_hand():

@@ -1,7 +1,8 @@
 """`refine`: a depth-aware fit of SMPL to one RGB-D frame, starting from `predict`'s output.
 
 Letters: B batch, H x W the depth frame, K = 14 keypoints, J = 24 SMPL joints, V mesh
-vertices, V' the fit's vertex subset (every `vertex_stride`-th vertex), P = `points` depth samples.
+vertices, V' the fit's vertex subset (every `vertex_stride`-th vertex), P = `points` depth samples,
+G x G the sample grid over `predict`'s box (`grid`).
 
     pred = patient_jax.predict(params, rgbd)
     refined, aux = patient_jax.refine(params.body, pred, rgbd)   # aux["before"], aux["after"]
@@ -383,15 +384,17 @@ def _argmin(d, axis):
 
 
 def distance_to_mask(mask: ArrayLike) -> jax.Array:
-    """`mask [G, W]` bool -> `[G, W]` the Euclidean distance, in cells, from each cell to the
-    nearest cell of the mask (0 on it; `G + W` everywhere when the mask is empty). Exact, in two
-    separable passes (a column pass, then a row pass over its squared distances), `[G, G, W]`
-    and `[G, W, W]` intermediates."""
+    """`mask [R, C]` bool (R rows, C columns) -> `[R, C]` the Euclidean distance, in cells, from
+    each cell to the nearest cell of the mask (0 on it; `R + C` everywhere when the mask is
+    empty). Exact, in two separable passes (a column pass, then a row pass over its squared
+    distances), `[R, R, C]` and `[R, C, C]` intermediates."""
     m = jnp.asarray(mask, bool)
-    G, W = m.shape
-    big = float((G + W) ** 2)
-    i = jnp.arange(G, dtype=jnp.float32)
-    j = jnp.arange(W, dtype=jnp.float32)
+    if m.ndim != 2:
+        raise ValueError(f"distance_to_mask: mask must be [rows, cols], got shape {m.shape}")
+    R, C = m.shape
+    big = float((R + C) ** 2)
+    i = jnp.arange(R, dtype=jnp.float32)
+    j = jnp.arange(C, dtype=jnp.float32)
     col = jnp.min(jnp.where(m[None, :, :], (i[:, None, None] - i[None, :, None]) ** 2, big), 1)  # [G, W]
     d2 = jnp.min(col[:, None, :] + (j[:, None] - j[None, :])[None] ** 2, -1)  # [G, W]
     return jnp.sqrt(jnp.minimum(d2, big))
@@ -404,6 +407,9 @@ def outline_distance(vertices: ArrayLike, distance: ArrayLike, K: ArrayLike, box
     projection; clamped at the grid's border)."""
     v = jnp.asarray(vertices)
     d = jnp.asarray(distance)
+    if v.ndim != 2 or v.shape[-1] != 3 or d.ndim != 2 or d.shape[0] != d.shape[1] or d.shape[0] < 2:
+        raise ValueError(f"outline_distance: need vertices [N, 3] and a square distance grid [G, G], G >= 2, got "
+                         f"{v.shape} and {d.shape}")
     G = d.shape[0]
     z = jnp.maximum(v[:, 2], 1e-3)
     u = K[0, 0] * v[:, 0] / z + K[0, 2]
