@@ -313,6 +313,12 @@ def _gm(r2, sigma):
     return r2 / (r2 + sigma**2)
 
 
+def _pixels(v, K):
+    """Camera-frame points `[N, 3]` -> their pixel coordinates `u, w [N]` (depth clamped at 1 mm)."""
+    zs = jnp.maximum(v[:, 2], 1e-3)
+    return K[0, 0] * v[:, 0] / zs + K[0, 2], K[1, 1] * v[:, 1] / zs + K[1, 2]
+
+
 def free_space(vertices: ArrayLike, depth: ArrayLike, K: ArrayLike, margin: float = 0.0) -> jax.Array:
     """`vertices [N, 3]` (camera frame), `depth [H, W]` metres (0 = missing), `K [3, 3]` ->
     `[N]` metres by which each vertex stands in front of the depth measured at its pixel
@@ -322,9 +328,7 @@ def free_space(vertices: ArrayLike, depth: ArrayLike, K: ArrayLike, margin: floa
     K = jnp.asarray(K)
     H, W = d.shape
     z = v[:, 2]
-    zs = jnp.maximum(z, 1e-3)
-    u = K[0, 0] * v[:, 0] / zs + K[0, 2]
-    w = K[1, 1] * v[:, 1] / zs + K[1, 2]
+    u, w = _pixels(v, K)
     iu, iv = jnp.round(u).astype(jnp.int32), jnp.round(w).astype(jnp.int32)
     inside = (iu >= 0) & (iu < W) & (iv >= 0) & (iv < H) & (z > 1e-3)
     obs = jax.lax.stop_gradient(d[jnp.clip(iv, 0, H - 1), jnp.clip(iu, 0, W - 1)])
@@ -411,9 +415,7 @@ def outline_distance(vertices: ArrayLike, distance: ArrayLike, K: ArrayLike, box
         raise ValueError(f"outline_distance: need vertices [N, 3] and a square distance grid [G, G], G >= 2, got "
                          f"{v.shape} and {d.shape}")
     G = d.shape[0]
-    z = jnp.maximum(v[:, 2], 1e-3)
-    u = K[0, 0] * v[:, 0] / z + K[0, 2]
-    w = K[1, 1] * v[:, 1] / z + K[1, 2]
+    u, w = _pixels(v, K)
     # the grid's cells: [box0 - 0.5 + c * side / G, ... + side / G) (`grid_cells`); centres at c + 0.5
     gu = jnp.clip((u - (box[0] - 0.5)) / box[2] * G - 0.5, 0.0, G - 1.0)
     gv = jnp.clip((w - (box[1] - 0.5)) / box[2] * G - 0.5, 0.0, G - 1.0)
