@@ -222,6 +222,33 @@ def test_the_kernel_is_annealed_as_documented(fitted):
     assert sig[0] > sig[-1]  # wide first, then narrow: never the reverse
 
 
+def test_the_vertices_held_at_the_table_are_the_weighing_terms_own(scene, fitted):
+    # aux["contact"] (drawn by side_view): the vertices a table term holds, checked against numpy's
+    # heights of the fitted mesh over the fitted plane
+    body, rgbd, _ = scene
+    start, out, aux, _, _ = fitted
+
+    def lowest(o, a, among):
+        n, off = np.asarray(a["table_normal"], np.float64), float(a["table_offset"])
+        h = np.asarray(o.vertices, np.float64) @ n + off
+        idx = np.asarray(a["contact"])
+        assert idx.shape == (CFG.contact_vertices,) and len(set(idx.tolist())) == CFG.contact_vertices
+        assert among[idx].all()
+        # they are the lowest `contact_vertices` of `among` (up to float32 ties)
+        assert h[idx].max() <= np.sort(h[among])[CFG.contact_vertices - 1] + 1e-6
+
+    # the defaults: w_contact 0, w_sink > 0: the sink term's lowest trunk vertices
+    assert CFG.w_contact == 0 and CFG.w_sink > 0
+    trunk = np.asarray(F.trunk_mask(body))
+    lowest(out, aux, trunk)
+    # the contact term weighing: the lowest of every vertex (a value field: no new compile)
+    oc, ac = F.refine(body, start, rgbd, K, dataclasses.replace(CFG, w_contact=0.02))
+    lowest(oc, ac, np.ones_like(trunk))
+    # neither: nothing is held, -1
+    _, an = F.refine(body, start, rgbd, K, dataclasses.replace(CFG, w_sink=0.0))
+    np.testing.assert_array_equal(np.asarray(an["contact"]), -1)
+
+
 def test_the_keypoint_term_counts_only_confident_keypoints(scene, fitted):
     body, rgbd, _ = scene
     start = fitted[0]

@@ -171,6 +171,19 @@ def test_parts_of_the_open_body_lie_in_order_and_isocenter_errors():
         I.isocenter(body, fake, "table", "head")
     img = I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r)
     assert img.shape == (360, 900, 3) and img.dtype == np.uint8 and (img < 250).any()
+    # the vertices held at the table: drawn in magenta; refine's -1 (no table term weighing) is not drawn
+    low = np.argsort((v + shift)[:, 1])[:4]
+    from patient_jax.clinical.isocentering import CONTACT_COLOUR
+
+    magenta = lambda im: int(np.all(im == np.array(CONTACT_COLOUR, np.uint8), -1).sum())
+    held = I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r, contact=low)
+    assert magenta(img) == 0 and magenta(held) > 20
+    none = I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r, contact=np.full(4, -1))
+    np.testing.assert_array_equal(none, img)
+    some = I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r, contact=np.r_[low[:2], -1, -1])
+    assert 0 < magenta(some) <= magenta(held)
+    with pytest.raises(ValueError, match="vertex indices below"):
+        I.side_view(body, v + shift, np.asarray(o.joints) + shift, table, r, contact=np.array([len(v)]))
 
 
 def test_refine_weights_are_swept_on_validation_subjects_only(tmp_path):

@@ -43,7 +43,7 @@ from patient_jax.infer.pipeline import predict
 from patient_jax.infer.types import PredictParams, Prediction
 
 __all__ = ["PARTS", "IsocenterResult", "part_vertices", "isocenter", "DEFAULT_ISOCENTER_HEIGHT", "measure",
-           "side_view", "run_isocenter", "check_part", "POOR_FIT"]
+           "side_view", "run_isocenter", "check_part", "POOR_FIT", "CONTACT_COLOUR"]
 
 DEFAULT_ISOCENTER_HEIGHT = 0.15  # metres above the table top: an example scanner geometry (set yours)
 
@@ -175,8 +175,9 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
     table, the mesh as a filled silhouette (grey; the part's faces orange), the part's slab, its
     centre (red), the isocentre line (green) and, if given, the true centre (cyan). With
     `refine`'s `aux`: the depth samples it relied on, `samples [N, 3]` (camera frame) with their
-    `surface [N]` classes (body green, cover blue; the rest not drawn), and the contact vertices'
-    indices `contact [C]` (magenta)."""
+    `surface [N]` classes (body green, cover blue; the rest not drawn), and the vertices the fit
+    held at the table, `contact [C]` (magenta; `refine`'s aux, whose -1 entries, no table term
+    weighing, are not drawn)."""
     W, H = size
     mask, vt = part_vertices(model, vertices, joints, table, result.part)
     vt, mask = np.asarray(vt), np.asarray(mask)
@@ -209,7 +210,11 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
             for x, y in pts(st[cls == c][:, [2, 1]]):
                 cv2.circle(img, (int(x), int(y)), 1, colour, -1)
     if contact is not None:
-        for x, y in pts(vt[np.asarray(contact)][:, [2, 1]]):
+        idx = np.asarray(contact).reshape(-1)
+        if not np.issubdtype(idx.dtype, np.integer) or np.any(idx >= len(vt)):
+            raise ValueError(f"side_view: contact must be vertex indices below {len(vt)} (-1: none), got "
+                             f"{idx.dtype} up to {idx.max(initial=-1)}")
+        for x, y in pts(vt[idx[idx >= 0]][:, [2, 1]]):
             cv2.circle(img, (int(x), int(y)), 4, CONTACT_COLOUR, -1)
     e0, e1 = (float(a) for a in np.asarray(result.extent))
     c = np.asarray(result.centre)
@@ -224,7 +229,7 @@ def side_view(model: smpl.BodyModel, vertices: ArrayLike, joints: ArrayLike, tab
            f"move table {float(result.table_move) * 1000:+.0f} mm")
     cv2.putText(img, txt, (10, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
     if samples is not None:
-        cv2.putText(img, "samples: body (green), cover (blue); contact (magenta)", (10, 42), cv2.FONT_HERSHEY_SIMPLEX,
+        cv2.putText(img, "samples: body (green), cover (blue); held at the table (magenta)", (10, 42), cv2.FONT_HERSHEY_SIMPLEX,
                     0.4, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.putText(img, "isocentre", px(z_lo + 0.02, result.isocenter_height + 0.01), cv2.FONT_HERSHEY_SIMPLEX, 0.4,
                 (0, 130, 0), 1, cv2.LINE_AA)

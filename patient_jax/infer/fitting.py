@@ -563,7 +563,8 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     lowest = jnp.mean(hc[low_idx])
     contact = jnp.sqrt(1.0 + (jnp.maximum(lowest - cfg.contact_margin, 0.0) / 0.01) ** 2) - 1.0
     # and the other side: the trunk's lowest vertices may not sink more than `table_margin` into the table
-    sink = jnp.sqrt(1.0 + (_sink_depth(hc, data["trunk"], cfg) / 0.01) ** 2) - 1.0
+    sunk, sink_idx = _sink_depth(hc, data["trunk"], cfg)
+    sink = jnp.sqrt(1.0 + (sunk / 0.01) ** 2) - 1.0
     # facing: the head's forward axis against the table's normal, beside the facing head's estimate of the
     # frame; without gradients: it weighs the starts (supine against prone), it does not turn the head
     fac = jnp.dot(sg(head_forward), data["normal"]) / jnp.maximum(jnp.linalg.norm(head_forward), 1e-9)
@@ -571,7 +572,10 @@ def _mesh_terms(verts, kp3, euler, start_euler, betas, data, body: smpl.BodyMode
     terms = {"depth": depth, "cover": cover, "cover_rest": rest, "free_space": free, "free_head": free_head,
              "outline": outline, "outline_head": outline_head, "keypoints": kps, "pose": pose,
              "limits": limits, "betas": betas_p, "table": table, "contact": contact, "sink": sink, "facing": facing}
-    return terms, {"r2": r2, "e2": e2, "contact": low_idx}
+    # the vertices the fit holds at the table: the contact term's while it weighs, else the sink term's
+    # (the trunk's lowest); -1 where neither does (nothing to draw)
+    held = jnp.where(cfg.w_contact > 0, low_idx, jnp.where(cfg.w_sink > 0, sink_idx, -1))
+    return terms, {"r2": r2, "e2": e2, "contact": held}
 
 
 def _total(terms: dict, cfg: RefineConfig) -> jax.Array:
@@ -732,10 +736,11 @@ def _rigid(body, betas, transl, root, euler, data, cfg: RefineConfig):
 
 
 def _sink_depth(heights, trunk, cfg):
-    """How far (metres, >= 0) the mean of the `contact_vertices` lowest trunk vertices' `heights [V]`
-    lies below `-table_margin`; the vertices are chosen without gradient."""
+    """`(depth, idx)`: how far (metres, >= 0) the mean of the `contact_vertices` lowest trunk vertices'
+    `heights [V]` lies below `-table_margin`, and those vertices `idx [contact_vertices]`, chosen
+    without gradient."""
     _, idx = jax.lax.top_k(jnp.where(trunk, -jax.lax.stop_gradient(heights), -jnp.inf), cfg.contact_vertices)
-    return jnp.maximum(-jnp.mean(heights[idx]) - cfg.table_margin, 0.0)
+    return jnp.maximum(-jnp.mean(heights[idx]) - cfg.table_margin, 0.0), idx
 
 
 def _lifted(x, start, data, body, cfg):
@@ -744,7 +749,7 @@ def _lifted(x, start, data, body, cfg):
     `table_margin`); `lift_start` 0 leaves it as it is."""
     betas, rot, transl = _unpack(x, start)
     hc = smpl.forward(body, betas, rot, transl).vertices @ data["normal"] + data["offset"]
-    sunk = _sink_depth(hc, data["trunk"], cfg)
+    sunk, _ = _sink_depth(hc, data["trunk"], cfg)
     return {**x, "transl": x["transl"] + cfg.lift_start * sunk * data["normal"]}
 
 
@@ -931,8 +936,9 @@ def refine(model: smpl.BodyModel | PredictParams, prediction: Prediction, rgbd: 
     start first, or 1 without hypotheses), the fit's `quality [B]` (and `quality_depth`, `quality_keypoints`),
     the covered share of each part `covered [B, J]` and of the body `covered_body [B]`, the cover
     `thickness [B]` used, the grid's classes `surface [B, G*G]` (0 other, 1 body,
-    2 cover) and camera-frame `samples [B, G*G, 3]`, the contact vertices' indices
-    `contact [B, contact_vertices]`, the table plane `table_normal [B, 3]`,
+    2 cover) and camera-frame `samples [B, G*G, 3]`, the vertices held at the table
+    `contact [B, contact_vertices]` (the `contact` term's lowest vertices while `w_contact` > 0, else
+    the `sink` term's lowest trunk vertices; -1 where neither term weighs), the table plane `table_normal [B, 3]`,
     `table_offset [B]`, and the facing estimate used `facing [B]` (the caller's, else the
     head's; 0 when neither is used)."""
     body = model.body if isinstance(model, PredictParams) else model
