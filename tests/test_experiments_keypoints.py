@@ -51,6 +51,12 @@ def test_split_frames_checks_the_folder_and_its_split(slp_root, tmp_path):
     for subject in (81, 82):  # the validation subjects alone pass
         shutil.copytree(subject_dir(slp_root, "danaLab", subject), subject_dir(val, "danaLab", subject))
     rows = split_frames(val, "danaLab", "val", "val_root")
+    # SimSiam's unlabeled frames come from the training split: a validation-only tree has none, and
+    # the error says which split was read
+    from patient_jax.data.pipeline import load_depth_frames
+
+    with pytest.raises(FileNotFoundError, match=r"no depth frames under .* in danaLab's train split \(subjects 1-80\)"):
+        load_depth_frames(val, None, (32, 26), progress=False)
     assert sorted({(r["subject"], r["frame"], r["cover"]) for r in rows}) == [
         (s, f, c) for s in (81, 82) for f in (1, 2) for c in range(3)]
 

@@ -32,7 +32,7 @@ import numpy as np
 from tqdm import tqdm
 
 from data_synth.pairs import PairConfig, check_residuals, clean_heatmaps, draw_heatmaps, sample_pairs
-from data_synth.slp_layout import COVERS, DEPTH_FOCAL, DEPTH_K
+from data_synth.slp_layout import COVERS, DEPTH_FOCAL, DEPTH_K, SPLITS, split_subjects
 from patient_jax.data.augment import AugConfig, augment_depth, augment_keypoints, out_size
 from patient_jax.data.inputs import check_depth_input, network_depth, network_height, network_rgb
 from patient_jax.data.readers import DepthFolder, SLPDataset, crop_example, joint_depths
@@ -293,10 +293,14 @@ def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed:
     root = Path(root)
     if not root.is_dir():
         raise FileNotFoundError(missing_data_message(root))
+    where = ""
     if (root / "danaLab").is_dir() or (root / "simLab").is_dir():
-        ds = SLPDataset(root, split=split, modalities=("depth",),
-                        lab="danaLab" if (root / "danaLab").is_dir() else "simLab")
+        lab = "danaLab" if (root / "danaLab").is_dir() else "simLab"
+        ds = SLPDataset(root, split=split, modalities=("depth",), lab=lab)
         n = len(ds)
+        if (lab, split) in SPLITS:
+            span = split_subjects(lab, split)
+            where = f" in {lab}'s {split} split (subjects {span[0]}-{span[-1]})"
 
         def get(i):
             ex = ds[i]
@@ -309,7 +313,7 @@ def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed:
         def get(i):
             return df[i], DEPTH_K
     if n == 0:
-        raise FileNotFoundError(f"no depth frames under {root}")
+        raise FileNotFoundError(f"no depth frames under {root}{where}")
     idx = np.arange(n)
     if num_frames is not None and num_frames < n:
         idx = np.sort(np.asarray(jax.random.permutation(jax.random.PRNGKey(seed), n))[:num_frames])
