@@ -34,13 +34,13 @@ from tqdm import tqdm
 from data_synth.pairs import PairConfig, check_residuals, clean_heatmaps, draw_heatmaps, sample_pairs
 from data_synth.slp_layout import COVERS, DEPTH_FOCAL, DEPTH_K, SPLITS, split_subjects
 from patient_jax.data.augment import AugConfig, augment_depth, augment_keypoints, out_size
-from patient_jax.data.inputs import check_depth_input, network_depth, network_height, network_rgb
+from patient_jax.data.inputs import HEIGHT_RANGE, check_depth_input, network_depth, network_height, network_rgb
 from patient_jax.data.readers import DepthFolder, SLPDataset, crop_example, joint_depths
 from patient_jax.geometry.camera import input_to_heatmap
 from patient_jax.geometry.table import PLANE_BELOW, PLANE_STRIDE, table_height
 
 __all__ = ["CropCache", "EpochOrder", "KeypointSource", "ArraySource", "DepthFrameSource", "load_depth_frames",
-           "eval_inputs", "missing_data_message", "pair_config", "held_out_pairs", "read_jitter", "JITTER_KEYS",
+           "eval_inputs", "depth_crops", "missing_data_message", "pair_config", "held_out_pairs", "read_jitter", "JITTER_KEYS",
            "read_residuals", "RESIDUAL_KEYS"]
 
 
@@ -227,12 +227,7 @@ class KeypointSource:
         if label_fraction < 1:
             sel = np.asarray(jax.random.permutation(jax.random.PRNGKey(seed + 7919), n_all))
             keep = np.sort(sel[: max(1, int(round(label_fraction * n_all)))])
-        if modality == "rgb":
-            self.images = a["rgb"][keep]
-        elif self.depth_input == "table":
-            self.images = np.concatenate([a["height"][keep], (a["depth"][keep] > 0).astype(np.float32)], -1)
-        else:
-            self.images = a["depth"][keep]
+        self.images = a["rgb"][keep] if modality == "rgb" else depth_crops(cache, self.depth_input)[keep]
         self.joints, self.visible = a["joints"][keep], a["visible"][keep]
         self.n = len(keep)
         self.order = EpochOrder(self.n, batch_size, seed, what="training examples")
@@ -266,6 +261,16 @@ class KeypointSource:
         idx = self.order.indices(step, lo, hi)
         return jax.device_get(self._fn(self.order.keys(step, lo, hi), self.images[idx], self.joints[idx],
                                        self.visible[idx]))
+
+
+def depth_crops(cache: CropCache, depth_input: str = "table") -> np.ndarray:
+    """The depth crops as the detector's and SimSiam's sources hold them, before augmentation
+    and normalisation: `[N, S, S, 2]` height above the table (metres) and validity for
+    "table", `[N, S, S, 1]` depth (metres, 0 = missing) for "median"."""
+    a = cache.arrays
+    if check_depth_input(depth_input, "depth_crops") == "table":
+        return np.concatenate([a["height"], (a["depth"] > 0).astype(np.float32)], -1)
+    return a["depth"]
 
 
 def eval_inputs(cache: CropCache, modality: str, depth_input: str = "table") -> np.ndarray:
@@ -330,15 +335,15 @@ def load_depth_frames(root, num_frames: int | None, size: tuple[int, int], seed:
     return np.stack(frames).astype(np.float32)
 
 
-HEIGHT_SHIFT = 2.0  # metres: heights (>= HEIGHT_RANGE[0]) lifted above 0 for augment_depth's 0 = missing
+HEIGHT_SHIFT = 2.0  # metres: heights (clipped to HEIGHT_RANGE) lifted above 0 for augment_depth's 0 = missing
 
 
 class DepthFrameSource:
-    """Two augmented SimSiam views per frame: `batch(step, lo, hi)` -> `view1`, `view2`
+    """Two augmented SimSiam views per frame or crop: `batch(step, lo, hi)` -> `view1`, `view2`
     `[b, S, S, C]` (network input). Deterministic by step like `KeypointSource`. Frames
     `[N, H, W]` metres (`depth_input="median"`) or `[N, H, W, 2]` height and validity
-    ("table": the heights, lifted by `HEIGHT_SHIFT` so that 0 still marks missing, go through
-    the same `augment_depth`)."""
+    ("table": the heights, clipped to the network's `HEIGHT_RANGE` and lifted by `HEIGHT_SHIFT`
+    so that 0 still marks missing, go through the same `augment_depth`)."""
 
     def __init__(self, frames: np.ndarray, batch_size: int, aug_cfg, seed: int = 0, depth_input: str = "median"):
         table = check_depth_input(depth_input, "DepthFrameSource") == "table"
@@ -346,10 +351,10 @@ class DepthFrameSource:
             raise ValueError(f"DepthFrameSource: depth_input {depth_input!r} needs frames "
                              f"{'[N, H, W, 2]' if table else '[N, H, W]'}, got {frames.shape}")
         if table:
-            lo = float(np.min(frames[..., 0]))
-            if lo <= -HEIGHT_SHIFT:
-                raise ValueError(f"DepthFrameSource: a height of {lo:.2f} m is below -{HEIGHT_SHIFT} m")
-            frames = np.where(frames[..., 1] > 0, frames[..., 0] + HEIGHT_SHIFT, 0.0).astype(np.float32)
+            # the network's own input range (network_height clips to it): a crop's floor, or a wall
+            # metres below the table, reads HEIGHT_RANGE[0] as it does in the detector's input
+            h = np.clip(frames[..., 0], *HEIGHT_RANGE)
+            frames = np.where(frames[..., 1] > 0, h + HEIGHT_SHIFT, 0.0).astype(np.float32)
         self.frames, self.B = frames, batch_size
         self.n = len(frames)
         self.order = EpochOrder(self.n, batch_size, seed, what="depth frames")
