@@ -18,7 +18,7 @@ import pytest
 
 import smpl
 from data_synth import scene as S
-from data_synth.slp_layout import subject_dir
+from data_synth.slp_layout import COVERS, subject_dir
 from data_synth.slp import write_slp
 
 from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
@@ -69,6 +69,41 @@ def ssl_run(slp_root, tmp_path_factory):
     return wd
 
 
+def test_simsiam_crops_are_the_detectors_training_crops(slp_root, tmp_path):
+    """SimSiam's crops come from the detector's crop function with its context (the same
+    arrays as the depth detector's training source), and the probe's bank, their centres, is
+    what the detector's evaluation cuts (a context-1 CropCache, an independent path)."""
+    from patient_jax.data.pipeline import CropCache, eval_inputs
+    from patient_jax.train.config import apply_overrides
+
+    ss, kp = script("pretrain_simsiam"), script("train_keypoints")
+    jitter = tmp_path / "finder_errors.json"
+    jitter.write_text(json.dumps({"jitter": {"shift_mean": [0, 0], "shift_std": [0.05, 0.05], "log_scale_mean": 0,
+                                             "log_scale_std": 0.05}}))
+    cfg = apply_overrides(ss.get_config("smoke"), [f"data_root={slp_root}"])
+    kcfg = apply_overrides(kp.get_config("smoke"), [f"data_root={slp_root}", "modality=depth", f"crop_jitter={jitter}",
+                                                    f"input_size={cfg.input_size}"])
+    assert kcfg.crop_context == cfg.crop_context == 1.5
+    crops, caches = ss.ssl_crops(cfg, tmp_path / "cache", progress=False)
+    detector = kp.build_task(kcfg, tmp_path / "kp").data
+    np.testing.assert_array_equal(crops, detector.images)
+    assert crops.shape == (6, 48, 48, 2) and caches[0].spec["context"] == 1.5
+    # the probe's bank: the nominal crops, as the detector's evaluation cuts them
+    bank = ss.probe_sets(cfg, caches[0], tmp_path / "cache", progress=False)
+    nominal = CropCache(slp_root, split="train", size=cfg.input_size, cache_dir=tmp_path / "cache", progress=False)
+    want = eval_inputs(nominal, "depth", "table")
+    assert np.mean(bank["bank"] == want) > 0.99  # nearest-neighbour sampling of the same grid
+    assert abs(bank["bank"][..., 0].mean() - want[..., 0].mean()) < 1e-2
+    assert abs(bank["bank"][..., 0].std() - want[..., 0].std()) < 1e-2
+    np.testing.assert_allclose(bank["bank_joints"], nominal.arrays["joints"], atol=1e-3)
+    assert bank["query"].shape == (12, 32, 32, 2)
+    # a subset larger than what is on disk is refused, not clipped
+    with pytest.raises(ValueError, match=r"num_frames=7 but .* hold 6 training crops"):
+        ss.ssl_crops(apply_overrides(cfg, ["num_frames=7"]), tmp_path / "cache", progress=False)
+    with pytest.raises(ValueError, match="even margin"):
+        ss.ssl_crops(apply_overrides(cfg, ["crop_context=1.3"]), tmp_path / "cache", progress=False)
+
+
 @pytest.fixture(scope="module")
 def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
     """A depth detector started from the SimSiam backbone, and an RGB detector."""
@@ -105,6 +140,13 @@ def test_simsiam_smoke_and_its_backbone_in_the_depth_detector(ssl_run, keypoint_
     assert [x["step"] for x in r] == list(range(1, LONG_STEPS + 1))
     falls(np.array([x["loss"] for x in r]), 0.3)
     assert all(0 <= x["z_std"] <= 1 for x in r)
+    # the k-NN probe on the validation crops, every eval_every steps, and probe.json beside its baselines
+    ev = [x for x in r if "eval/knn_mpjpe_px" in x]
+    assert [x["step"] for x in ev] == [40, 80] and all(0 <= x["eval/knn_pck03"] <= 1 for x in ev)
+    probe = json.loads((wd / "probe.json").read_text())
+    assert probe["bank_crops"] == 6 and probe["validation_crops"] == 12 and probe["pretrain_crops"] == 6
+    assert probe["backbone"]["mpjpe_px"]["all"] == pytest.approx(ev[-1]["eval/knn_mpjpe_px"], rel=1e-5)
+    assert set(probe) >= {"random_init", "input"} and set(probe["input"]["mpjpe_px"]) == {"all", *COVERS}
     assert (wd / "backbone.npz").is_file() and (wd / "curves.png").stat().st_size > 1000
     assert str(LONG_STEPS) in {p.name for p in (wd / "checkpoints" / "last").iterdir()}
     # train_keypoints --set init=<simsiam run> moved the backbone with transfer_params and printed the report
@@ -209,7 +251,24 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     # the same detector as the depth branch of Table 1, on the same crops: the same error
     assert abs(row["mpjpe_px"]["all"] - px["D"]["mpjpe"]["all"]) < 1e-3
     assert set(row["mpjpe_px"]) == {"all", "uncover", "cover1", "cover2"} and 0 <= row["pck03"]["all"] <= 1
-    assert "| 6 |" in (out / "table3.md").read_text()
+    assert "| 6 |" in (out / "table3.md").read_text() and "PCK@0.3 (14 joints)" in (out / "table3.md").read_text()
+    # the backbone's k-NN probe beside its row, from the SimSiam run's probe.json
+    ssl = json.loads((Path(keypoint_runs["depth"]) / "config.json").read_text())["init"]
+    probe = json.loads((Path(ssl) / "probe.json").read_text())
+    assert row["probe_mpjpe_px"] == pytest.approx(probe["backbone"]["mpjpe_px"]["all"])
+    assert row["probe_baselines"]["input"] == pytest.approx(probe["input"]["mpjpe_px"]["all"])
+    # the learned score against the better branch, per cover, in Table 1's file
+    sc = res["score_by_cover"]
+    assert set(sc) == {"all", *COVERS} and sc["all"]["crops"] == 6 and 0 <= sc["all"]["picks_better"] <= 1
+    assert "picks the better branch" in md and "mean (12)" in (out / "table4.md").read_text()
+    # Table 3 alone needs only the table3/ runs
+    only = tmp_path / "eval_t3"
+    (tmp_path / "runs_t3").mkdir()
+    (tmp_path / "runs_t3" / "table3").symlink_to(runs / "table3")
+    assert ev.main(["--runs", str(tmp_path / "runs_t3"), "--data", slp_root, "--out", str(only), "--only",
+                    "table3"]) == 0
+    assert json.loads((only / "table3.json").read_text())["rows"][0]["mpjpe_px"] == row["mpjpe_px"]
+    assert not (only / "table1_2a.md").exists()
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2
 
 
