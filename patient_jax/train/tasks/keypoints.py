@@ -4,8 +4,9 @@
     python experiments/train_keypoints.py --config cpu --workdir out/runs/depth_ssl \
         --set modality=depth --set init=out/runs/simsiam        # from a SimSiam backbone
 
-Gaussian targets (sigma 2 on the 64 x 64 grid for 256 input, scaled), MSE over all 14 joints
-(`use_visible=true` weights by the label flag), rotation / scale / flip / colour-jitter
+Gaussian targets (sigma 2 on the 64 x 64 grid for 256 input, scaled), the spatial
+cross-entropy (`loss="softmax"`: the `cpu` and `shipped` variants) or the heatmap MSE
+(HRNet's recipe: `paper`) over all 14 joints (`use_visible=true` weights by the label flag), rotation / scale / flip / colour-jitter
 augmentation, and for depth offset / scale / noise / holes / dropout patches. The depth
 network sees the height above the frame's fitted mattress plane and a validity channel
 (`depth_input="table"`, `data.inputs`), or the v1 weights' crop-median input ("median").
@@ -102,9 +103,15 @@ def get_config(variant: str = "cpu") -> KeypointConfig:
                               eval_every=6, augment=False,
                               lr=2e-3, warmup_steps=2, eval_batch=8)
     if variant == "cpu":
-        # HRNet-W18-small at 64 x 64 (16 x 16 heatmaps, sigma 1): about 55 examples/s on 2 cores
-        return KeypointConfig(arch="w18_small", input_size=64, sigma=1.0, steps=1000, batch_size=32, lr=2e-3,
-                              warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10, min_lr_ratio=0.02)
+        # the shipped weights' recipe at 64 x 64 (16 x 16 heatmaps, sigma 1; about 55 examples/s on 2
+        # cores) for reproduce.py's many runs: spatial cross-entropy (the MSE collapsed to near-zero
+        # heatmaps at this scale), the table-referenced depth input with depth augmentation; the plan
+        # adds the finder's crop jitter (crop_jitter=...) and trains on the randomised scenes.
+        # 1,500 steps: 33 epochs of the 1,440 training crops
+        return KeypointConfig(arch="w18_small", input_size=64, sigma=1.0, loss="softmax", steps=1500, batch_size=32,
+                              lr=2e-3, warmup_steps=50, eval_every=250, checkpoint_every=250, log_every=10,
+                              min_lr_ratio=0.02, depth_offset=0.03, depth_scale=0.05, depth_noise=0.01,
+                              hole_fraction=0.03, patch_prob=0.3)
     if variant == "shipped":
         # the weights inside the package (patient_jax/pretrained): W18-small at 96 x 96 (24 x 24
         # heatmaps), spatial cross-entropy, the table-referenced depth input with depth
