@@ -144,3 +144,18 @@ def test_choose_keeps_the_current_value_within_the_tie_and_only_eligible_values(
     # none eligible: every value is
     assert choose(err, 0.0, 0.5, set()) == (100.0, 0.0)
     assert choose({1: 5.0, 2: 4.0}, 1, 0.1, {1}) == (1, 1)  # the lowest reported among the eligible
+
+
+def test_score_by_cover_counts_where_the_learned_score_picks_the_better_branch():
+    from patient_jax.evaluate.paper import score_by_cover
+
+    # four crops, two joints: RGB better on crops 0 and 2 (lower mean error); the score says RGB
+    # (> 0.5) on crops 0 and 1; covers 0, 0, 1, 1
+    err_rgb = np.array([[1.0, 1.0], [5.0, 5.0], [1.0, 2.0], [4.0, 4.0]])
+    err_d = np.array([[2.0, 2.0], [1.0, 1.0], [3.0, 3.0], [1.0, 1.0]])
+    score = np.array([0.9, 0.6, 0.2, 0.1])
+    got = score_by_cover(score, err_rgb, err_d, np.array([0, 0, 1, 1]))
+    assert set(got) == {"all", "uncover", "cover1"}
+    assert got["all"] == {"crops": 4, "rgb_better": 0.5, "mean_score": pytest.approx(0.45), "picks_better": 0.5}
+    assert got["uncover"] == {"crops": 2, "rgb_better": 0.5, "mean_score": pytest.approx(0.75), "picks_better": 0.5}
+    assert got["cover1"]["picks_better"] == 0.5 and got["cover1"]["rgb_better"] == 0.5

@@ -53,13 +53,13 @@ from patient_jax.evaluate.report import save_table
 from patient_jax.geometry.camera import crop_K, to_crop
 from patient_jax.infer.batching import batched_apply
 from patient_jax.infer.runs import load_fusion_run, load_keypoint_run, load_regressor
-from patient_jax.metrics import pck, per_cover
+from patient_jax.metrics import LIMB_JOINTS, pck, per_cover
 from patient_jax.models.decoding import decode_keypoints
 from patient_jax.viz import depth_image, draw_keypoints, label, render_mesh_camera
 from patient_jax.xla import jit
 
 __all__ = ["main", "run_evaluation", "evaluate_keypoints", "evaluate_meshes", "evaluate_regressor_alone",
-           "evaluate_table3", "regressor_errors", "weak_K", "METHODS", "PAPER_T1"]
+           "evaluate_table3", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS", "PAPER_T1"]
 
 METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
@@ -102,10 +102,24 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
                         "px": keypoint_table(tab, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
                         "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
-                        "mean_learned_score": float(np.mean(s_learned))}
+                        "mean_learned_score": float(np.mean(s_learned)),
+                        "score_by_cover": score_by_cover(np.asarray(s_learned), err["RGB"], err["D"], a["cover"])}
     if not results:
         raise FileNotFoundError(f"no danaLab/ or simLab/ test data under {data}")
     return results, keep
+
+
+def score_by_cover(score: np.ndarray, err_rgb: np.ndarray, err_depth: np.ndarray, cover: np.ndarray) -> dict:
+    """Where the learned score picks the better branch: per cover (and "all"), the crops, the
+    share on which RGB is the better branch (the oracle's label: its mean error over the
+    joints is lower), the mean score, and the share on which the score's side of 0.5 agrees
+    with that label. `score [N]`, `err_* [N, K]`, `cover [N]` (indices into COVERS)."""
+    better = oracle_scores(err_rgb, err_depth) > 0.5
+    picks = (np.asarray(score) > 0.5) == better
+    groups = per_cover({"rgb_better": better.astype(np.float64), "mean_score": np.asarray(score, np.float64),
+                        "picks_better": picks.astype(np.float64)}, cover)
+    return {c: {"crops": g["frames"], **{k: g[k] for k in ("rgb_better", "mean_score", "picks_better")}}
+            for c, g in groups.items()}
 
 
 MESH_INPUTS = ("true keypoints", "RGB", "D", "RGBD")
@@ -190,23 +204,33 @@ def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32
     return out
 
 
-def _unlabeled_frames(init: str) -> int:
-    """The number of unlabeled frames behind a fine-tune's `init` (0: from scratch): the
-    training depth frames the SimSiam run read (all of them, or its `num_frames` subset)."""
+def _ssl_run(init: str) -> dict:
+    """What a fine-tune's `init` SimSiam run pretrained on: `{"unlabeled": n, "probe": probe.json
+    or None}` (n = 0: from scratch). n counts the depth crops (`source="crops"`: the training
+    split of `data_root` and `unlabeled_root`, or its `num_frames` subset) or the whole frames
+    (`source="frames"`) it read."""
     if not init:
-        return 0
+        return {"unlabeled": 0, "probe": None}
     cfg_path = Path(init) / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"Table 3: the SimSiam run {init} behind a fine-tune has no config.json")
     rc = json.loads(cfg_path.read_text())
-    n = len(SLPDataset(rc["data_root"], split="train", modalities=("depth",)))  # load_depth_frames' frames
-    return min(n, int(rc["num_frames"])) if rc.get("num_frames") else n
+    roots = [rc["data_root"]] + ([rc["unlabeled_root"]] if rc.get("unlabeled_root") else [])
+    if rc.get("source", "frames") == "crops":
+        n = sum(len(SLPDataset(r, split="train", covers=tuple(rc["covers"]), modalities=("depth",), lab=rc["lab"]))
+                for r in roots)
+    else:
+        n = len(SLPDataset(rc["data_root"], split="train", modalities=("depth",)))  # load_depth_frames' frames
+    probe = Path(init) / "probe.json"
+    return {"unlabeled": min(n, int(rc["num_frames"])) if rc.get("num_frames") else n,
+            "probe": json.loads(probe.read_text()) if probe.is_file() else None}
 
 
 def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
-    """Table 3: the depth detectors of `runs/table3/scarce_<n>/` (fine-tuned on the same
-    scarce labels from SimSiam on n unlabeled frames, n = 0: from scratch) on the danaLab
-    test split: 2D MPJPE px per cover and PCK@0.3. `{}` without such runs."""
+    """Table 3: the depth detectors of `runs/table3/scarce_*/` (fine-tuned on scarce labels from
+    SimSiam on n unlabeled crops, n = 0: from scratch) on the danaLab test split: 2D MPJPE px
+    per cover and PCK@0.3, with the k-NN probe of each backbone on the validation crops (its
+    run's `probe.json`). Rows grouped by label fraction. `{}` without such runs."""
     dirs = sorted((runs / "table3").glob("scarce_*")) if (runs / "table3").is_dir() else []
     rows = []
     for d in dirs:
@@ -223,10 +247,15 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
         n_train = len(SLPDataset(rc["data_root"], split="train", covers=tuple(rc["covers"]), modalities=("depth",),
                                  lab=rc["lab"]))
         t = keypoint_table({"D": err}, {"D": hits}, a["cover"])["D"]
-        rows.append({"run": d.name, "unlabeled_frames": _unlabeled_frames(rc.get("init", "")),
+        ssl = _ssl_run(rc.get("init", ""))
+        probe = ssl["probe"]
+        rows.append({"run": d.name, "unlabeled_frames": ssl["unlabeled"], "label_fraction": rc["label_fraction"],
                      "labelled_crops": max(1, int(round(rc["label_fraction"] * n_train))),
-                     "steps": rc["steps"], "mpjpe_px": t["mpjpe"], "pck03": t["pck"]})
-    rows.sort(key=lambda r: r["unlabeled_frames"])
+                     "steps": rc["steps"], "mpjpe_px": t["mpjpe"], "pck03": t["pck"],
+                     "probe_mpjpe_px": None if probe is None else probe["backbone"]["mpjpe_px"]["all"],
+                     "probe_baselines": None if probe is None else {
+                         k: probe[k]["mpjpe_px"]["all"] for k in ("random_init", "input")}})
+    rows.sort(key=lambda r: (-r["label_fraction"], r["unlabeled_frames"]))
     return {"rows": rows} if rows else {}
 
 
@@ -235,15 +264,26 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
     rows = t3["rows"]
     covers = [c for c in COVERS if c in rows[0]["mpjpe_px"]]
     lines = [f"# Table 3: SimSiam pretraining data against the depth detector's 2D MPJPE ({tag})", "",
-             f"Every row fine-tunes the depth detector on the same {rows[0]['labelled_crops']} labelled training "
-             f"crops for {rows[0]['steps']} steps, from a SimSiam backbone pretrained on that many unlabeled "
-             "training depth frames (0: from scratch); danaLab test split, depth-frame px. The paper's Table 3 "
-             "is on real SLP with 256 x 256 input.", "",
-             "| unlabeled frames | all px | " + " | ".join(f"{c} px" for c in covers) + " | PCK@0.3 |",
-             "|---" * (3 + len(covers)) + "|"]
-    for r in rows:
-        lines.append(f"| {r['unlabeled_frames']} | {r['mpjpe_px']['all']:.2f} | "
-                     + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers) + f" | {100 * r['pck03']['all']:.1f} |")
+             "Each block fine-tunes the depth detector on the same labelled training crops for the same steps, from a "
+             "SimSiam backbone pretrained on that many unlabeled depth crops of patients (0: from scratch); danaLab "
+             "test split, depth-frame px. `probe px`: the backbone's k-NN probe on the validation crops "
+             "(`evaluate.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
+             "256 x 256 input.", ""]
+    for frac in sorted({r["label_fraction"] for r in rows}, reverse=True):
+        block = [r for r in rows if r["label_fraction"] == frac]
+        base = next((r["probe_baselines"] for r in block if r["probe_baselines"]), None)
+        lines += [f"## {100 * frac:g}% of the labels: {block[0]['labelled_crops']} crops, {block[0]['steps']} steps", "",
+                  "| unlabeled crops | all px | " + " | ".join(f"{c} px" for c in covers) + " | PCK@0.3 (14 joints) | probe px |",
+                  "|---" * (4 + len(covers)) + "|"]
+        for r in block:
+            probe = "" if r["probe_mpjpe_px"] is None else f"{r['probe_mpjpe_px']:.2f}"
+            lines.append(f"| {r['unlabeled_frames']} | {r['mpjpe_px']['all']:.2f} | "
+                         + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers)
+                         + f" | {100 * r['pck03']['all']:.1f} | {probe} |")
+        if base:
+            lines += ["", f"The probe's baselines: the raw input {base['input']:.2f} px, a random initialisation "
+                          f"{base['random_init']:.2f} px."]
+        lines.append("")
     save_table(out, "table3", {"data": tag, **t3}, lines)
 
 
@@ -291,16 +331,23 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
             px, cm = res["px"][m]["mpjpe"], res["cm"][m]["mpjpe"]
             lines.append(f"| {m} | {px['all']:.2f} | " + " | ".join(f"{px[c]:.2f}" for c in covers)
                          + f" | {cm['all']:.2f} | " + " | ".join(f"{cm[c]:.2f}" for c in covers) + " |")
+        sc = res["score_by_cover"]
+        lines += ["", "The learned score against the better branch (RGB better: its mean error over the joints is "
+                      "lower; picks: the score's side of 0.5 agrees):", "",
+                  "| cover | crops | RGB better | mean score | picks the better branch |", "|---|---|---|---|---|"]
+        lines += [f"| {c} | {g['crops']} | {100 * g['rgb_better']:.1f}% | {g['mean_score']:.2f} | "
+                  f"{100 * g['picks_better']:.1f}% |" for c, g in sc.items()]
         lines.append("")
     save_table(out, "table1_2a", {"data": tag, "runs": str(runs), "results": results}, lines)
-    limbs = KEYPOINT_NAMES[:12]
+    limbs = KEYPOINT_NAMES[:LIMB_JOINTS]
     t4 = {lab: {m: {**{j: 100 * res["px"][m]["pck_joint"][j] for j in limbs},
                     "mean": 100 * float(np.mean([res["px"][m]["pck_joint"][j] for j in limbs]))}
                 for m in ("RGB", "D", "RGBD")} for lab, res in results.items()}
     lines = [f"# Table 4: PCK@0.3 (torso) per joint, % ({tag})", "",
-             "The paper's RGBD mean on SLP is 97.9.", ""]
+             f"The paper's Table 4 joints: the {LIMB_JOINTS} limb joints (not the neck and head top); `mean (12)` is "
+             "their mean. The paper's RGBD mean on SLP is 97.9.", ""]
     for lab, rows in t4.items():
-        lines += [f"## {lab} test", "", "| method | " + " | ".join(limbs) + " | mean |", "|---" * (len(limbs) + 2) + "|"]
+        lines += [f"## {lab} test", "", "| method | " + " | ".join(limbs) + f" | mean ({LIMB_JOINTS}) |", "|---" * (len(limbs) + 2) + "|"]
         for m, row in rows.items():
             lines.append(f"| {m} | " + " | ".join(f"{row[j]:.1f}" for j in limbs) + f" | {row['mean']:.1f} |")
         lines.append("")
@@ -433,25 +480,40 @@ def write_mesh_pictures(keep: dict, out: Path, faces: np.ndarray, body, scale: i
     return written
 
 
-def run_evaluation(runs, data, out, batch: int = 32, visible_only: bool = False, log=print) -> list[str]:
+PARTS = ("keypoints", "table3")  # run_evaluation's parts: Tables 1/2A/4/2B, the regressor and pictures; Table 3
+
+
+def run_evaluation(runs, data, out, batch: int = 32, visible_only: bool = False, log=print,
+                   parts=PARTS) -> list[str]:
     """Every table and picture of the module docstring from the runs under `runs` on the
-    SLP-layout root `data`, into `out`; `log` gets the headline figures. Returns the files
-    written (names under `out`)."""
+    SLP-layout root `data`, into `out`; `log` gets the headline figures. `parts`: a subset of
+    `PARTS` ("table3" alone needs only the `table3/` runs). Returns the files written (names
+    under `out`)."""
     runs, data, out = Path(runs), Path(data), Path(out)
-    res, keep = evaluate_keypoints(runs, data, out, batch, visible_only=visible_only)
+    bad = [p for p in parts if p not in PARTS]
+    if bad or not parts:
+        raise ValueError(f"evaluate: parts must be a non-empty subset of {PARTS}, got {tuple(parts)}")
+    res, keep, pics, written = {}, {}, [], []
+    if "keypoints" in parts:
+        res, keep = evaluate_keypoints(runs, data, out, batch, visible_only=visible_only)
     mesh, reg = {}, {}
-    if (runs / "regressor" / "config.json").is_file():
+    if "keypoints" not in parts:
+        pass  # Table 2B and the regressor read the keypoints part's crops and outputs
+    elif (runs / "regressor" / "config.json").is_file():
         mesh = evaluate_meshes(runs, data, keep, batch)
         reg = evaluate_regressor_alone(runs, data, keep, batch)
     else:
         print(f"evaluate: no regressor run at {runs / 'regressor'}: Table 2B skipped", file=sys.stderr)
-    t3 = evaluate_table3(runs, data, out, batch)
-    if not t3:
-        print(f"evaluate: no runs under {runs / 'table3'} (reproduce.py's scarce_<n>): Table 3 skipped",
+    t3 = evaluate_table3(runs, data, out, batch) if "table3" in parts else {}
+    if not t3 and "table3" in parts:
+        if parts == ("table3",):
+            raise FileNotFoundError(f"no Table 3 runs under {runs / 'table3'} (reproduce.py's scarce_*)")
+        print(f"evaluate: no runs under {runs / 'table3'} (reproduce.py's scarce_*): Table 3 skipped",
               file=sys.stderr)
-    write_tables(res, out, data, runs)
-    pics = write_pictures(keep, out)
-    written = ["table1_2a.md", "table4.md"]
+    if res:
+        write_tables(res, out, data, runs)
+        pics = write_pictures(keep, out)
+        written = ["table1_2a.md", "table4.md"]
     if mesh:
         write_table2b(mesh, out, data)
         body = load_regressor(runs / "regressor")[1]
@@ -465,7 +527,7 @@ def run_evaluation(runs, data, out, batch: int = 32, visible_only: bool = False,
     if t3:
         write_table3(t3, out, data)
         written.append("table3.md")
-        log("Table 3: D MPJPE px " + ", ".join(f"{r['unlabeled_frames']} frames {r['mpjpe_px']['all']:.2f}"
+        log("Table 3: D MPJPE px " + ", ".join(f"{100 * r['label_fraction']:g}% labels, {r['unlabeled_frames']} crops {r['mpjpe_px']['all']:.2f}"
                                                for r in t3["rows"]))
     for lab, r in res.items():
         log(f"{lab}: 2D MPJPE px " + ", ".join(f"{m} {r['px'][m]['mpjpe']['all']:.2f}" for m in METHODS))
@@ -483,9 +545,11 @@ def main(argv=None) -> int:
     p.add_argument("--visible-only", action="store_true",
                    help="2D tables over the joints the labels flag visible (default: all 14, as SLP labels "
                         "occluded joints too)")
+    p.add_argument("--only", choices=PARTS, default=None,
+                   help="one part: keypoints (Tables 1/2A/4, 2B, the regressor, the pictures) or table3")
     a = p.parse_args(argv)
     try:
-        run_evaluation(a.runs, a.data, a.out, a.batch, a.visible_only)
+        run_evaluation(a.runs, a.data, a.out, a.batch, a.visible_only, parts=(a.only,) if a.only else PARTS)
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
         return 2
