@@ -16,33 +16,65 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     steps = rp.plan(tmp_path)
     names = [s.name for s in steps]
     assert len(set(names)) == len(names) and names[-1] == "evaluate"
-    made = set()  # run folders written so far
-    data_done = False
+    slp, unlabeled = str(tmp_path / "slp"), str(tmp_path / "slp_unlabeled")
+    made = set()  # run folders and measured files written so far
+    rendered = set()
     for s in steps:
         a = list(s.argv)
         if "synth-slp" in a:
             assert not made, f"{s.name}: data rendered after training began"
+            rendered.add(a[a.index("--out") + 1])
+            # training and validation subjects from the randomised domain, the test sets from the fixed labs
+            subjects = a[a.index("--subjects") + 1]
+            assert ("--scenes" in a) == (s.name.startswith(("data_train", "unlabeled")) or s.name == "data_val"), s.name
+            if s.name.startswith("unlabeled"):
+                assert a[a.index("--out") + 1] == unlabeled and a[a.index("--seed") + 1] != "0"
+                assert int(subjects.split("-")[1]) <= 80  # training subjects only
             continue
-        data_done = True
         sets = _sets(s)
         for key in ("init", "rgb_run", "depth_run"):
             if key in sets:
                 assert sets[key] in made, f"{s.name} reads {sets[key]} before it is made"
+        for key in ("crop_jitter", "noise_from"):
+            if key in sets:
+                assert str(Path(sets[key]).parent) in made, f"{s.name} reads {sets[key]} before it is measured"
+        if "unlabeled_root" in sets:
+            assert sets["unlabeled_root"] == unlabeled and unlabeled in rendered
         if "--workdir" in a:
             wd = a[a.index("--workdir") + 1]
             assert wd not in made, f"{s.name}: a second run into {wd}"
             made.add(wd)
+            assert a[a.index("--config") + 1] == ("shipped" if sets.get("noise_from") or s.name.startswith("regressor")
+                                                  else "cpu")
+        elif "--out" in a:
+            made.add(a[a.index("--out") + 1])
         if "data_root" in sets:
-            assert sets["data_root"] == str(tmp_path / "slp")
-    assert data_done
-    # Table 3: every fine-tune on the same scarce labels and steps, every SimSiam run the same steps
-    scarce = [_sets(s) for s in steps if s.name.startswith("scarce_")]
-    assert len(scarce) == 1 + len(rp.SSL_FRAMES) >= 4
-    assert len({(x["label_fraction"], x["steps"]) for x in scarce}) == 1
-    assert sum("init" not in x for x in scarce) == 1  # one from scratch
-    ssl = [_sets(s) for s in steps if s.name.startswith("ssl_")]
-    assert [int(x["num_frames"]) for x in ssl] == sorted(rp.SSL_FRAMES) and len({x["steps"] for x in ssl}) == 1
-    assert _sets(next(s for s in steps if s.name == "regressor_noaug"))["augment"] == "false"
+            assert sets["data_root"] == slp
+        if s.name in ("depth", "rgb") or s.name.startswith("scarce_"):
+            assert "crop_jitter" in sets, f"{s.name}: trained without the finder's crop jitter"
+    assert rendered == {slp, unlabeled}
+    # SimSiam on every amount for the same steps; the largest reads the unlabeled renders and is the depth backbone
+    ssl = {s.name: _sets(s) for s in steps if s.name.startswith("ssl_")}
+    assert [int(x["num_frames"]) for x in ssl.values()] == sorted(rp.SSL_CROPS) and len(rp.SSL_CROPS) >= 3
+    assert len({x["steps"] for x in ssl.values()}) == 1 and int(rp.SSL_STEPS) >= 1000
+    big = f"ssl_{max(rp.SSL_CROPS)}"
+    assert "unlabeled_root" in ssl[big] and sum("unlabeled_root" in x for x in ssl.values()) == 1
+    assert _sets(steps[names.index("depth")])["init"].endswith(f"ssl/{big}")
+    # Table 3: per label fraction, every fine-tune on the same scarce labels and steps, one from scratch
+    # and one from each SimSiam backbone; the fractions include 10% and 1%
+    assert set(rp.SCARCE_FRACTIONS) == {0.1, 0.01}
+    for frac in rp.SCARCE_FRACTIONS:
+        scarce = [_sets(s) for s in steps if s.name.startswith(f"scarce_{rp._pct(frac)}_")]
+        assert len(scarce) == 1 + len(rp.SSL_CROPS)
+        assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS))}
+        assert sum("init" not in x for x in scarce) == 1
+        assert sorted(x["init"] for x in scarce if "init" in x) == sorted(
+            str(tmp_path / "runs" / "ssl" / n) for n in ssl)
+    # the regressor with and without input augmentation, otherwise the same run
+    reg, noaug = (_sets(steps[names.index(n)]) for n in ("regressor", "regressor_noaug"))
+    assert noaug.pop("augment") == "false" and "augment" not in reg
+    assert reg.pop("noise_from").endswith("detector_errors.npz") and reg == noaug == {}
+    assert names.index("errors") > names.index("fusion")
 
 
 def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and_evaluates_last(tmp_path):

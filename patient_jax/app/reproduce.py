@@ -1,23 +1,27 @@
 """Every experiment behind RESULTS.md, from nothing, in order; run it again to go on.
 
-    python experiments/reproduce.py --out out/repro            # about 3 h on a 2-core CPU (from a clone's root)
+    python experiments/reproduce.py --out out/repro            # about 8 h on a 2-core CPU (from a clone's root)
     python experiments/reproduce.py --out out/repro --list     # the plan, and what is done
 
-The steps (all on synthetic data, rendered here):
-1. data: `patient-jax synth-slp` renders the danaLab test split (subjects 91-102, 6
-   frames), the validation split (81-90, 6 frames: the detectors' checkpoints and the fusion
-   score's labels), the training subjects 1-30 (12 frames, in three chunks) and the shifted domain
-   (simLab, 7 subjects, 6 frames), every frame under the three covers;
-2. the training issue's `cpu` runs: SimSiam, the depth detector from its backbone, the RGB
-   detector, the fusion score, the mesh regressor;
-3. the ablations, sized for the 3 hours:
-   - `regressor_noaug`: the regressor trained on clean heatmaps (`augment=false`);
-   - Table 3: SimSiam on 120, 360 and 1,080 unlabeled training depth frames (150 steps
-     each, the same for every amount), then the depth detector fine-tuned from each
-     backbone, and from scratch, on the same scarce labels (10% of the training crops,
-     108, for 250 steps);
-4. `evaluate.py` on the runs and both labs' test splits;
-5. `REPORT.md`: the machine, the commit, each step's command and wall time, and the tables.
+The steps of the paper plan (all on synthetic data, rendered here; `--plan shipped` and
+`--plan refine` are the shipped weights' and refine's):
+1. data: `patient-jax synth-slp` renders the shipped weights' data into `OUT/slp` (the
+   randomised training subjects 1-80 and validation split 81-90, 6 frames each under the
+   three covers; the fixed-lab danaLab test split 91-102, simLab and heldoutLab) and as many
+   unlabeled randomised training scenes again (`OUT/slp_unlabeled`, another seed) for SimSiam;
+2. the finder's box errors on validation (the training crops' jitter);
+3. SimSiam on the detector's depth crops of patients, for each of `SSL_CROPS` (the same
+   `SSL_STEPS`), each with its k-NN probe on the validation crops; the largest is the depth
+   detector's backbone;
+4. the working recipe's `cpu` detectors (spatial cross-entropy, the table-referenced depth
+   input with depth augmentation, the crop jitter, 64 x 64), the fusion score on validation
+   crops neither detector saw, the detectors' errors on validation, then the full-epoch
+   regressor (`shipped` config: 332,800 pairs) with the measured input noise and, for the
+   ablation, on clean heatmaps (`regressor_noaug`);
+5. Table 3: the depth detector fine-tuned on each of `SCARCE_FRACTIONS` of the training
+   labels (the same `SCARCE_STEPS`) from scratch and from each SimSiam backbone;
+6. `evaluate.py` on the runs and the test splits, then `REPORT.md`: the machine, each step's
+   command, commit and wall time, and the tables.
 
 A step that finished is skipped (a marker in `OUT/steps/`). A training step that was cut off
 resumes from its last checkpoint (the training loop's own resume); a data chunk that was
@@ -42,10 +46,13 @@ from tqdm import tqdm
 
 ROOT = Path.cwd()  # the steps run here (a clone's root when `git` can tell the commit)
 
-SSL_FRAMES = (120, 360, 1080)  # Table 3's unlabeled amounts (0 = from scratch is the fourth row)
-SSL_STEPS = 150
-SCARCE_FRACTION = 0.1  # of the 1,080 training crops: 108 labelled crops for every fine-tune
-SCARCE_STEPS = 250
+# Table 3's unlabeled amounts, in depth crops (a frame under one cover; 0 = from scratch is the
+# first row): a quarter of the 1,440 labelled training crops, all of them (labels unread), and
+# those with as many unlabeled renders again (`_unlabeled_steps`)
+SSL_CROPS = (360, 1440, 2880)
+SSL_STEPS = 1500  # every SimSiam run the same steps: its loss falls from about step 300 (RESULTS.md)
+SCARCE_FRACTIONS = (0.1, 0.01)  # of the 1,440 training crops: 144 and 14 labelled crops
+SCARCE_STEPS = 500  # the same for every fine-tune
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,12 +89,12 @@ def _data_steps(cli) -> list[Step]:
 SHIPPED_TRAIN = (1, 80, 6)  # the shipped weights' training subjects (first, last) and frames per subject
 
 
-def _shipped_data_steps(out: Path) -> list[Step]:
-    """The shipped weights' data under `OUT/slp_shipped`: the randomised training domain
+def _shipped_data_steps(out: Path, folder: str = "slp_shipped") -> list[Step]:
+    """The shipped weights' data under `OUT/<folder>`: the randomised training domain
     (`synth-slp --scenes random`) for the training subjects (in chunks of 10 subjects) and
     the validation split; the fixed labs danaLab (test split), simLab and the held-out domain
-    (heldoutLab) for the final figures only."""
-    cli = ("-m", "patient_jax.app.cli", "synth-slp", "--out", str(out / "slp_shipped"))
+    (heldoutLab) for the final figures only. The paper plan renders the same into `OUT/slp`."""
+    cli = ("-m", "patient_jax.app.cli", "synth-slp", "--out", str(out / folder))
     first, last, frames = SHIPPED_TRAIN
     return [
         *[Step(f"data_train_{lo}", (*cli, "--scenes", "random", "--subjects", f"{lo}-{min(lo + 9, last)}", "--frames",
@@ -229,38 +236,80 @@ def plan_refine(out: Path) -> list[Step]:
     ]
 
 
+UNLABELED_SEED = 1  # the unlabeled renders' seed (the labelled tree's is 0): other poses, beds, rooms and sensors
+
+
+def _unlabeled_steps(out: Path) -> list[Step]:
+    """More randomised training scenes, under `OUT/slp_unlabeled`, for SimSiam only (its labels
+    are never read: the crops' boxes come from the same crop function as the detector's)."""
+    cli = ("-m", "patient_jax.app.cli", "synth-slp", "--out", str(out / "slp_unlabeled"))
+    first, last, frames = SHIPPED_TRAIN
+    return [Step(f"unlabeled_{lo}", (*cli, "--scenes", "random", "--seed", str(UNLABELED_SEED), "--subjects",
+                                     f"{lo}-{min(lo + 9, last)}", "--frames", str(frames)),
+                 f"unlabeled randomised scenes, training subjects {lo}-{min(lo + 9, last)} (seed {UNLABELED_SEED}): "
+                 f"{30 * frames} frames", 4)
+            for lo in range(first, last + 1, 10)]
+
+
 def plan(out: Path) -> list[Step]:
-    slp, runs, cli, train = _helpers(out)
+    """The paper's experiments with the working recipe (the `cpu` configs): the randomised
+    training domain and validation split of the shipped weights (`OUT/slp`), more unlabeled
+    renders (`OUT/slp_unlabeled`), the finder's crop jitter, SimSiam on the detector's depth
+    crops for each of `SSL_CROPS` (the largest is the depth detector's backbone), the two
+    detectors, the fusion score, the full-epoch regressor with and without input
+    augmentation, Table 3's fine-tunes on each of `SCARCE_FRACTIONS` of the labels, and the
+    tables."""
+    slp, runs, _, train = _helpers(out)
+    finder, errors = out / "finder", out / "detector_errors"
+    jitter = f"crop_jitter={finder / 'finder_errors.json'}"
+    unlabeled = out / "slp_unlabeled"
     steps = [
-        *_data_steps(cli),
-        Step("data_simlab", (*cli, "--lab", "simLab", "--subjects", "7", "--frames", "6"),
-             "the shifted domain (simLab): 126 frames", 2),
-        Step("simsiam", train("simsiam", "simsiam"), "SimSiam on every training depth frame", 14),
-        Step("depth", train("keypoints", "depth", "modality=depth", f"init={runs / 'simsiam'}"),
-             "depth detector from the SimSiam backbone", 29),
-        Step("rgb", train("keypoints", "rgb", "modality=rgb"), "RGB detector", 28),
-        Step("fusion", train("fusion", "fusion", f"rgb_run={runs / 'rgb'}", f"depth_run={runs / 'depth'}"),
-             "the fusion score (both detectors frozen)", 5),
-        Step("regressor", train("regressor", "regressor", on_slp=False), "mesh regressor on synthetic pairs",
-             17),
-        Step("regressor_noaug", train("regressor", "regressor_noaug", "augment=false", on_slp=False),
-             "ablation: the regressor on clean heatmaps", 17),
+        *_shipped_data_steps(out, "slp"),
+        *_unlabeled_steps(out),
+        Step("finder", ("-m", "patient_jax.evaluate.finder", "--data", slp, "--out", str(finder)),
+             "the patient finder's box errors on the validation split (the crops' jitter)", 1),
     ]
-    for n in SSL_FRAMES:
-        steps.append(Step(f"ssl_{n}", train("simsiam", f"table3/ssl_{n}", f"num_frames={n}",
-                                            f"steps={SSL_STEPS}"),
-                          f"Table 3: SimSiam on {n} unlabeled frames, {SSL_STEPS} steps", 7))
-    for n in (0, *SSL_FRAMES):
-        init = () if n == 0 else (f"init={runs / 'table3' / f'ssl_{n}'}",)
-        steps.append(Step(f"scarce_{n}", train("keypoints", f"table3/scarce_{n}", "modality=depth",
-                                               f"label_fraction={SCARCE_FRACTION}", f"steps={SCARCE_STEPS}",
-                                               "eval_every=125", "checkpoint_every=125", *init),
-                          "Table 3: depth detector on scarce labels, "
-                          + ("from scratch" if n == 0 else f"from ssl_{n}"), 8))
+    n_labelled = 3 * (SHIPPED_TRAIN[1] - SHIPPED_TRAIN[0] + 1) * SHIPPED_TRAIN[2]
+    for n in SSL_CROPS:
+        extra = (f"unlabeled_root={unlabeled}",) if n > n_labelled else ()
+        steps.append(Step(f"ssl_{n}", train("simsiam", f"ssl/ssl_{n}", f"num_frames={n}", f"steps={SSL_STEPS}", *extra),
+                          f"SimSiam on {n} unlabeled depth crops of patients, {SSL_STEPS} steps, its k-NN probe on "
+                          "the validation crops", 25))
+    backbone = runs / "ssl" / f"ssl_{max(SSL_CROPS)}"
+    steps += [
+        Step("depth", train("keypoints", "depth", "modality=depth", jitter, f"init={backbone}"),
+             f"depth detector from the SimSiam backbone of {max(SSL_CROPS)} crops", 16),
+        Step("rgb", train("keypoints", "rgb", "modality=rgb", jitter), "RGB detector", 16),
+        Step("fusion", train("fusion", "fusion", f"rgb_run={runs / 'rgb'}", f"depth_run={runs / 'depth'}"),
+             "the fusion score (both detectors frozen; validation crops neither was trained on)", 5),
+        Step("errors", ("-m", "patient_jax.evaluate.detector_errors", "--runs", str(runs), "--data", slp, "--out",
+                        str(errors), "--no-progress"),
+             "the detectors' fused errors on the validation split (the regressor's input noise)", 2),
+        Step("regressor", train("regressor", "regressor", f"noise_from={errors / 'detector_errors.npz'}",
+                                on_slp=False, config="shipped"),
+             "mesh regressor: one full epoch of synthetic pairs (332,800), the measured input noise", 115),
+        Step("regressor_noaug", train("regressor", "regressor_noaug", "augment=false", on_slp=False,
+                                      config="shipped"),
+             "ablation: the same regressor on clean heatmaps (no input augmentation)", 115),
+    ]
+    for frac in SCARCE_FRACTIONS:
+        for n in (0, *SSL_CROPS):
+            init = () if n == 0 else (f"init={runs / 'ssl' / f'ssl_{n}'}",)
+            steps.append(Step(f"scarce_{_pct(frac)}_{n}",
+                              train("keypoints", f"table3/scarce_{_pct(frac)}_{n}", "modality=depth", jitter,
+                                    f"label_fraction={frac}", f"steps={SCARCE_STEPS}", "eval_every=250",
+                                    "checkpoint_every=250", *init),
+                              f"Table 3: depth detector on {_pct(frac)}% of the labels, "
+                              + ("from scratch" if n == 0 else f"from ssl_{n}"), 6))
     steps.append(Step("evaluate", ("-m", "patient_jax.evaluate.paper", "--runs", str(runs), "--data", slp, "--out",
                                    str(out / "eval")),
-                      "evaluate.py: every table and picture", 4))
+                      "evaluate.py: every table and picture", 6))
     return steps
+
+
+def _pct(frac: float) -> str:
+    """A label fraction as the run names write it: 0.1 -> "10", 0.01 -> "1"."""
+    return f"{100 * frac:g}"
 
 
 def _commit() -> str:
