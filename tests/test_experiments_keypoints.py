@@ -147,6 +147,9 @@ def test_simsiam_smoke_and_its_backbone_in_the_depth_detector(ssl_run, keypoint_
     assert probe["bank_crops"] == 6 and probe["validation_crops"] == 12 and probe["pretrain_crops"] == 6
     assert probe["backbone"]["mpjpe_px"]["all"] == pytest.approx(ev[-1]["eval/knn_mpjpe_px"], rel=1e-5)
     assert set(probe) >= {"random_init", "input"} and set(probe["input"]["mpjpe_px"]) == {"all", *COVERS}
+    for name in ("backbone", "random_init"):  # how far its features ignore a mirror, beside the random init's
+        assert set(probe[name]["flip_similarity"]) == {"flip", "other"}
+        assert all(-1 <= v <= 1 for v in probe[name]["flip_similarity"].values())
     assert (wd / "backbone.npz").is_file() and (wd / "curves.png").stat().st_size > 1000
     assert str(LONG_STEPS) in {p.name for p in (wd / "checkpoints" / "last").iterdir()}
     # train_keypoints --set init=<simsiam run> moved the backbone with transfer_params and printed the report

@@ -73,3 +73,19 @@ def test_knn_errors_name_what_was_wrong():
         knn_predict(b, t, np.full((2, 3), np.nan), 1)
     with pytest.raises(ValueError, match=r"bank_joints \[N, K, 2\]"):
         knn_keypoints(b, np.zeros((4, 3)), q, np.zeros((2, 3)), 10, 1)
+
+
+def test_flip_similarity_against_hand_values():
+    from patient_jax.evaluate.probe import flip_similarity
+
+    # centred on the mean of the first set (0, 0): the mirrored features are the same rows
+    # (cos 1) or their negatives (cos -1); the two crops point opposite ways (other = -1)
+    a = np.array([[1.0, 0.0], [-1.0, 0.0]])
+    assert flip_similarity(a, a) == {"flip": 1.0, "other": -1.0}
+    assert flip_similarity(a, -a)["flip"] == -1.0
+    # three crops on orthogonal axes after centring: cos(x, y) = -1/2 for each pair
+    b = np.eye(3)
+    got = flip_similarity(b, b[[1, 2, 0]])
+    assert got["other"] == pytest.approx(-0.5) and got["flip"] == pytest.approx(-0.5)
+    with pytest.raises(ValueError, match=r"two \[M, F\] arrays of one shape"):
+        flip_similarity(a, a[:1])

@@ -10,6 +10,8 @@ cosine similarity (`knn_predict`), mapped back to depth-frame px through its box
 is the 2D MPJPE and PCK@0.3 of `metrics`, per cover. Two baselines give the scale: the
 network's raw input on the same grid (`input_features`) and the same network at its random
 initialisation. A pretrained backbone is worth something where it beats both.
+`flip_similarity` measures how far the features ignore a left-right mirror (SimSiam's views
+are flipped at random, which asks exactly that of them).
 
 The SimSiam task (`train.tasks.simsiam`) runs the probe on the validation split every
 `eval_every` steps and writes `probe.json` (the backbone against both baselines) at the end.
@@ -26,7 +28,8 @@ from jax.typing import ArrayLike
 
 from patient_jax.metrics import keypoint_errors, per_cover
 
-__all__ = ["knn_predict", "grid_features", "input_features", "crop_to_frame", "knn_keypoints", "probe_summary"]
+__all__ = ["knn_predict", "grid_features", "input_features", "crop_to_frame", "knn_keypoints", "probe_summary",
+           "flip_similarity"]
 
 
 def knn_predict(bank: ArrayLike, targets: ArrayLike, queries: ArrayLike, k: int, chunk: int = 1024) -> np.ndarray:
@@ -79,6 +82,27 @@ def _grid_fn(model, g: int):
 def input_features(images: ArrayLike, g: int = 4) -> np.ndarray:
     """The raw network input on the same grid: `[N, S, S, C]` -> `[N, g * g * C]`."""
     return np.asarray(_grid(jnp.asarray(images, jnp.float32), g))
+
+
+def flip_similarity(feats: ArrayLike, feats_flipped: ArrayLike) -> dict:
+    """How far features ignore a left-right mirror: `feats [M, F]` of crops and `feats_flipped
+    [M, F]` of the same crops mirrored, both centred on `feats`' mean, then l2-normalised.
+    `{"flip": mean cos(f(x), f(mirror x)), "other": mean cos(f(x), f(y)) over pairs of
+    different crops}`. A mirrored crop is another pose (left and right swap), so a backbone
+    for keypoints should keep "flip" well below 1; near 1, it has learnt the mirror away."""
+    a, b = np.asarray(feats, np.float64), np.asarray(feats_flipped, np.float64)
+    if a.ndim != 2 or a.shape != b.shape or len(a) < 2:
+        raise ValueError(f"flip_similarity: expected two [M, F] arrays of one shape, M >= 2, got {a.shape} and "
+                         f"{b.shape}")
+    mu = a.mean(0)
+
+    def unit(x):
+        n = np.linalg.norm(x, axis=1, keepdims=True)
+        return np.where(n > 0, x / np.where(n > 0, n, 1.0), 0.0)
+    a, b = unit(a - mu), unit(b - mu)
+    m = len(a)
+    return {"flip": float(np.mean(np.sum(a * b, 1))),
+            "other": float((np.sum(a @ a.T) - np.sum(a * a)) / (m * (m - 1)))}
 
 
 def crop_to_frame(xy: ArrayLike, box: ArrayLike, size: int) -> np.ndarray:

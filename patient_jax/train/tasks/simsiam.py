@@ -17,7 +17,8 @@ projections (about 1/sqrt(d) when healthy, 0 when collapsed). With an SLP-layout
 every `eval_every` steps a k-NN probe (`evaluate.probe`) of the backbone's features on the
 validation crops (bank: the labelled training crops of `data_root`) logs `knn_mpjpe_px` and
 `knn_pck03`; at the end `probe.json` sets it beside the raw input's and the random
-initialisation's. Writes `backbone.npz` (the HRNet backbone's variables) for
+initialisation's, with how far each backbone's features ignore a left-right mirror
+(`flip_similarity`). Writes `backbone.npz` (the HRNet backbone's variables) for
 `train_keypoints.py --set init=WORKDIR`.
 """
 
@@ -37,7 +38,7 @@ from patient_jax import models as M
 from patient_jax.data.augment import DepthAugConfig
 from patient_jax.data.inputs import check_depth_input, network_depth, network_height
 from patient_jax.data.pipeline import CropCache, DepthFrameSource, depth_crops, load_depth_frames
-from patient_jax.evaluate.probe import grid_features, input_features, knn_keypoints, probe_summary
+from patient_jax.evaluate.probe import flip_similarity, grid_features, input_features, knn_keypoints, probe_summary
 from patient_jax.train.config import TrainConfig
 from patient_jax.train.loop import Task
 from patient_jax.train.weights import save_variables
@@ -214,6 +215,10 @@ def build_task(cfg: SimSiamConfig, workdir) -> Task:
                "validation_crops": int(len(probe["query"])), "pretrain_crops": int(source.n), "steps": cfg.steps,
                "backbone": knn(backbone_variables(variables)), "random_init": knn(rand),
                "input": knn(None, [input_features(probe[k], cfg.probe_grid) for k in ("bank", "query")])}
+        q = probe["query"]
+        for name, v in (("backbone", backbone_variables(variables)), ("random_init", rand)):
+            res[name]["flip_similarity"] = flip_similarity(
+                *[grid_features(backbone, v, x, cfg.probe_grid) for x in (q, q[:, :, ::-1])])
         (Path(wd) / "probe.json").write_text(json.dumps(res, indent=2))
         print("simsiam: k-NN probe on the validation crops, MPJPE px: "
               + ", ".join(f"{k} {res[k]['mpjpe_px']['all']:.2f}" for k in ("backbone", "random_init", "input")),
