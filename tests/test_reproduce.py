@@ -68,6 +68,9 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
         assert len(scarce) == 1 + len(rp.SSL_CROPS)
         assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS))}
         assert sum("init" not in x for x in scarce) == 1
+        # every fine-tune of a fraction the same batch: the cpu config's, or every labelled crop when fewer
+        labelled = round(frac * 1440)
+        assert {x.get("batch_size") for x in scarce} == {None if labelled >= rp.SCARCE_BATCH else str(labelled)}
         assert sorted(x["init"] for x in scarce if "init" in x) == sorted(
             str(tmp_path / "runs" / "ssl" / n) for n in ssl)
     # the regressor with and without input augmentation, otherwise the same run

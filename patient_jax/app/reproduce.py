@@ -53,6 +53,7 @@ SSL_CROPS = (360, 1440, 2880)
 SSL_STEPS = 1500  # every SimSiam run the same steps: its loss falls from about step 300 (RESULTS.md)
 SCARCE_FRACTIONS = (0.1, 0.01)  # of the 1,440 training crops: 144 and 14 labelled crops
 SCARCE_STEPS = 500  # the same for every fine-tune
+SCARCE_BATCH = 32  # the cpu config's; a fraction with fewer labelled crops takes them all as its batch
 
 
 @dataclasses.dataclass(frozen=True)
@@ -293,8 +294,11 @@ def plan(out: Path) -> list[Step]:
              "ablation: the same regressor on clean heatmaps (no input augmentation)", 115),
     ]
     for frac in SCARCE_FRACTIONS:
+        # a batch of at most the labelled crops (1%: 14 of the 1,440, every one a step)
+        labelled = max(1, int(round(frac * n_labelled)))
+        batch = (f"batch_size={labelled}",) if labelled < SCARCE_BATCH else ()
         for n in (0, *SSL_CROPS):
-            init = () if n == 0 else (f"init={runs / 'ssl' / f'ssl_{n}'}",)
+            init = (*batch,) if n == 0 else (*batch, f"init={runs / 'ssl' / f'ssl_{n}'}")
             steps.append(Step(f"scarce_{_pct(frac)}_{n}",
                               train("keypoints", f"table3/scarce_{_pct(frac)}_{n}", "modality=depth", jitter,
                                     f"label_fraction={frac}", f"steps={SCARCE_STEPS}", "eval_every=250",
