@@ -1,10 +1,10 @@
-"""The k-NN probe (`evaluate.probe`) against a brute-force numpy k-NN written here, its crop-px
+"""The k-NN probe (`train.probe`) against a brute-force numpy k-NN written here, its crop-px
 convention against a hand-derived value, and its errors."""
 
 import numpy as np
 import pytest
 
-from patient_jax.evaluate.probe import crop_to_frame, input_features, knn_keypoints, knn_predict
+from patient_jax.train.probe import crop_to_frame, input_features, knn_keypoints, knn_predict
 
 
 def _numpy_knn(bank, targets, queries, k):
@@ -76,7 +76,7 @@ def test_knn_errors_name_what_was_wrong():
 
 
 def test_flip_similarity_against_hand_values():
-    from patient_jax.evaluate.probe import flip_similarity
+    from patient_jax.train.probe import flip_similarity
 
     # centred on the mean of the first set (0, 0): the mirrored features are the same rows
     # (cos 1) or their negatives (cos -1); the two crops point opposite ways (other = -1)

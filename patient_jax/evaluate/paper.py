@@ -267,7 +267,7 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
              "Each block fine-tunes the depth detector on the same labelled training crops for the same steps, from a "
              "SimSiam backbone pretrained on that many unlabeled depth crops of patients (0: from scratch); danaLab "
              "test split, depth-frame px. `probe px`: the backbone's k-NN probe on the validation crops "
-             "(`evaluate.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
+             "(`train.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
              "256 x 256 input.", ""]
     for frac in sorted({r["label_fraction"] for r in rows}, reverse=True):
         block = [r for r in rows if r["label_fraction"] == frac]

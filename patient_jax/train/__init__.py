@@ -1,6 +1,7 @@
 """Training: the loop (`train.loop`), checkpoints, devices and processes
 (`train.distributed`), configs (`train.config`), losses, weights files, curves, the
-experiments' shared command line (`train.experiment`) and the four tasks (`train.tasks`).
+experiments' shared command line (`train.experiment`), the k-NN probe of a backbone
+(`train.probe`) and the tasks (`train.tasks`).
 It sits beside `infer` (it reads the run and bundle formats there); only `app` imports it."""
 
 from patient_jax.train.config import TrainConfig, apply_overrides, config_diff, config_to_dict

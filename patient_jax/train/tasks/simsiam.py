@@ -14,7 +14,7 @@ frames (a `DepthFolder` of 16-bit PNG mm or .npy, or an SLP-layout tree's frames
 SGD with lr = base_lr x B / 256, momentum 0.9, weight decay 1e-4 (not on biases and norms) and a
 cosine schedule. Logs the loss and `z_std`, the standard deviation of the l2-normalised
 projections (about 1/sqrt(d) when healthy, 0 when collapsed). With an SLP-layout `data_root`,
-every `eval_every` steps a k-NN probe (`evaluate.probe`) of the backbone's features on the
+every `eval_every` steps a k-NN probe (`train.probe`) of the backbone's features on the
 validation crops (bank: the labelled training crops of `data_root`) logs `knn_mpjpe_px` and
 `knn_pck03`; at the end `probe.json` sets it beside the raw input's and the random
 initialisation's, with how far each backbone's features ignore a left-right mirror
@@ -38,7 +38,7 @@ from patient_jax import models as M
 from patient_jax.data.augment import DepthAugConfig
 from patient_jax.data.inputs import check_depth_input, network_depth, network_height
 from patient_jax.data.pipeline import CropCache, DepthFrameSource, depth_crops, load_depth_frames
-from patient_jax.evaluate.probe import flip_similarity, grid_features, input_features, knn_keypoints, probe_summary
+from patient_jax.train.probe import flip_similarity, grid_features, input_features, knn_keypoints, probe_summary
 from patient_jax.train.config import TrainConfig
 from patient_jax.train.loop import Task
 from patient_jax.train.weights import save_variables
