@@ -497,12 +497,11 @@ def run_evaluation(runs, data, out, batch: int = 32, visible_only: bool = False,
     if "keypoints" in parts:
         res, keep = evaluate_keypoints(runs, data, out, batch, visible_only=visible_only)
     mesh, reg = {}, {}
-    if "keypoints" not in parts:
-        pass  # Table 2B and the regressor read the keypoints part's crops and outputs
-    elif (runs / "regressor" / "config.json").is_file():
+    has_regressor = (runs / "regressor" / "config.json").is_file()
+    if "keypoints" in parts and has_regressor:  # Table 2B and the regressor read the keypoints part's outputs
         mesh = evaluate_meshes(runs, data, keep, batch)
         reg = evaluate_regressor_alone(runs, data, keep, batch)
-    else:
+    elif "keypoints" in parts:
         print(f"evaluate: no regressor run at {runs / 'regressor'}: Table 2B skipped", file=sys.stderr)
     t3 = evaluate_table3(runs, data, out, batch) if "table3" in parts else {}
     if not t3 and "table3" in parts:
