@@ -104,6 +104,20 @@ def test_simsiam_crops_are_the_detectors_training_crops(slp_root, tmp_path):
         ss.ssl_crops(apply_overrides(cfg, ["crop_context=1.3"]), tmp_path / "cache", progress=False)
 
 
+def test_simsiam_views_take_the_configs_flip_and_crop_ranges():
+    """The views' augmentation is built from the config's fields (flip_prob 0: views that keep
+    left and right), and a probability outside [0, 1] is refused when the config is made."""
+    from patient_jax.train.config import apply_overrides
+
+    ss = script("pretrain_simsiam")
+    cfg = apply_overrides(ss.get_config("cpu"), ["flip_prob=0", "crop_scale_min=0.5", "scale_range=[0.97, 1.01]"])
+    aug = ss.view_augmentation(cfg)
+    assert (aug.flip_prob, aug.crop_scale, aug.scale_range, aug.out_size) == (0.0, (0.5, 1.0), (0.97, 1.01), (64, 64))
+    assert ss.view_augmentation(ss.get_config("cpu")).flip_prob == 0.5  # the recorded runs' views
+    with pytest.raises(ValueError, match=r"SimSiamConfig: the views' augmentation: .*flip_prob must be in \[0, 1\]"):
+        apply_overrides(cfg, ["flip_prob=1.5"])
+
+
 @pytest.fixture(scope="module")
 def keypoint_runs(slp_root, ssl_run, tmp_path_factory):
     """A depth detector started from the SimSiam backbone, and an RGB detector."""

@@ -10,7 +10,7 @@ the training split of `data_root` and of `unlabeled_root` (more renders; no labe
 the box), `num_frames` of them (a seeded subset; 0: all). `source="frames"`: whole depth
 frames (a `DepthFolder` of 16-bit PNG mm or .npy, or an SLP-layout tree's frames, resized to
 `frame_size`). Two views of each from `data.augment.augment_depth` (a random resized crop of
-`crop_scale_min`-1 of the area, flips, depth scale and offset, noise, blur, erasing, holes);
+`crop_scale_min`-1 of the area, mirrored with `flip_prob`, depth scale and offset, noise, blur, erasing, holes);
 SGD with lr = base_lr x B / 256, momentum 0.9, weight decay 1e-4 (not on biases and norms) and a
 cosine schedule. Logs the loss and `z_std`, the standard deviation of the l2-normalised
 projections (about 1/sqrt(d) when healthy, 0 when collapsed). With an SLP-layout `data_root`,
@@ -43,7 +43,7 @@ from patient_jax.train.config import TrainConfig
 from patient_jax.train.loop import Task
 from patient_jax.train.weights import save_variables
 
-__all__ = ["SimSiamConfig", "get_config", "build_task", "ssl_crops", "probe_sets", "DESCRIPTION"]
+__all__ = ["SimSiamConfig", "get_config", "build_task", "ssl_crops", "probe_sets", "view_augmentation", "DESCRIPTION"]
 
 DESCRIPTION = "pretrain_simsiam: SimSiam on unlabeled depth"
 
@@ -74,6 +74,9 @@ class SimSiamConfig(TrainConfig):
     # detector's own augmentation (depth_offset 0.03, depth_scale 0.05) plus a few cm
     scale_range: tuple = (0.98, 1.02)
     offset_range: tuple = (-0.05, 0.05)
+    # each view is mirrored with this probability, independently of the other: 0.5 teaches
+    # invariance to a left-right mirror, which a keypoint detector must not have (RESULTS.md)
+    flip_prob: float = 0.5
     probe_k: int = 10  # the k-NN probe's neighbours
     probe_grid: int = 4  # ... and its feature grid
 
@@ -91,6 +94,17 @@ class SimSiamConfig(TrainConfig):
             raise ValueError(f"SimSiamConfig: num_frames must be >= 0 and probe_k, probe_grid >= 1, got "
                              f"{self.num_frames}, {self.probe_k}, {self.probe_grid}")
         check_depth_input(self.depth_input, "SimSiamConfig")
+        try:
+            view_augmentation(self)
+        except ValueError as e:
+            raise ValueError(f"SimSiamConfig: the views' augmentation: {e}") from None
+
+
+def view_augmentation(cfg: SimSiamConfig) -> DepthAugConfig:
+    """The augmentation each of the two views draws independently (`data.augment.augment_depth`)."""
+    return DepthAugConfig(out_size=(cfg.input_size, cfg.input_size), crop_scale=(cfg.crop_scale_min, 1.0),
+                          flip_prob=cfg.flip_prob, scale_range=tuple(cfg.scale_range),
+                          offset_range=tuple(cfg.offset_range))
 
 
 def get_config(variant: str = "cpu") -> SimSiamConfig:
@@ -161,8 +175,7 @@ def probe_sets(cfg: SimSiamConfig, bank_cache: CropCache, cache_dir, progress: b
 
 
 def build_task(cfg: SimSiamConfig, workdir) -> Task:
-    aug = DepthAugConfig(out_size=(cfg.input_size, cfg.input_size), crop_scale=(cfg.crop_scale_min, 1.0),
-                         scale_range=tuple(cfg.scale_range), offset_range=tuple(cfg.offset_range))
+    aug = view_augmentation(cfg)
     cache_dir = Path(workdir) / "data_cache"
     probe = None
     if cfg.source == "crops":
