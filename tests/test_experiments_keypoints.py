@@ -268,10 +268,14 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     # the same detector as the depth branch of Table 1, on the same crops: the same error
     assert abs(row["mpjpe_px"]["all"] - px["D"]["mpjpe"]["all"]) < 1e-3
     assert set(row["mpjpe_px"]) == {"all", "uncover", "cover1", "cover2"} and 0 <= row["pck03"]["all"] <= 1
-    assert "| 6 |" in (out / "table3.md").read_text() and "PCK@0.3 (14 joints)" in (out / "table3.md").read_text()
+    assert "| 6 | mirrored 0.5, 50-100% crops |" in (out / "table3.md").read_text()
+    assert "PCK@0.3 (14 joints)" in (out / "table3.md").read_text()
     # the backbone's k-NN probe beside its row, from the SimSiam run's probe.json
     ssl = json.loads((Path(keypoint_runs["depth"]) / "config.json").read_text())["init"]
     probe = json.loads((Path(ssl) / "probe.json").read_text())
+    ssl_cfg = json.loads((Path(ssl) / "config.json").read_text())  # the smoke config's views
+    assert row["views"] == {"flip_prob": ssl_cfg["flip_prob"], "crop_scale_min": ssl_cfg["crop_scale_min"]} == {
+        "flip_prob": 0.5, "crop_scale_min": 0.5}
     assert row["probe_mpjpe_px"] == pytest.approx(probe["backbone"]["mpjpe_px"]["all"])
     assert row["probe_baselines"]["input"] == pytest.approx(probe["input"]["mpjpe_px"]["all"])
     # the learned score against the better branch, per cover, in Table 1's file

@@ -54,25 +54,29 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
             assert "crop_jitter" in sets, f"{s.name}: trained without the finder's crop jitter"
     assert rendered == {slp, unlabeled}
     # SimSiam on every amount for the same steps; the largest reads the unlabeled renders and is the depth backbone
-    ssl = {s.name: _sets(s) for s in steps if s.name.startswith("ssl_")}
+    big = f"ssl_{max(rp.SSL_CROPS)}"
+    keep = _sets(steps[names.index(f"{big}_keep")])
+    ssl = {s.name: _sets(s) for s in steps if s.name.startswith("ssl_") and not s.name.endswith("_keep")}
     assert [int(x["num_frames"]) for x in ssl.values()] == sorted(rp.SSL_CROPS) and len(rp.SSL_CROPS) >= 3
     assert len({x["steps"] for x in ssl.values()}) == 1 and int(rp.SSL_STEPS) >= 1000
-    big = f"ssl_{max(rp.SSL_CROPS)}"
     assert "unlabeled_root" in ssl[big] and sum("unlabeled_root" in x for x in ssl.values()) == 1
     assert _sets(steps[names.index("depth")])["init"].endswith(f"ssl/{big}")
+    # the views' ablation: the largest SimSiam run again, unmirrored views of at least half the crop
+    assert (keep.pop("flip_prob"), keep.pop("crop_scale_min")) == ("0", "0.5") and keep == ssl[big]
+    assert "flip_prob" not in ssl[big] and "crop_scale_min" not in ssl[big]  # the cpu config's 0.5 and 0.2
     # Table 3: per label fraction, every fine-tune on the same scarce labels and steps, one from scratch
     # and one from each SimSiam backbone; the fractions include 10% and 1%
     assert set(rp.SCARCE_FRACTIONS) == {0.1, 0.01}
     for frac in rp.SCARCE_FRACTIONS:
         scarce = [_sets(s) for s in steps if s.name.startswith(f"scarce_{rp._pct(frac)}_")]
-        assert len(scarce) == 1 + len(rp.SSL_CROPS)
+        assert len(scarce) == 2 + len(rp.SSL_CROPS)
         assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS))}
         assert sum("init" not in x for x in scarce) == 1
         # every fine-tune of a fraction the same batch: the cpu config's, or every labelled crop when fewer
         labelled = round(frac * 1440)
         assert {x.get("batch_size") for x in scarce} == {None if labelled >= rp.SCARCE_BATCH else str(labelled)}
         assert sorted(x["init"] for x in scarce if "init" in x) == sorted(
-            str(tmp_path / "runs" / "ssl" / n) for n in ssl)
+            str(tmp_path / "runs" / "ssl" / n) for n in (*ssl, f"{big}_keep"))
     # the regressor with and without input augmentation, otherwise the same run
     reg, noaug = (_sets(steps[names.index(n)]) for n in ("regressor", "regressor_noaug"))
     assert noaug.pop("augment") == "false" and "augment" not in reg

@@ -19,7 +19,9 @@ The steps of the paper plan (all on synthetic data, rendered here; `--plan shipp
    regressor (`shipped` config: 332,800 pairs) with the measured input noise and, for the
    ablation, on clean heatmaps (`regressor_noaug`);
 5. Table 3: the depth detector fine-tuned on each of `SCARCE_FRACTIONS` of the training
-   labels (the same `SCARCE_STEPS`) from scratch and from each SimSiam backbone;
+   labels (the same `SCARCE_STEPS`) from scratch and from each SimSiam backbone, then the
+   views' ablation: SimSiam on the largest amount with views that keep left and right
+   (`SSL_KEEP`), fine-tuned the same way;
 6. `evaluate.py` on the runs and the test splits, then `REPORT.md`: the machine, each step's
    command, commit and wall time, and the tables.
 
@@ -54,6 +56,11 @@ SSL_STEPS = 1500  # every SimSiam run the same steps: its loss falls from about 
 SCARCE_FRACTIONS = (0.1, 0.01)  # of the 1,440 training crops: 144 and 14 labelled crops
 SCARCE_STEPS = 500  # the same for every fine-tune
 SCARCE_BATCH = 32  # the cpu config's; a fraction with fewer labelled crops takes them all as its batch
+# Table 3's ablation of the views (RESULTS.md: the default views, mirrored with 0.5 and cut from
+# 20-100% of the crop, teach invariance to a mirror and to position, which a keypoint detector
+# must keep): SimSiam on the largest amount again with views that keep left and right and cover
+# at least half the crop (`ssl_<n>_keep`), fine-tuned like the others
+SSL_KEEP = ("flip_prob=0", "crop_scale_min=0.5")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -100,7 +107,7 @@ def _shipped_data_steps(out: Path, folder: str = "slp_shipped") -> list[Step]:
     return [
         *[Step(f"data_train_{lo}", (*cli, "--scenes", "random", "--subjects", f"{lo}-{min(lo + 9, last)}", "--frames",
                                     str(frames)),
-               f"randomised training subjects {lo}-{min(lo + 9, last)}: {30 * frames} frames", 4)
+               f"randomised training subjects {lo}-{min(lo + 9, last)}: {30 * frames} frames", 2)  # 0.6-1.0 min each in out/repro24
           for lo in range(first, last + 1, 10)],
         Step("data_val", (*cli, "--scenes", "random", "--subjects", "81-90", "--frames", "6"),
              "randomised validation split (every choice made in training): 180 frames", 3),
@@ -248,7 +255,7 @@ def _unlabeled_steps(out: Path) -> list[Step]:
     return [Step(f"unlabeled_{lo}", (*cli, "--scenes", "random", "--seed", str(UNLABELED_SEED), "--subjects",
                                      f"{lo}-{min(lo + 9, last)}", "--frames", str(frames)),
                  f"unlabeled randomised scenes, training subjects {lo}-{min(lo + 9, last)} (seed {UNLABELED_SEED}): "
-                 f"{30 * frames} frames", 4)
+                 f"{30 * frames} frames", 2)  # 0.9-1.6 min each in out/repro24
             for lo in range(first, last + 1, 10)]
 
 
@@ -258,8 +265,8 @@ def plan(out: Path) -> list[Step]:
     renders (`OUT/slp_unlabeled`), the finder's crop jitter, SimSiam on the detector's depth
     crops for each of `SSL_CROPS` (the largest is the depth detector's backbone), the two
     detectors, the fusion score, the full-epoch regressor with and without input
-    augmentation, Table 3's fine-tunes on each of `SCARCE_FRACTIONS` of the labels, and the
-    tables."""
+    augmentation, Table 3's fine-tunes on each of `SCARCE_FRACTIONS` of the labels with the
+    views' ablation (`SSL_KEEP`), and the tables."""
     slp, runs, _, train = _helpers(out)
     finder, errors = out / "finder", out / "detector_errors"
     jitter = f"crop_jitter={finder / 'finder_errors.json'}"
@@ -275,7 +282,7 @@ def plan(out: Path) -> list[Step]:
         extra = (f"unlabeled_root={unlabeled}",) if n > n_labelled else ()
         steps.append(Step(f"ssl_{n}", train("simsiam", f"ssl/ssl_{n}", f"num_frames={n}", f"steps={SSL_STEPS}", *extra),
                           f"SimSiam on {n} unlabeled depth crops of patients, {SSL_STEPS} steps, its k-NN probe on "
-                          "the validation crops", 25))
+                          "the validation crops", 30))
     backbone = runs / "ssl" / f"ssl_{max(SSL_CROPS)}"
     steps += [
         Step("depth", train("keypoints", "depth", "modality=depth", jitter, f"init={backbone}"),
@@ -293,18 +300,26 @@ def plan(out: Path) -> list[Step]:
                                       config="shipped"),
              "ablation: the same regressor on clean heatmaps (no input augmentation)", 115),
     ]
-    for frac in SCARCE_FRACTIONS:
+    def scarce(frac, name):  # name: an ssl/ run, or "" (from scratch)
         # a batch of at most the labelled crops (1%: 14 of the 1,440, every one a step)
         labelled = max(1, int(round(frac * n_labelled)))
         batch = (f"batch_size={labelled}",) if labelled < SCARCE_BATCH else ()
-        for n in (0, *SSL_CROPS):
-            init = (*batch,) if n == 0 else (*batch, f"init={runs / 'ssl' / f'ssl_{n}'}")
-            steps.append(Step(f"scarce_{_pct(frac)}_{n}",
-                              train("keypoints", f"table3/scarce_{_pct(frac)}_{n}", "modality=depth", jitter,
-                                    f"label_fraction={frac}", f"steps={SCARCE_STEPS}", "eval_every=250",
-                                    "checkpoint_every=250", *init),
-                              f"Table 3: depth detector on {_pct(frac)}% of the labels, "
-                              + ("from scratch" if n == 0 else f"from ssl_{n}"), 6))
+        init = (*batch, f"init={runs / 'ssl' / name}") if name else batch
+        tag = name.removeprefix("ssl_") if name else "0"
+        return Step(f"scarce_{_pct(frac)}_{tag}",
+                    train("keypoints", f"table3/scarce_{_pct(frac)}_{tag}", "modality=depth", jitter,
+                          f"label_fraction={frac}", f"steps={SCARCE_STEPS}", "eval_every=250", "checkpoint_every=250",
+                          *init),
+                    f"Table 3: depth detector on {_pct(frac)}% of the labels, " + (f"from {name}" if name else
+                                                                                 "from scratch"), 6)
+
+    steps += [scarce(frac, f"ssl_{n}" if n else "") for frac in SCARCE_FRACTIONS for n in (0, *SSL_CROPS)]
+    keep = f"ssl_{max(SSL_CROPS)}_keep"
+    steps.append(Step(keep, train("simsiam", f"ssl/{keep}", f"num_frames={max(SSL_CROPS)}", f"steps={SSL_STEPS}",
+                                  f"unlabeled_root={unlabeled}", *SSL_KEEP),
+                      f"Table 3's ablation: SimSiam on {max(SSL_CROPS)} crops with views that keep left and right "
+                      "(not mirrored, 50-100% of the crop), its k-NN probe", 30))
+    steps += [scarce(frac, keep) for frac in SCARCE_FRACTIONS]
     steps.append(Step("evaluate", ("-m", "patient_jax.evaluate.paper", "--runs", str(runs), "--data", slp, "--out",
                                    str(out / "eval")),
                       "evaluate.py: every table and picture", 6))
@@ -423,9 +438,10 @@ def main(argv=None) -> int:
         print("reproduce: --force needs --only (it redoes the named steps)", file=sys.stderr)
         return 2
     if a.list:
+        width = max(len(n) for n in names)
         for s in steps:
             state = "done" if _marker(out, s).is_file() else "to do"
-            print(f"{s.name:18s} {state:6s} ~{s.minutes:4.0f} min  {s.what}")
+            print(f"{s.name:{width}s} {state:6s} ~{s.minutes:4.0f} min  {s.what}")
         print(f"expected in all: ~{sum(s.minutes for s in steps):.0f} min")
         return 0
     todo = [s for s in steps if (a.only is None or s.name in a.only)

@@ -205,12 +205,13 @@ def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32
 
 
 def _ssl_run(init: str) -> dict:
-    """What a fine-tune's `init` SimSiam run pretrained on: `{"unlabeled": n, "probe": probe.json
-    or None}` (n = 0: from scratch). n counts the depth crops (`source="crops"`: the training
-    split of `data_root` and `unlabeled_root`, or its `num_frames` subset) or the whole frames
-    (`source="frames"`) it read."""
+    """What a fine-tune's `init` SimSiam run pretrained on: `{"unlabeled": n, "views": {flip_prob,
+    crop_scale_min} or None, "probe": probe.json or None}` (n = 0: from scratch). n counts the
+    depth crops (`source="crops"`: the training split of `data_root` and `unlabeled_root`, or its
+    `num_frames` subset) or the whole frames (`source="frames"`) it read. A run recorded before
+    `flip_prob` was a field mirrored its views with 0.5."""
     if not init:
-        return {"unlabeled": 0, "probe": None}
+        return {"unlabeled": 0, "views": None, "probe": None}
     cfg_path = Path(init) / "config.json"
     if not cfg_path.is_file():
         raise FileNotFoundError(f"Table 3: the SimSiam run {init} behind a fine-tune has no config.json")
@@ -223,6 +224,7 @@ def _ssl_run(init: str) -> dict:
         n = len(SLPDataset(rc["data_root"], split="train", modalities=("depth",)))  # load_depth_frames' frames
     probe = Path(init) / "probe.json"
     return {"unlabeled": min(n, int(rc["num_frames"])) if rc.get("num_frames") else n,
+            "views": {"flip_prob": float(rc.get("flip_prob", 0.5)), "crop_scale_min": float(rc["crop_scale_min"])},
             "probe": json.loads(probe.read_text()) if probe.is_file() else None}
 
 
@@ -249,13 +251,15 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
         t = keypoint_table({"D": err}, {"D": hits}, a["cover"])["D"]
         ssl = _ssl_run(rc.get("init", ""))
         probe = ssl["probe"]
-        rows.append({"run": d.name, "unlabeled_frames": ssl["unlabeled"], "label_fraction": rc["label_fraction"],
+        rows.append({"run": d.name, "unlabeled_frames": ssl["unlabeled"], "views": ssl["views"],
+                     "label_fraction": rc["label_fraction"],
                      "labelled_crops": max(1, int(round(rc["label_fraction"] * n_train))),
                      "steps": rc["steps"], "mpjpe_px": t["mpjpe"], "pck03": t["pck"],
                      "probe_mpjpe_px": None if probe is None else probe["backbone"]["mpjpe_px"]["all"],
                      "probe_baselines": None if probe is None else {
                          k: probe[k]["mpjpe_px"]["all"] for k in ("random_init", "input")}})
-    rows.sort(key=lambda r: (-r["label_fraction"], r["unlabeled_frames"]))
+    rows.sort(key=lambda r: (-r["label_fraction"], r["unlabeled_frames"],
+                             -(r["views"] or {}).get("flip_prob", 1.0), r["run"]))
     return {"rows": rows} if rows else {}
 
 
@@ -266,18 +270,22 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
     lines = [f"# Table 3: SimSiam pretraining data against the depth detector's 2D MPJPE ({tag})", "",
              "Each block fine-tunes the depth detector on the same labelled training crops for the same steps, from a "
              "SimSiam backbone pretrained on that many unlabeled depth crops of patients (0: from scratch); danaLab "
-             "test split, depth-frame px. `probe px`: the backbone's k-NN probe on the validation crops "
+             "test split, depth-frame px. `views`: how each SimSiam view was cut, the probability it was mirrored "
+             "and the range of the crop's area. `probe px`: the backbone's k-NN probe on the validation crops "
              "(`train.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
              "256 x 256 input.", ""]
     for frac in sorted({r["label_fraction"] for r in rows}, reverse=True):
         block = [r for r in rows if r["label_fraction"] == frac]
         base = next((r["probe_baselines"] for r in block if r["probe_baselines"]), None)
         lines += [f"## {100 * frac:g}% of the labels: {block[0]['labelled_crops']} crops, {block[0]['steps']} steps", "",
-                  "| unlabeled crops | all px | " + " | ".join(f"{c} px" for c in covers) + " | PCK@0.3 (14 joints) | probe px |",
-                  "|---" * (4 + len(covers)) + "|"]
+                  "| unlabeled crops | views | all px | " + " | ".join(f"{c} px" for c in covers)
+                  + " | PCK@0.3 (14 joints) | probe px |",
+                  "|---" * (5 + len(covers)) + "|"]
         for r in block:
             probe = "" if r["probe_mpjpe_px"] is None else f"{r['probe_mpjpe_px']:.2f}"
-            lines.append(f"| {r['unlabeled_frames']} | {r['mpjpe_px']['all']:.2f} | "
+            v = r["views"]
+            views = "" if v is None else f"mirrored {v['flip_prob']:g}, {100 * v['crop_scale_min']:g}-100% crops"
+            lines.append(f"| {r['unlabeled_frames']} | {views} | {r['mpjpe_px']['all']:.2f} | "
                          + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers)
                          + f" | {100 * r['pck03']['all']:.1f} | {probe} |")
         if base:
