@@ -3,6 +3,7 @@ falls over 80 steps), every term of its loss against a numpy SMPL, and the exper
 scripts' errors."""
 
 import dataclasses
+import shutil
 
 import numpy as np
 import pytest
@@ -73,6 +74,13 @@ def test_train_regressor_smoke(small_body, tmp_path):
                                      "danaLab test, true keypoints", "danaLab test, RGBD"}
     # the test crops' rows are Table 2B's, computed again
     assert reg["regressor"]["danaLab test, RGBD"] == mesh["danaLab"]["RGBD"]
+    # every lab with 3D labels gets its rows (here simLab: the same subjects' files again)
+    shutil.copytree(data / "danaLab", data / "simLab")
+    both = ev.evaluate_regressor_alone(runs, data, {**keep, "simLab": keep["danaLab"]}, batch=4)["regressor"]
+    assert list(both)[2:] == ["danaLab test, true keypoints", "danaLab test, RGBD", "simLab test, true keypoints",
+                              "simLab test, RGBD"]
+    assert both["simLab test, RGBD"] == both["danaLab test, RGBD"] == mesh["danaLab"]["RGBD"]
+    shutil.rmtree(data / "simLab")
     # the clean held-out row is the run's own last evaluation (the same pairs, the last checkpoint)
     last = rows(wd)[-1]
     for m in ("mpjpe_mm", "pa_mpjpe_mm", "pve_t_sc_mm"):

@@ -21,7 +21,7 @@ Written to --out:
   labels): 3D MPJPE, PA-MPJPE and PVE-T-SC of the regressor's mesh fed heatmaps drawn from
   the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover;
 - `regressor.md/json` (with `regressor/`, and `regressor_noaug/` when present): the
-  regressor alone on its held-out pairs (clean and augmented heatmaps) and on the danaLab
+  regressor alone on its held-out pairs (clean and augmented heatmaps) and on each lab's
   test crops from the true and the RGBD keypoints;
 - `table3.md/json` (with `table3/scarce_<n>/` runs, as reproduce.py makes them): the depth
   detector fine-tuned on the same scarce labels from SimSiam on n unlabeled frames;
@@ -182,8 +182,8 @@ REGRESSOR_RUNS = {"regressor": "trained with the pairs' input augmentation",
 def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32) -> dict:
     """The regressor alone, for each of `regressor/` and `regressor_noaug/` present: on its
     held-out synthetic pairs (`eval_pairs` of `eval_seed`) with clean heatmaps (the upper
-    bound) and with the training augmentation's heatmaps, and on the danaLab test crops
-    from the true and the RGBD keypoints. `{run: {input: {metric: mm}}}`."""
+    bound) and with the training augmentation's heatmaps, and on each lab's test crops in
+    `keep` (those with 3D labels) from the true and the RGBD keypoints. `{run: {input: {metric: mm}}}`."""
     out = {}
     for run in REGRESSOR_RUNS:
         if not (runs / run / "config.json").is_file():
@@ -196,10 +196,10 @@ def evaluate_regressor_alone(runs: Path, data: Path, keep: dict, batch: int = 32
                          ("held-out pairs, augmented heatmaps", np.asarray(pairs["heatmaps"]))):
             per, _ = regressor_errors(predict, body, hm, tgt_kp, tgt_b, batch)
             row[name] = _per_cover(per, None)
-        if "danaLab" in keep:
-            mesh = evaluate_meshes(runs, data, {"danaLab": keep["danaLab"]}, batch, run, ("true keypoints", "RGBD"))
-            for m, r in mesh.get("danaLab", {}).items():
-                row[f"danaLab test, {m}"] = r
+        for lab in keep:  # each lab's test crops with 3D labels (synth.npz)
+            mesh = evaluate_meshes(runs, data, {lab: keep[lab]}, batch, run, ("true keypoints", "RGBD"))
+            for m, r in mesh.get(lab, {}).items():
+                row[f"{lab} test, {m}"] = r
         out[run] = row
     return out
 
@@ -300,8 +300,8 @@ def write_regressor_table(reg: dict, out: Path, data: Path) -> None:
     lines = [f"# The mesh regressor alone, mm ({tag})", "",
              "MPJPE (hips' midpoint aligned), PA-MPJPE over the 14 keypoints, PVE-T-SC. Held-out pairs: the "
              "run's own `eval_pairs` of `eval_seed`, their heatmaps clean (the upper bound) or drawn with the "
-             "training augmentation (jitter, dropout, swaps, outliers, amplitude and width). danaLab test: the "
-             "crops' heatmaps drawn from the true and the RGBD keypoints. The last column is the PVE-T-SC of "
+             "training augmentation (jitter, dropout, swaps, outliers, amplitude and width). danaLab and simLab test: "
+             "the crops' heatmaps drawn from the true and the RGBD keypoints. The last column is the PVE-T-SC of "
              "the mean shape (betas = 0), what no shape estimate scores. The paper: PA-MPJPE 77.3 and "
              "PVE-T-SC 13.3 on SLP from RGBD.", ""]
     for run, rows in reg.items():
