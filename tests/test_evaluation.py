@@ -159,3 +159,33 @@ def test_score_by_cover_counts_where_the_learned_score_picks_the_better_branch()
     assert got["all"] == {"crops": 4, "rgb_better": 0.5, "mean_score": pytest.approx(0.45), "picks_better": 0.5}
     assert got["uncover"] == {"crops": 2, "rgb_better": 0.5, "mean_score": pytest.approx(0.75), "picks_better": 0.5}
     assert got["cover1"]["picks_better"] == 0.5 and got["cover1"]["rgb_better"] == 0.5
+
+
+def test_crop_heatmaps_against_numpy_gaussians_with_amplitudes():
+    """Table 2B's regressor input: the pairs' crop around the keypoints (padding x the longest
+    side, centred), Gaussians of the pairs' width there scaled by each keypoint's amplitude,
+    against a numpy drawing; bad amplitudes are refused."""
+    from data_synth.pairs import PairConfig
+    from patient_jax.evaluate.meshes import crop_heatmaps
+
+    rs = np.random.default_rng(3)
+    cfg = PairConfig(heatmap_size=32)
+    kp = rs.uniform(50, 250, (3, 14, 2)).astype(np.float32)
+    amp = rs.uniform(0.2, 1.0, (3, 14)).astype(np.float32)
+    hm, box = crop_heatmaps(kp, cfg, amplitude=amp)
+    g = np.arange(32.0)
+    for n in range(3):
+        lo, hi = kp[n].min(0), kp[n].max(0)
+        side = cfg.crop_padding * (hi - lo).max()
+        x0 = (lo + hi) / 2 - side / 2
+        np.testing.assert_allclose(box[n], [*x0, side], rtol=1e-5)
+        c = (kp[n] - x0) * 32 / side - 0.5
+        want = np.exp(-0.5 * ((g[None, :, None] - c[:, 0]) ** 2 + (g[:, None, None] - c[:, 1]) ** 2) / cfg.sigma ** 2)
+        np.testing.assert_allclose(hm[n], want * amp[n], atol=1e-5)
+    plain, _ = crop_heatmaps(kp, cfg)
+    np.testing.assert_allclose(plain.max((1, 2)), 1.0, atol=0.05)  # amplitude 1 without them
+    with pytest.raises(ValueError, match=r"amplitude \[N, K\] = \(3, 14\), got \(3, 13\)"):
+        crop_heatmaps(kp, cfg, amplitude=amp[:, :13])
+    for bad in (0.0, 1.5, np.nan):
+        with pytest.raises(ValueError, match=r"amplitudes must be in \(0, 1\]"):
+            crop_heatmaps(kp, cfg, amplitude=np.full((3, 14), bad))

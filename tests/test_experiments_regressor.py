@@ -3,12 +3,15 @@ falls over 80 steps), every term of its loss against a numpy SMPL, and the exper
 scripts' errors."""
 
 import dataclasses
+import json
 import shutil
 
 import numpy as np
 import pytest
 
 import smpl
+from patient_jax.evaluate import meshes as evm
+from patient_jax.infer.runs import load_regressor
 
 from experiment_checks import LONG, LONG_STEPS, check_run, falls, rows, script
 
@@ -50,7 +53,9 @@ def test_train_regressor_smoke(small_body, tmp_path):
          "box": np.tile([[60.0, 100.0, 300.0]], (n, 1)), "rgb": rs.integers(0, 255, (n, 32, 32, 3), np.uint8),
          "depth": rs.uniform(1.8, 2.2, (n, 32, 32, 1)).astype(np.float32)}
     keep = {"danaLab": {"arrays": a, "xy": {m: a["joints_frame"] + rs.normal(0, 5, (n, 14, 2))
-                                            for m in ("RGB", "D", "RGBD")}}}
+                                            for m in ("RGB", "D", "RGBD")},
+                        "confidence": {m: rs.uniform(0.05, 0.6, (n, 14)).astype(np.float32)
+                                       for m in ("RGB", "D", "RGBD")}}}
     mesh = ev.evaluate_meshes(runs, data, keep, batch=4)
     assert set(mesh["danaLab"]) == set(ev.MESH_INPUTS)
     for row in mesh["danaLab"].values():
@@ -60,6 +65,36 @@ def test_train_regressor_smoke(small_body, tmp_path):
             assert v["all"] > 0
     ev.write_table2b(mesh, tmp_path, data)
     assert "| true keypoints |" in (tmp_path / "table2b.md").read_text()
+    # a run trained on measured noise (conf_ref 0.4) is fed what predict draws: each Gaussian at
+    # clip(confidence / 0.4, MIN_AMPLITUDE, 1), drawn here by numpy; the clean run's are 1
+    from data_synth.pairs import MIN_AMPLITUDE
+
+    amp_run = runs / "regressor_amp"
+    shutil.copytree(wd, amp_run)
+    np.savez(tmp_path / "errors.npz", error=np.zeros((4, 14, 2), np.float32),
+             confidence=np.full((4, 14), 0.4, np.float32), conf_ref=np.float32(0.4))
+    rc = json.loads((amp_run / "config.json").read_text())
+    (amp_run / "config.json").write_text(json.dumps({**rc, "noise_from": str(tmp_path / "errors.npz")}))
+    rc, body_r, pcfg, predict = load_regressor(amp_run)
+    truth = evm.test_truth(data, "danaLab", a, body_r.num_betas)
+    g = np.arange(pcfg.heatmap_size, dtype=np.float64)
+    for method, ref in (("RGBD", 0.4), ("RGBD", 0.0)):
+        kp = keep["danaLab"]["xy"][method]
+        lo, hi = kp.min(1), kp.max(1)
+        side = pcfg.crop_padding * (hi - lo).max(-1)
+        c = (kp - ((lo + hi) / 2 - side[:, None] / 2)[:, None]) * (pcfg.heatmap_size / side)[:, None, None] - 0.5
+        amp = np.clip(keep["danaLab"]["confidence"][method] / ref, MIN_AMPLITUDE, 1) if ref else np.ones((n, 14))
+        inside = np.all((c >= -0.5) & (c < pcfg.heatmap_size - 0.5), -1)
+        hm = np.exp(-0.5 * ((g[None, None, :, None] - c[:, None, None, :, 0]) ** 2
+                            + (g[None, :, None, None] - c[:, None, None, :, 1]) ** 2) / pcfg.sigma ** 2)
+        hm = (hm * (amp * inside)[:, None, None, :]).astype(np.float32)
+        want, _ = ev.regressor_errors(predict, body_r, hm, truth["keypoints3d"], truth["betas"], batch=4)
+        got = ev.evaluate_meshes(runs, data, keep, 4, "regressor_amp" if ref else "regressor", ("RGBD",))
+        for metric in ("mpjpe_mm", "pa_mpjpe_mm"):
+            assert abs(got["danaLab"]["RGBD"][metric]["all"] - want[metric].mean()) < 1e-3 * want[metric].mean()
+    assert ev.evaluate_meshes(runs, data, keep, 4, "regressor_amp", ("RGBD",)) != \
+        ev.evaluate_meshes(runs, data, keep, 4, "regressor", ("RGBD",))  # the same weights: only the amplitudes differ
+    shutil.rmtree(amp_run)
     # the mesh picture: a row per cover (RGB, the true mesh, the predicted one), meshes drawn
     import cv2
 

@@ -113,6 +113,28 @@ def test_decoding_batched_border_and_errors():
         M.decode_heatmaps(jnp.zeros((16, 16)))
 
 
+def test_peak_mass_against_a_numpy_window_sum(rng):
+    """predict's keypoint confidence: the largest 3 x 3 window's share of each map's mass,
+    against explicit loops (windows cut at the border); an empty map scores 0."""
+    hm = rng.uniform(0, 1, (2, 3, 9, 7, 4)).astype(np.float32) ** 4
+    hm[0, 1, :, :, 2] = 0.0
+    hm[1, 2, 0, 0, 3] = 50.0  # a corner peak: its window holds 4 px
+    got = np.asarray(M.peak_mass(jnp.asarray(hm)))
+    want = np.zeros((2, 3, 4))
+    for idx in np.ndindex(2, 3, 4):
+        m = hm[idx[0], idx[1], :, :, idx[2]].astype(np.float64)
+        tot = m.sum()
+        if tot == 0:
+            continue
+        best = max(m[max(i - 1, 0):i + 2, max(j - 1, 0):j + 2].sum() for i in range(9) for j in range(7))
+        want[idx] = best / tot
+    assert got.shape == (2, 3, 4)
+    np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-7)
+    assert want[0, 1, 2] == 0 and want[1, 2, 3] > 0.5
+    with pytest.raises(ValueError, match=r"peak_mass: expected heatmaps \[\.\.\., H, W, K\]"):
+        M.peak_mass(jnp.zeros((16, 16)))
+
+
 def test_heatmap_to_image_inverts_the_dataset_crop():
     # patient_jax.datasets.crop_example: crop px = (x - x0) * s - 0.5, s = size / side
     x0, y0, side, size, hm = 40.0, 25.0, 200.0, 256, 64

@@ -84,15 +84,23 @@ def mesh_errors(keypoints3d, betas, truth: dict, body: smpl.BodyModel, joints3d=
     return out
 
 
-def crop_heatmaps(keypoints: np.ndarray, cfg, visible: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def crop_heatmaps(keypoints: np.ndarray, cfg, visible: np.ndarray | None = None,
+                  amplitude: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The mesh regressor's input from image keypoints `[N, K, 2]` (px): the pairs' square crop
     around them (`cfg.crop_padding` x the longest side of their box, centred, no jitter) and
-    clean heatmaps of width `cfg.sigma` there (`data_synth.clean_heatmaps`), as the
-    regressor's held-out pairs are drawn. `cfg` is a `data_synth.PairConfig`. Returns
-    `heatmaps [N, h, h, K]` and `box [N, 3]` (x0, y0, side)."""
+    heatmaps of width `cfg.sigma` there (`data_synth.clean_heatmaps`), as the regressor's
+    held-out pairs are drawn; each Gaussian's peak is `amplitude [N, K]` (in (0, 1]; what
+    `predict` draws from the detectors' confidence, `data_synth.confidence_amplitude`), else 1.
+    `cfg` is a `data_synth.PairConfig`. Returns `heatmaps [N, h, h, K]` and `box [N, 3]` (x0, y0, side)."""
     kp = np.asarray(keypoints, np.float32)
     if kp.ndim != 3 or kp.shape[-1] != 2:
         raise ValueError(f"crop_heatmaps: expected keypoints [N, K, 2], got {kp.shape}")
+    if amplitude is not None:
+        amplitude = np.asarray(amplitude, np.float32)
+        if amplitude.shape != kp.shape[:2]:
+            raise ValueError(f"crop_heatmaps: expected amplitude [N, K] = {kp.shape[:2]}, got {amplitude.shape}")
+        if not np.all((amplitude > 0) & (amplitude <= 1)):
+            raise ValueError("crop_heatmaps: amplitudes must be in (0, 1] (NaN included in what is refused)")
     lo, hi = kp.min(1), kp.max(1)
     side = cfg.crop_padding * np.max(hi - lo, -1)
     x0 = (lo + hi) / 2 - side[:, None] / 2
@@ -102,4 +110,6 @@ def crop_heatmaps(keypoints: np.ndarray, cfg, visible: np.ndarray | None = None)
     if visible is not None:
         vis = vis * np.asarray(visible, np.float32)
     hm = np.asarray(clean_heatmaps({"keypoints2d": kp2d, "visible": vis}, cfg))
+    if amplitude is not None:  # draw_heatmaps scales each Gaussian by its amplitude
+        hm = hm * amplitude[:, None, None, :]
     return hm, np.concatenate([x0, side[:, None]], -1)

@@ -19,7 +19,9 @@ Written to --out:
   and their mean, for RGB, D and RGBD;
 - `table2b.md/json` (with a `regressor/` run, train_regressor.py, on data with `synth.npz`
   labels): 3D MPJPE, PA-MPJPE and PVE-T-SC of the regressor's mesh fed heatmaps drawn from
-  the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover;
+  the true keypoints (its upper bound) and from RGB, D and RGBD keypoints, per cover; a
+  method's Gaussians have the amplitudes `predict` would draw from its heatmaps' confidence
+  (`models.peak_mass`) for that regressor (`conf_ref`; 1 for one trained on clean heatmaps);
 - `regressor.md/json` (with `regressor/`, and `regressor_noaug/` when present): the
   regressor alone on its held-out pairs (clean and augmented heatmaps) and on each lab's
   test crops from the true and the RGBD keypoints;
@@ -44,6 +46,7 @@ import matplotlib
 import numpy as np
 
 import smpl
+from data_synth.pairs import confidence_amplitude
 from data_synth.slp_layout import COVERS, KEYPOINT_NAMES
 from patient_jax.data.pipeline import CropCache, eval_inputs, held_out_pairs
 from patient_jax.data.readers import SLPDataset
@@ -52,9 +55,9 @@ from patient_jax.evaluate.meshes import crop_heatmaps, mesh_errors, test_truth
 from patient_jax.evaluate.report import save_table
 from patient_jax.geometry.camera import crop_K, to_crop
 from patient_jax.infer.batching import batched_apply
-from patient_jax.infer.runs import load_fusion_run, load_keypoint_run, load_regressor
+from patient_jax.infer.runs import load_fusion_run, load_keypoint_run, load_regressor, regressor_conf_ref
 from patient_jax.metrics import LIMB_JOINTS, pck, per_cover
-from patient_jax.models.decoding import decode_keypoints
+from patient_jax.models.decoding import decode_keypoints, peak_mass
 from patient_jax.viz import depth_image, draw_keypoints, label, render_mesh_camera
 from patient_jax.xla import jit
 
@@ -85,11 +88,13 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
         s_learned = batched_apply(apply_f, {"fr": r["f"], "fd": d["f"], "hr": r["hm"], "hd": d["hm"]}, batch)
         gt = a["joints_frame"]
         xy = {"RGB": decode_keypoints(r["hm"], a["box"]), "D": decode_keypoints(d["hm"], a["box"])}
+        conf = {"RGB": _peak_mass(r["hm"], batch), "D": _peak_mass(d["hm"], batch)}  # predict's confidence
         err = {m: np.linalg.norm(xy[m] - gt, axis=-1) for m in xy}
         scores = {"RGBD": s_learned, "RGBD mean (s = 0.5)": np.full(len(gt), 0.5, np.float32),
                   "RGBD oracle": oracle_scores(err["RGB"], err["D"])}
         for m, s in scores.items():
-            xy[m] = decode_keypoints(fuse(r["hm"], d["hm"], s), a["box"])
+            fused = fuse(r["hm"], d["hm"], s)
+            xy[m], conf[m] = decode_keypoints(fused, a["box"]), _peak_mass(fused, batch)
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
@@ -97,7 +102,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
         if visible_only:  # the tables over the joints the label flags visible (NaN elsewhere)
             hide = lambda d: {m: np.where(a["visible"] > 0, v, np.nan) for m, v in d.items()}  # noqa: E731
             tab, hits, cm = hide(tab), hide(hits), hide(cm)
-        keep[lab] = {"xy": xy, "arrays": a, "score": np.asarray(s_learned), "err": err}
+        keep[lab] = {"xy": xy, "confidence": conf, "arrays": a, "score": np.asarray(s_learned), "err": err}
         results[lab] = {"examples": int(len(gt)), "joints": "visible only" if visible_only else "all 14",
                         "px": keypoint_table(tab, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
@@ -107,6 +112,11 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
     if not results:
         raise FileNotFoundError(f"no danaLab/ or simLab/ test data under {data}")
     return results, keep
+
+
+def _peak_mass(heatmaps: np.ndarray, batch: int) -> np.ndarray:
+    """`models.peak_mass` over `heatmaps [N, h, h, K]` in chunks: `[N, K]`."""
+    return np.concatenate([np.asarray(peak_mass(heatmaps[i:i + batch])) for i in range(0, len(heatmaps), batch)])
 
 
 def score_by_cover(score: np.ndarray, err_rgb: np.ndarray, err_depth: np.ndarray, cover: np.ndarray) -> dict:
@@ -152,10 +162,14 @@ def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32, run: st
     """Table 2B: the regressor fed heatmaps drawn from each method's keypoints (and from the
     true ones, its upper bound) on each lab's test crops; 3D MPJPE (hips' midpoint aligned)
     and PA-MPJPE over the 14 keypoints and PVE-T-SC, mm, against `synth.npz`'s bodies (in
-    the depth camera's frame). Labs without synth.npz (real SLP) are skipped: no 3D labels.
+    the depth camera's frame). A method's Gaussians have the amplitudes `predict` gives them
+    (`keep[lab]["confidence"][method]`, the fused heatmaps' `peak_mass`, through the run's
+    `conf_ref`: 1 for a run trained without measured noise); the true keypoints' are 1.
+    Labs without synth.npz (real SLP) are skipped: no 3D labels.
     Returns `{lab: {input: {metric: {cover: mm}}}}`; the RGBD outputs are kept in
     `keep[lab]["mesh"]` (for the pictures)."""
     rc, body, pcfg, predict = load_regressor(runs / run)
+    conf_ref = regressor_conf_ref(rc)
     results = {}
     for lab, k in keep.items():
         a = k["arrays"]
@@ -165,7 +179,8 @@ def evaluate_meshes(runs: Path, data: Path, keep: dict, batch: int = 32, run: st
         src = {"true keypoints": a["joints_frame"], **{m: k["xy"][m] for m in ("RGB", "D", "RGBD")}}
         res = {}
         for m in inputs:
-            hm, box = crop_heatmaps(src[m], pcfg)
+            amp = None if m == "true keypoints" else np.asarray(confidence_amplitude(k["confidence"][m], conf_ref))
+            hm, box = crop_heatmaps(src[m], pcfg, amplitude=amp)
             per, p = regressor_errors(predict, body, hm, truth["keypoints3d"], truth["betas"], batch)
             res[m] = _per_cover(per, a["cover"])
             if m == "RGBD":

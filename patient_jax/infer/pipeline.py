@@ -136,10 +136,7 @@ def _detect(params: PredictParams, nets, rgb01, depth, table, box):
         xy, _ = M.decode_heatmaps(hm[0], "dark")
         return M.heatmap_to_image(xy, box, h)
 
-    # confidence: the heatmap's share of its mass in the 3 x 3 px around its peak
-    p = fused[0] / jnp.maximum(jnp.sum(fused[0], axis=(0, 1), keepdims=True), 1e-9)
-    win = jax.lax.reduce_window(p, 0.0, jax.lax.add, (3, 3, 1), (1, 1, 1), "SAME")
-    conf = jnp.max(win, axis=(0, 1))
+    conf = M.peak_mass(fused[0])  # the heatmap's share of its mass in the 3 x 3 px around its peak
     return {"keypoints": decode(fused), "rgb": decode(hm_r), "depth": decode(hm_d), "score": aux_f["score"][0],
             "confidence": conf}
 

@@ -30,7 +30,7 @@ from patient_jax.infer.bundles import bundle_meta, load_bundle, load_pretrained,
 from patient_jax.infer.types import PredictConfig, PredictParams
 from patient_jax.xla import jit
 
-__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "detector_runs", "bundle_runs", "rebundle", "SETTINGS",
+__all__ = ["load_checkpoint", "read_run", "load_keypoint_run", "load_fusion_run", "load_regressor", "regressor_conf_ref", "detector_runs", "bundle_runs", "rebundle", "SETTINGS",
            "bundle_folder", "warn"]
 
 
@@ -119,14 +119,22 @@ def load_regressor(run_dir: Path):
     return rc, body, pair_config(int(rc.get("heatmap_size", 64)), clean=True), predict
 
 
+def regressor_conf_ref(rc: dict) -> float:
+    """The confidence a regressor run's pairs mapped to a full-strength Gaussian (`conf_ref` of
+    its `noise_from` file, `data_synth.confidence_amplitude`); 0 (amplitude 1) for a run
+    trained without measured noise or without augmentation. `rc`: the run's config.json."""
+    if rc.get("noise_from") and rc.get("augment", True):
+        return float(read_residuals(rc["noise_from"])["conf_ref"])
+    return 0.0
+
+
 def _regressor_fields(rc_g: dict, given: bool = True) -> dict:
     """The `PredictConfig` fields that a regressor run's config `rc_g` decides."""
     h = int(rc_g.get("heatmap_size", 64))
     return dict(regressor_arch=rc_g.get("arch", "resnet18" if given else PredictConfig.regressor_arch),
                 regressor_heatmap_size=h,
                 regressor_sigma=pair_config(h).sigma,  # the width the regressor trained on
-                regressor_conf_ref=read_residuals(rc_g["noise_from"])["conf_ref"]
-                if rc_g.get("noise_from") and rc_g.get("augment", True) else 0.0,
+                regressor_conf_ref=regressor_conf_ref(rc_g),
                 body_model=rc_g.get("body_model", "open"))
 
 

@@ -8,7 +8,7 @@ parameters stay float32. Jit them with `patient_jax.xla.jit` for the CPU
 compiler settings the benchmarks use.
 """
 
-from patient_jax.models.decoding import decode_heatmaps, decode_keypoints, decode_to_frame, gaussian_blur, heatmap_to_image
+from patient_jax.models.decoding import decode_heatmaps, decode_keypoints, decode_to_frame, gaussian_blur, heatmap_to_image, peak_mass
 from patient_jax.models.facing import FacingNet, FacingNetSmall, FacingNetTiny, facing_loss
 from patient_jax.models.fusion import (Attention, AttentiveFusion, AttentiveFusionTiny, RGBDKeypointNet,
                                        fusion_labels, fusion_loss)
@@ -28,6 +28,6 @@ __all__ = [
     "MeshRegressorSmall", "MeshRegressorTiny", "PoseResNet", "REGRESSOR_ARCHS", "regressor",
     "RGBDKeypointNet", "NUM_SURFACES", "SurfaceNet", "SurfaceNetSmall", "SurfaceNetTiny", "surface_loss", "ResNet", "ResNet18", "ResNet34", "ResNet50", "ResNetTiny", "SimSiam", "TransferReport",
     "augment_depth", "augment_depth_batch", "conv2d", "decode_heatmaps", "decode_keypoints", "decode_to_frame", "default_init_pose", "flatten_variables",
-    "fusion_labels", "fusion_loss", "gaussian_blur", "heatmap_to_image", "simsiam_loss", "transfer_params",
+    "fusion_labels", "fusion_loss", "gaussian_blur", "heatmap_to_image", "peak_mass", "simsiam_loss", "transfer_params",
     "weak_perspective_to_translation",
 ]

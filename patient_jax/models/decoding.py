@@ -14,7 +14,8 @@ integers (pixel (0, 0) covers [-0.5, 0.5)^2), the convention of
   definite, the offset leaves the pixel's neighbourhood (|offset| > 1) or
   the peak is on the border, the quarter-pixel result is kept.
 
-`confidence` is the heatmap's maximum.
+`confidence` is the heatmap's maximum. `peak_mass` is `predict`'s keypoint confidence: the
+heatmap's share of its mass in the 3 x 3 px around its peak.
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-__all__ = ["decode_heatmaps", "heatmap_to_image", "gaussian_blur", "decode_to_frame", "decode_keypoints"]
+__all__ = ["decode_heatmaps", "heatmap_to_image", "gaussian_blur", "decode_to_frame", "decode_keypoints",
+           "peak_mass"]
 
 
 def _blur_matrix(n: int, sigma: float, dtype) -> jax.Array:
@@ -124,3 +126,18 @@ def decode_keypoints(heatmaps: np.ndarray, box: np.ndarray, batch: int = 256) ->
     out = [decode_to_frame(jnp.asarray(heatmaps[i:i + batch]), jnp.asarray(box[i:i + batch]))[0]
            for i in range(0, len(heatmaps), batch)]
     return np.concatenate([np.asarray(o) for o in out])
+
+
+@jax.jit
+def peak_mass(heatmaps: ArrayLike) -> jax.Array:
+    """`[..., H, W, K]` -> `[..., K]` in [0, 1]: each heatmap's largest share of its total mass
+    in a 3 x 3 px window (zero outside the map), `predict`'s keypoint confidence (the
+    regressor's input amplitudes are drawn from it). An all-zero heatmap scores 0."""
+    h = jnp.asarray(heatmaps)
+    if h.ndim < 3:
+        raise ValueError(f"peak_mass: expected heatmaps [..., H, W, K], got shape {tuple(h.shape)}")
+    lead = h.shape[:-3]
+    h = h.reshape((-1,) + h.shape[-3:])
+    p = h / jnp.maximum(jnp.sum(h, axis=(1, 2), keepdims=True), 1e-9)
+    win = jax.lax.reduce_window(p, 0.0, jax.lax.add, (1, 3, 3, 1), (1, 1, 1, 1), "SAME")
+    return jnp.max(win, axis=(1, 2)).reshape(lead + h.shape[-1:])
