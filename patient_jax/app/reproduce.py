@@ -295,10 +295,10 @@ def plan(out: Path) -> list[Step]:
              "the detectors' fused errors on the validation split (the regressor's input noise)", 2),
         Step("regressor", train("regressor", "regressor", f"noise_from={errors / 'detector_errors.npz'}",
                                 on_slp=False, config="shipped"),
-             "mesh regressor: one full epoch of synthetic pairs (332,800), the measured input noise", 115),
+             "mesh regressor: one full epoch of synthetic pairs (332,800), the measured input noise", 35),
         Step("regressor_noaug", train("regressor", "regressor_noaug", "augment=false", on_slp=False,
                                       config="shipped"),
-             "ablation: the same regressor on clean heatmaps (no input augmentation)", 115),
+             "ablation: the same regressor on clean heatmaps (no input augmentation)", 35),  # 31.6 min alone
     ]
     def scarce(frac, name):  # name: an ssl/ run, or "" (from scratch)
         # a batch of at most the labelled crops (1%: 14 of the 1,440, every one a step)

@@ -82,9 +82,9 @@ def get_config(variant: str = "cpu") -> RegressorConfig:
                                checkpoint_every=125, log_every=10, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "shipped":
         # the weights inside the package (patient_jax/pretrained): the half-width regressor, 5,200
-        # steps of 64 (332,800 pairs, one paper epoch of 330,000; about 82 minutes on 2 cores at the
-        # measured 67 pairs/s); reproduce.py --plan shipped adds the detectors' measured errors
-        # (noise_from=...)
+        # steps of 64 (332,800 pairs, one paper epoch of 330,000; 31.6 minutes alone on 2 cores in
+        # out/repro24, 175 pairs/s; 82 in the shipped plan's first record); reproduce.py adds the
+        # detectors' measured errors (noise_from=...)
         return RegressorConfig(arch="small", steps=5200, batch_size=64, lr=5e-4, warmup_steps=50, eval_every=400,
                                checkpoint_every=200, log_every=20, vertex_stride=4, min_lr_ratio=0.05)
     if variant == "paper":
