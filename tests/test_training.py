@@ -107,6 +107,30 @@ def test_half_written_and_corrupt_checkpoints_fall_back_to_the_previous_one(tmp_
     assert losses(tmp_path / "ref") == losses(work)
 
 
+def test_a_kill_between_the_best_and_the_periodic_save_resumes_from_the_best(tmp_path):
+    """At an eval step the loop saves `best`, then `last`. Killed in between (or during the
+    periodic save), the run resumes from `best` at that step, not a whole checkpoint_every
+    back, and ends as an uninterrupted run does."""
+    import shutil
+
+    cfg = tiny_task.TinyConfig(steps=12, checkpoint_every=4, eval_every=4, keep=3)
+    ref = _train(cfg, tmp_path / "ref")
+    work = tmp_path / "run"
+    _train(cfg, work, max_steps=8)
+    ck = work / "checkpoints"
+    assert sorted(int(p.name) for p in (ck / "best").iterdir()) == [8], "the eval at 8 is not the best"
+    shutil.rmtree(ck / "last" / "8")  # the periodic save of step 8 never happened
+    out = _train(cfg, work)
+    assert out["start"] == "resumed from step 8 (checkpoints/best)"
+    for x, y in zip(_params(ref), _params(out), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert losses(tmp_path / "ref") == losses(work)
+    # with the periodic checkpoint at the same step, it is the one read
+    shutil.rmtree(work)
+    _train(cfg, work, max_steps=8)
+    assert _train(cfg, work)["start"] == "resumed from step 8"
+
+
 def test_a_checkpoint_of_another_config_is_refused(tmp_path):
     _train(tiny_task.TinyConfig(steps=4, checkpoint_every=2), tmp_path)
     with pytest.raises(ValueError, match=r"another config.*width: 16 -> 32"):

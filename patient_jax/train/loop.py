@@ -19,7 +19,8 @@ Letters: B global batch, b a process's part of it (B / processes).
   and `jax.make_array_from_process_local_data` assembles the global batch, sharded
   along the mesh's `data` axis; the state is replicated (`train.distributed`).
 - Checkpoints: `train.checkpoints`. Running again on the same workdir resumes from the
-  newest complete checkpoint. A checkpoint of another config is refused.
+  newest complete checkpoint, periodic (`last`) or best (`best`: a kill between the two
+  saves of one step loses nothing). A checkpoint of another config is refused.
 - Logging: `metrics.jsonl` (a line per `log_every` steps: step, loss, each loss term,
   lr, gradient/parameter/update norms, examples_per_s, and the eval metrics at eval
   steps), a tqdm bar, `curves.png` (rewritten at each eval), `config.json`,
@@ -331,20 +332,33 @@ class _Run:
                 "best_value": self.best_value, "best_metric": self.task.best_metric}
 
 
+def _newest_checkpoints(run: _Run, abstract):
+    """`(step, meta, restore, folder)` of the usable checkpoints in `checkpoints/last` and
+    `checkpoints/best`, newest step first (`last` first at a tie). The best one holds the whole
+    state at its step too: a kill between its save and the periodic one at the same step (or
+    during that save) would otherwise send the run back a whole `checkpoint_every`, or to step 0."""
+    found = []
+    for order, (name, mngr) in enumerate((("last", run.last_mngr), ("best", run.best_mngr))):
+        root = run.workdir / "checkpoints" / name
+        found += [(step, order, meta, restore, root / str(step)) for step, meta, restore in
+                  restore_newest(mngr, abstract, root)]
+    for step, _, meta, restore, where in sorted(found, key=lambda t: (-t[0], t[1])):
+        yield step, meta, restore, where
+
+
 def _restore_or_init(run: _Run, tx, example: dict) -> tuple[TrainState, str]:
     """The newest usable checkpoint of `run.workdir` (checked against the config and the
     architecture), else a fresh state (or the task's `init_from`). Returns `(state, how)`."""
     state, abstract = create_train_state(run.task, run.cfg, tx, run.mesh, example)
     run.signature = _tree_signature({"params": abstract.params, "batch_stats": abstract.batch_stats})
-    root = run.workdir / "checkpoints" / "last"
-    for step, meta, restore in restore_newest(run.last_mngr, abstract, root):
-        _check_config(meta.get("config", {}), run.cfg_dict, root / str(step))
-        _check_shapes(meta.get("signature"), run.signature, root / str(step))
+    for step, meta, restore, where in _newest_checkpoints(run, abstract):
+        _check_config(meta.get("config", {}), run.cfg_dict, where)
+        _check_shapes(meta.get("signature"), run.signature, where)
         restored = restore()
         if restored is None:
             continue
         run.best_value = meta.get("best_value")
-        return restored, f"resumed from step {step}"
+        return restored, f"resumed from step {step}" + (" (checkpoints/best)" if where.parent.name == "best" else "")
     if run.task.init_from is None:
         return state, "scratch"
     v = run.task.init_from(state.variables)
