@@ -381,7 +381,9 @@ def write_table2b(mesh: dict, out: Path, data: Path) -> None:
     tag = _data_tag(data)
     lines = [f"# Table 2B: the mesh from the regressor fed each input, mm ({tag})", "",
              "3D MPJPE (hips' midpoint aligned) and PA-MPJPE over the 14 keypoints, PVE-T-SC of the "
-             "shape. The regressor sees heatmaps drawn from the keypoints in the pairs' crop. "
+             "shape. The regressor sees heatmaps drawn from the keypoints in the pairs' crop, each "
+             "Gaussian at the amplitude predict gives it from its heatmaps' confidence (1 for the true "
+             "keypoints and for a regressor trained without measured noise). "
              "The paper's SLP figures: PA-MPJPE RGB 83.4 / D 78.3 / RGBD 77.3, "
              "PVE-T-SC 17.3 / 14.5 / 13.3.", ""]
     for lab, res in mesh.items():
