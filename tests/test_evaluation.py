@@ -5,7 +5,7 @@ import pytest
 
 from patient_jax.datasets import joint_depths
 from data_synth.slp_layout import KEYPOINT_NAMES as JOINT_NAMES
-from patient_jax.evaluate.keypoints import fuse, keypoint_table, oracle_scores, pixels_to_cm
+from patient_jax.evaluate.keypoints import fuse, joint_oracle, keypoint_table, oracle_scores, pixels_to_cm
 
 
 def test_joint_depths_median_of_the_valid_window():
@@ -44,6 +44,19 @@ def test_fuse_and_the_oracle():
     er = np.array([[1.0, 1.0], [5.0, 5.0]])
     ed = np.array([[2.0, 2.0], [1.0, 1.0]])
     np.testing.assert_array_equal(oracle_scores(er, ed), [1.0, 0.0])
+    # the per-joint oracle: each joint from its better branch, so its error is the smaller one
+    # per joint (by hand: a loop), never above the per-crop oracle's
+    xr, xd = rng.normal(size=(5, 14, 2)), rng.normal(size=(5, 14, 2))
+    gt = rng.normal(size=(5, 14, 2))
+    e_r, e_d = np.linalg.norm(xr - gt, axis=-1), np.linalg.norm(xd - gt, axis=-1)
+    got = joint_oracle(xr, xd, e_r, e_d)
+    for n in range(5):
+        for k in range(14):
+            np.testing.assert_array_equal(got[n, k], xr[n, k] if e_r[n, k] < e_d[n, k] else xd[n, k])
+    per_crop = np.where(oracle_scores(e_r, e_d)[:, None] > 0.5, e_r, e_d)
+    assert np.linalg.norm(got - gt, axis=-1).mean() <= per_crop.mean()
+    with pytest.raises(ValueError, match=r"joint_oracle: expected keypoints \[N, K, 2\] twice"):
+        joint_oracle(xr, xd[:, :13], e_r, e_d)
 
 
 def test_keypoint_table_against_numpy_means():

@@ -243,6 +243,10 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
     # the oracle is the upper bound of the rule: never worse than either branch, per example
     px = res["px"]
     assert px["RGBD oracle"]["mpjpe"]["all"] <= min(px["RGB"]["mpjpe"]["all"], px["D"]["mpjpe"]["all"]) + 1e-6
+    # the per-joint oracle bounds the per-crop one, under every cover
+    for c, v in px["RGBD per-joint oracle"]["mpjpe"].items():
+        assert v <= px["RGBD oracle"]["mpjpe"][c] + 1e-6, c
+    assert 0 <= res["rgb_better_joints"] <= 1
     # cm against px: the same errors scaled by z / f (about 2 m / 368 px here)
     ratio = res["cm"]["RGB"]["mpjpe"]["all"] / px["RGB"]["mpjpe"]["all"]
     assert 0.3 < ratio < 0.9, ratio

@@ -4,7 +4,8 @@ rows of the paper's keypoint tables.
 Letters: N examples, h heatmap size, K = 14 joints.
 
 - `fuse(hm_rgb, hm_depth, score [N])`, `oracle_scores(err_rgb [N, K], err_depth [N, K])`:
-  the fusion rule and its upper bound.
+  the fusion rule and its upper bound; `joint_oracle(...)`: the bound of a rule that picks
+  a branch per joint (beyond the paper's one score a crop).
 - `pixels_to_cm(err [N, K], z [N, K], focal)`: pixel errors in centimetres at the depth of
   each true joint.
 - `keypoint_table(errors {name: [N, K]}, pck {name: [N, K]}, cover [N])`: the rows of the
@@ -18,7 +19,7 @@ import numpy as np
 from data_synth.slp_layout import KEYPOINT_NAMES
 from patient_jax.metrics import per_cover
 
-__all__ = ["pixels_to_cm", "fuse", "oracle_scores", "keypoint_table"]
+__all__ = ["pixels_to_cm", "fuse", "oracle_scores", "joint_oracle", "keypoint_table"]
 
 
 def pixels_to_cm(err_px: np.ndarray, z: np.ndarray, focal) -> np.ndarray:
@@ -48,6 +49,20 @@ def fuse(hm_rgb: np.ndarray, hm_depth: np.ndarray, score: np.ndarray) -> np.ndar
 def oracle_scores(err_rgb: np.ndarray, err_depth: np.ndarray) -> np.ndarray:
     """The oracle's score `[N]`: 1 where the RGB branch's mean error `[N, K]` is lower, else 0."""
     return (np.mean(err_rgb, -1) < np.mean(err_depth, -1)).astype(np.float32)
+
+
+def joint_oracle(xy_rgb: np.ndarray, xy_depth: np.ndarray, err_rgb: np.ndarray,
+                 err_depth: np.ndarray) -> np.ndarray:
+    """Keypoints `[N, K, 2]` taking each joint from the branch whose error `[N, K]` is lower
+    there (depth at a tie): the fused keypoints of a per-joint score of 0 or 1, the bound of
+    any score per joint, as `oracle_scores` is for one score a crop."""
+    xy_rgb, xy_depth = np.asarray(xy_rgb), np.asarray(xy_depth)
+    err_rgb, err_depth = np.asarray(err_rgb), np.asarray(err_depth)
+    if xy_rgb.shape != xy_depth.shape or xy_rgb.ndim != 3 or xy_rgb.shape[-1] != 2 \
+            or err_rgb.shape != err_depth.shape or err_rgb.shape != xy_rgb.shape[:2]:
+        raise ValueError(f"joint_oracle: expected keypoints [N, K, 2] twice and errors [N, K] twice, got "
+                         f"{xy_rgb.shape}, {xy_depth.shape}, {err_rgb.shape}, {err_depth.shape}")
+    return np.where((err_rgb < err_depth)[..., None], xy_rgb, xy_depth)
 
 
 def keypoint_table(errors: dict, pck_: dict, cover: np.ndarray) -> dict:

@@ -14,7 +14,9 @@ Written to --out:
 - `table1_2a.md/json`: 2D MPJPE in depth-frame px and in cm (each joint's pixel error at
   the depth under the true joint, `err * z / f`), overall and per cover, for RGB, D and
   RGBD (the learned fusion score), beside two fusion baselines: the mean (s = 0.5) and the
-  oracle (s = 1 where the RGB branch's error is lower), the upper bound of the rule;
+  oracle (s = 1 where the RGB branch's error is lower), the upper bound of the rule; and,
+  beyond the paper, the per-joint oracle (each joint from its better branch: the bound of a
+  score per joint; `rgb_better_joints` is how often RGB is that branch);
 - `table4.md/json`: PCK@0.3 (torso: R_Shoulder to L_Hip) per joint for the 12 limb joints
   and their mean, for RGB, D and RGBD;
 - `table2b.md/json` (with a `regressor/` run, train_regressor.py, on data with `synth.npz`
@@ -50,7 +52,7 @@ from data_synth.pairs import confidence_amplitude
 from data_synth.slp_layout import COVERS, KEYPOINT_NAMES
 from patient_jax.data.pipeline import CropCache, eval_inputs, held_out_pairs
 from patient_jax.data.readers import SLPDataset
-from patient_jax.evaluate.keypoints import fuse, keypoint_table, oracle_scores, pixels_to_cm
+from patient_jax.evaluate.keypoints import fuse, joint_oracle, keypoint_table, oracle_scores, pixels_to_cm
 from patient_jax.evaluate.meshes import crop_heatmaps, mesh_errors, test_truth
 from patient_jax.evaluate.report import save_table
 from patient_jax.geometry.camera import crop_K, to_crop
@@ -64,7 +66,7 @@ from patient_jax.xla import jit
 __all__ = ["main", "run_evaluation", "evaluate_keypoints", "evaluate_meshes", "evaluate_regressor_alone",
            "evaluate_table3", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS", "PAPER_T1"]
 
-METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle")
+METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle", "RGBD per-joint oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
 
 
@@ -96,6 +98,9 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
             fused = fuse(r["hm"], d["hm"], s)
             xy[m], conf[m] = decode_keypoints(fused, a["box"]), _peak_mass(fused, batch)
             err[m] = np.linalg.norm(xy[m] - gt, axis=-1)
+        # beyond the paper: a branch per joint, the bound of a per-joint score
+        xy["RGBD per-joint oracle"] = joint_oracle(xy["RGB"], xy["D"], err["RGB"], err["D"])
+        err["RGBD per-joint oracle"] = np.linalg.norm(xy["RGBD per-joint oracle"] - gt, axis=-1)
         hits = {m: np.asarray(pck(xy[m], gt, threshold=0.3)) for m in METHODS}
         cm = {m: pixels_to_cm(err[m], a["joint_z"], a["focal"][:, None]) for m in METHODS}
         tab = {m: err[m] for m in METHODS}
@@ -107,6 +112,7 @@ def evaluate_keypoints(runs: Path, data: Path, out: Path, batch: int = 32, labs=
                         "px": keypoint_table(tab, hits, a["cover"]),
                         "cm": keypoint_table(cm, hits, a["cover"]),
                         "rgb_better_fraction": float(scores["RGBD oracle"].mean()),
+                        "rgb_better_joints": float(np.mean(err["RGB"] < err["D"])),
                         "mean_learned_score": float(np.mean(s_learned)),
                         "score_by_cover": score_by_cover(np.asarray(s_learned), err["RGB"], err["D"], a["cover"])}
     if not results:
@@ -345,8 +351,9 @@ def write_tables(results: dict, out: Path, data: Path, runs: Path) -> None:
              + ", ".join(f"{m} {v}" for m, v in PAPER_T1.items()) + " px.", ""]
     for lab, res in results.items():
         covers = [c for c in COVERS if c in res["px"]["RGB"]["mpjpe"]]
-        lines += [f"## {lab} test ({res['examples']} crops; RGB better on {res['rgb_better_fraction']:.2f}, "
-                  f"mean learned score {res['mean_learned_score']:.2f})", "",
+        lines += [f"## {lab} test ({res['examples']} crops; RGB better on {res['rgb_better_fraction']:.2f} of them "
+                  f"and on {res['rgb_better_joints']:.2f} of the joints, mean learned score "
+                  f"{res['mean_learned_score']:.2f})", "",
                   "| method | all px | " + " | ".join(f"{c} px" for c in covers) + " | all cm | "
                   + " | ".join(f"{c} cm" for c in covers) + " |",
                   "|---" * (3 + 2 * len(covers)) + "|"]
