@@ -294,6 +294,11 @@ def test_train_fusion_smoke(keypoint_runs, fusion_run, tmp_path):
                     "table3"]) == 0
     assert json.loads((only / "table3.json").read_text())["rows"][0]["mpjpe_px"] == row["mpjpe_px"]
     assert not (only / "table1_2a.md").exists()
+    # without detector runs, the default (both parts) evaluates Table 3 alone: a reproduce.py part
+    both = tmp_path / "eval_t3_both"
+    assert ev.main(["--runs", str(tmp_path / "runs_t3"), "--data", slp_root, "--out", str(both)]) == 0
+    assert json.loads((both / "table3.json").read_text()) == json.loads((only / "table3.json").read_text())
+    assert not (both / "table1_2a.md").exists()
     assert ev.main(["--runs", str(tmp_path / "none"), "--data", slp_root, "--out", str(out)]) == 2
 
 

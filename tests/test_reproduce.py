@@ -84,6 +84,44 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     assert names.index("errors") > names.index("fusion")
 
 
+def _reads_and_writes(step):
+    """The run folders, measurements and data roots a step reads, and the folder it writes."""
+    a, sets = list(step.argv), _sets(step)
+    reads = {sets[k] for k in ("init", "rgb_run", "depth_run", "data_root", "unlabeled_root") if k in sets}
+    reads |= {str(Path(sets[k]).parent) for k in ("crop_jitter", "noise_from") if k in sets}
+    reads |= {a[a.index(f) + 1] for f in ("--data", "--runs") if f in a}
+    writes = a[a.index("--workdir") + 1] if "--workdir" in a else a[a.index("--out") + 1]
+    return reads, writes
+
+
+def test_the_parts_of_the_plan_cover_it_and_each_makes_what_it_reads(tmp_path):
+    rp = script("reproduce")
+    steps = rp.plan(tmp_path)
+    names = [s.name for s in steps]
+    parts = rp.plan_parts(tmp_path)
+    assert set(parts) == {"small_ssl", "tables", "large_ssl"}
+    assert set().union(*parts.values()) == set(names)  # together, every step
+    runs = str(tmp_path / "runs")
+    for part, todo in parts.items():
+        assert todo == [n for n in names if n in todo] and todo[-1] == "evaluate", part  # the plan's order
+        made, rendered = {runs}, set()  # evaluate reads the runs folder: every run trained before it
+        for s in (steps[names.index(n)] for n in todo):
+            reads, writes = _reads_and_writes(s)
+            if "synth-slp" in s.argv:
+                rendered.add(writes)
+                continue
+            for r in reads:
+                assert r in made or r in rendered, f"part {part}: {s.name} reads {r}, which the part does not make"
+            made.add(writes)
+        # every fine-tune of Table 3 and the SimSiam run it starts from in one part only, with its data
+        trained = {n for n in todo if n.startswith(("ssl_", "scarce_"))}
+        assert all(sum(n in p for p in parts.values()) == 1 for n in trained if n.startswith("scarce_"))
+        assert "data_test" in todo and "finder" in todo
+    assert {n for n in parts["tables"] if not n.startswith(("data_", "unlabeled_"))} == {
+        "finder", f"ssl_{max(rp.SSL_CROPS)}", "depth", "rgb", "fusion", "errors", "regressor", "regressor_noaug",
+        "evaluate"}
+
+
 def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and_evaluates_last(tmp_path):
     rp = script("reproduce")
     steps = rp.plan_shipped(tmp_path)
@@ -171,6 +209,9 @@ def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monke
     assert "done" in capsys.readouterr().out
     assert rp.main(["--out", str(out), "--only", "nope"]) == 2
     assert rp.main(["--out", str(out), "--force"]) == 2
+    assert rp.main(["--out", str(out), "--part", "nope"]) == 2
+    assert rp.main(["--out", str(out), "--part", "tables", "--only", "first"]) == 2
+    assert "--part takes one of" in capsys.readouterr().err
 
 
 def test_the_refine_plan_trains_the_head_tunes_on_validation_and_runs_the_study_last(tmp_path):

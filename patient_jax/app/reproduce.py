@@ -25,6 +25,9 @@ The steps of the paper plan (all on synthetic data, rendered here; `--plan shipp
 6. `evaluate.py` on the runs and the test splits, then `REPORT.md`: the machine, each step's
    command, commit and wall time, and the tables.
 
+`--part` runs one of three parts of the paper plan from nothing (`plan_parts`), each within
+3 h on the 2-core CPU: `small_ssl`, `tables`, `large_ssl`; together they make every figure.
+
 A step that finished is skipped (a marker in `OUT/steps/`). A training step that was cut off
 resumes from its last checkpoint (the training loop's own resume); a data chunk that was
 cut off is rendered again. Each step logs to `OUT/logs/<step>.log`. `--only` runs the named
@@ -326,6 +329,30 @@ def plan(out: Path) -> list[Step]:
     return steps
 
 
+def plan_parts(out: Path) -> dict[str, list[str]]:
+    """The paper plan in parts (`--part`), each of which runs from nothing into its own `OUT`:
+    the steps it trains and evaluates, after the data and measurements they read, rendered and
+    measured again (the renders are deterministic). The plan takes about 5.5 h on the 2-core
+    CPU; the parts about 2.0, 2.6 and 1.7 h there (out/repro24's step times), each within a 3 h
+    session that keeps nothing between sessions. `small_ssl`: Table 3's rows from scratch and from the
+    smaller SimSiam runs; `tables`: the largest SimSiam run, the detectors, the fusion score and
+    both regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`: Table 3's
+    rows from the largest SimSiam run and its views' ablation. Together they cover the plan."""
+    names = [s.name for s in plan(out)]
+    data = [n for n in names if n.startswith("data_") and n not in ("data_simlab", "data_heldout")]
+    unlabeled = [n for n in names if n.startswith("unlabeled_")]
+    big = f"ssl_{max(SSL_CROPS)}"
+    small = [f"ssl_{n}" for n in SSL_CROPS if n != max(SSL_CROPS)]
+    fine = {tag: [f"scarce_{_pct(f)}_{tag}" for f in SCARCE_FRACTIONS]
+            for tag in ("0", *(n.removeprefix("ssl_") for n in (*small, big, f"{big}_keep")))}
+    parts = {"small_ssl": [*data, "finder", *small, *fine["0"], *[r for n in small for r in fine[n[4:]]], "evaluate"],
+             "tables": [*data, "data_simlab", "data_heldout", *unlabeled, "finder", big, "depth", "rgb", "fusion",
+                        "errors", "regressor", "regressor_noaug", "evaluate"],
+             "large_ssl": [*data, *unlabeled, "finder", big, f"{big}_keep", *fine[big[4:]], *fine[f"{big[4:]}_keep"],
+                           "evaluate"]}
+    return {k: [n for n in names if n in v] for k, v in parts.items()}  # in the plan's order
+
+
 def _pct(frac: float) -> str:
     """A label fraction as the run names write it: 0.1 -> "10", 0.01 -> "1"."""
     return f"{100 * frac:g}"
@@ -388,7 +415,7 @@ TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "s
 
 
 def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
-                 tables=("table1_2a", "table4", "table2b", "regressor", "table3")) -> Path:
+                 tables=("table1_2a", "table4", "table2b", "regressor", "table3"), part: str | None = None) -> Path:
     """`OUT/REPORT.md` and `OUT/timings.json`: the machine, each step's command, commit and
     wall time, then evaluate.py's tables as it wrote them."""
     recs = [json.loads(_marker(out, s).read_text()) for s in steps if _marker(out, s).is_file()]
@@ -400,7 +427,9 @@ def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
              "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
              "synthetic pairs, not on real SLP or patients.**", "",
              f"Made by `python experiments/reproduce.py --out {out}"
-             + ("" if name == "REPORT.md" else f" --plan {name[len('REPORT_'):-3]}") + "`.", "",
+             + ("" if name == "REPORT.md" else f" --plan {name[len('REPORT_'):-3]}")
+             + ("" if part is None else f" --part {part}") + "`"
+             + ("" if part is None else f" (the paper plan's part {part}: its steps from nothing)") + ".", "",
              f"Machine: {info['platform']}, {info['cpus']} CPUs, Python {info['python']}, jax {info['jax']} "
              f"({info['backend']}).", "",
              "| step | what | wall time | commit | command |", "|---|---|---|---|---|"]
@@ -425,10 +454,21 @@ def main(argv=None) -> int:
     p.add_argument("--list", action="store_true", help="print the plan and what is done, run nothing")
     p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
+    p.add_argument("--part", default=None, metavar="PART",
+                   help="the paper plan's part (small_ssl, tables or large_ssl; `plan_parts`), from nothing into "
+                        "its own --out")
     a = p.parse_args(argv)
     out = Path(a.out).absolute()
     steps = globals()[PLANS[a.plan]](out)
     names = [s.name for s in steps]
+    if a.part is not None:
+        parts = plan_parts(out) if a.plan == "paper" else {}
+        if a.part not in parts or a.only:
+            print(f"reproduce: --part takes one of {sorted(parts)} with the paper plan and no --only, got "
+                  f"{a.part!r}" + (" with --only" if a.only else ""), file=sys.stderr)
+            return 2
+        steps = [s for s in steps if s.name in parts[a.part]]
+        names = [s.name for s in steps]
     if a.only:
         bad = [n for n in a.only if n not in names]
         if bad:
@@ -457,7 +497,7 @@ def main(argv=None) -> int:
             print(f"reproduce: {e}", file=sys.stderr)
             return 1
         tqdm.write(f"{s.name}: done in {rec['wall_s'] / 60:.1f} min")
-    report = write_report(out, steps, REPORTS[a.plan], TABLES[a.plan])
+    report = write_report(out, steps, REPORTS[a.plan], TABLES[a.plan], a.part)
     print(f"reproduce: -> {report}")
     return 0
 

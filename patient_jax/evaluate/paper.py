@@ -519,13 +519,20 @@ def run_evaluation(runs, data, out, batch: int = 32, visible_only: bool = False,
                    parts=PARTS) -> list[str]:
     """Every table and picture of the module docstring from the runs under `runs` on the
     SLP-layout root `data`, into `out`; `log` gets the headline figures. `parts`: a subset of
-    `PARTS` ("table3" alone needs only the `table3/` runs). Returns the files written (names
+    `PARTS` ("table3" alone needs only the `table3/` runs; with both, a `runs` without any of
+    rgb/, depth/ and fusion/ evaluates Table 3 only, as a part of reproduce.py's plan). Returns the files written (names
     under `out`)."""
     runs, data, out = Path(runs), Path(data), Path(out)
     bad = [p for p in parts if p not in PARTS]
     if bad or not parts:
         raise ValueError(f"evaluate: parts must be a non-empty subset of {PARTS}, got {tuple(parts)}")
     res, keep, pics, written = {}, {}, [], []
+    detectors = [runs / n / "config.json" for n in ("rgb", "depth", "fusion")]
+    if "keypoints" in parts and len(parts) > 1 and not any(f.is_file() for f in detectors):
+        # a part of reproduce.py's plan that trains Table 3's runs only (`--part`)
+        print(f"evaluate: no detector runs under {runs} (rgb/, depth/, fusion/): Tables 1, 2A, 4, 2B and the "
+              "regressor skipped", file=sys.stderr)
+        parts = tuple(p for p in parts if p != "keypoints")
     if "keypoints" in parts:
         res, keep = evaluate_keypoints(runs, data, out, batch, visible_only=visible_only)
     mesh, reg = {}, {}
