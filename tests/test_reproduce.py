@@ -113,9 +113,8 @@ def test_the_parts_of_the_plan_cover_it_and_each_makes_what_it_reads(tmp_path):
             for r in reads:
                 assert r in made or r in rendered, f"part {part}: {s.name} reads {r}, which the part does not make"
             made.add(writes)
-        # every fine-tune of Table 3 and the SimSiam run it starts from in one part only, with its data
-        trained = {n for n in todo if n.startswith(("ssl_", "scarce_"))}
-        assert all(sum(n in p for p in parts.values()) == 1 for n in trained if n.startswith("scarce_"))
+        # every fine-tune of Table 3 in one part only
+        assert all(sum(n in p for p in parts.values()) == 1 for n in todo if n.startswith("scarce_"))
         assert "data_test" in todo and "finder" in todo
     assert {n for n in parts["tables"] if not n.startswith(("data_", "unlabeled_"))} == {
         "finder", f"ssl_{max(rp.SSL_CROPS)}", "depth", "rgb", "fusion", "errors", "regressor", "regressor_noaug",

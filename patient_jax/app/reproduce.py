@@ -343,13 +343,14 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
     unlabeled = [n for n in names if n.startswith("unlabeled_")]
     big = f"ssl_{max(SSL_CROPS)}"
     small = [f"ssl_{n}" for n in SSL_CROPS if n != max(SSL_CROPS)]
-    fine = {tag: [f"scarce_{_pct(f)}_{tag}" for f in SCARCE_FRACTIONS]
-            for tag in ("0", *(n.removeprefix("ssl_") for n in (*small, big, f"{big}_keep")))}
-    parts = {"small_ssl": [*data, "finder", *small, *fine["0"], *[r for n in small for r in fine[n[4:]]], "evaluate"],
+
+    def fine(*ssl):  # Table 3's fine-tunes from these SimSiam runs ("" = from scratch): scarce_<pct>_<tag>
+        tags = {n.removeprefix("ssl_") or "0" for n in ssl}
+        return [n for n in names if n.startswith("scarce_") and n.split("_", 2)[2] in tags]
+    parts = {"small_ssl": [*data, "finder", *small, *fine("", *small), "evaluate"],
              "tables": [*data, "data_simlab", "data_heldout", *unlabeled, "finder", big, "depth", "rgb", "fusion",
                         "errors", "regressor", "regressor_noaug", "evaluate"],
-             "large_ssl": [*data, *unlabeled, "finder", big, f"{big}_keep", *fine[big[4:]], *fine[f"{big[4:]}_keep"],
-                           "evaluate"]}
+             "large_ssl": [*data, *unlabeled, "finder", big, f"{big}_keep", *fine(big, f"{big}_keep"), "evaluate"]}
     return {k: [n for n in names if n in v] for k, v in parts.items()}  # in the plan's order
 
 
