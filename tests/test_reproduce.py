@@ -119,6 +119,13 @@ def test_the_parts_of_the_plan_cover_it_and_each_makes_what_it_reads(tmp_path):
     assert {n for n in parts["tables"] if not n.startswith(("data_", "unlabeled_"))} == {
         "finder", f"ssl_{max(rp.SSL_CROPS)}", "depth", "rgb", "fusion", "errors", "regressor", "regressor_noaug",
         "evaluate"}
+    # each part's report lists the tables its evaluate writes: Table 3 where it fine-tunes, the rest where it
+    # trains the detectors, and together the paper plan's tables
+    assert set(rp.PART_TABLES) == set(parts)
+    for part, todo in parts.items():
+        assert ("table3" in rp.PART_TABLES[part]) == any(n.startswith("scarce_") for n in todo), part
+        assert ("table1_2a" in rp.PART_TABLES[part]) == ("fusion" in todo), part
+    assert sorted(set().union(*rp.PART_TABLES.values())) == sorted(rp.TABLES["paper"])
 
 
 def test_the_shipped_plan_trains_on_randomised_scenes_measures_on_validation_and_evaluates_last(tmp_path):
@@ -211,6 +218,13 @@ def test_driver_skips_finished_steps_and_goes_on_after_a_failure(tmp_path, monke
     assert rp.main(["--out", str(out), "--part", "nope"]) == 2
     assert rp.main(["--out", str(out), "--part", "tables", "--only", "first"]) == 2
     assert "--part takes one of" in capsys.readouterr().err
+    # a part's report names only the tables of its own evaluate, each as evaluate wrote it
+    (out / "eval").mkdir()
+    (out / "eval" / "table3.md").write_text("# Table 3 as written\n\n| a | b |\n")
+    assert rp.main(["--out", str(out), "--part", "small_ssl"]) == 0
+    report = (out / "REPORT.md").read_text()
+    assert "## Table 3 as written" in report and "| a | b |" in report and "--part small_ssl" in report
+    assert "table1_2a" not in report and "not written" not in report
 
 
 def test_the_refine_plan_trains_the_head_tunes_on_validation_and_runs_the_study_last(tmp_path):

@@ -413,6 +413,8 @@ def _md_file(path: Path) -> str:
 PLANS = {"paper": "plan", "shipped": "plan_shipped", "refine": "plan_refine"}  # by name (tests replace them)
 REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md", "refine": "REPORT_refine.md"}
 TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": (), "refine": ()}
+PART_TABLES = {"small_ssl": ("table3",), "tables": ("table1_2a", "table4", "table2b", "regressor"),
+               "large_ssl": ("table3",)}  # the tables each part's evaluate writes (`plan_parts`)
 
 
 def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
@@ -427,7 +429,7 @@ def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
     lines = ["# patient-jax: the reproduced experiments (synthetic data only)", "",
              "**Every figure here is on synthetic SLP-layout scenes rendered by `patient-jax synth-slp` and "
              "synthetic pairs, not on real SLP or patients.**", "",
-             f"Made by `python experiments/reproduce.py --out {out}"
+             f"Made by `python experiments/reproduce.py --out {str(out).replace(str(ROOT) + '/', '')}"
              + ("" if name == "REPORT.md" else f" --plan {name[len('REPORT_'):-3]}")
              + ("" if part is None else f" --part {part}") + "`"
              + ("" if part is None else f" (the paper plan's part {part}: its steps from nothing)") + ".", "",
@@ -498,7 +500,8 @@ def main(argv=None) -> int:
             print(f"reproduce: {e}", file=sys.stderr)
             return 1
         tqdm.write(f"{s.name}: done in {rec['wall_s'] / 60:.1f} min")
-    report = write_report(out, steps, REPORTS[a.plan], TABLES[a.plan], a.part)
+    tables = TABLES[a.plan] if a.part is None else PART_TABLES[a.part]
+    report = write_report(out, steps, REPORTS[a.plan], tables, a.part)
     print(f"reproduce: -> {report}")
     return 0
 
