@@ -57,6 +57,13 @@ def test_fuse_and_the_oracle():
     assert np.linalg.norm(got - gt, axis=-1).mean() <= per_crop.mean()
     with pytest.raises(ValueError, match=r"joint_oracle: expected keypoints \[N, K, 2\] twice"):
         joint_oracle(xr, xd[:, :13], e_r, e_d)
+    # a NaN error would compare as "RGB not lower" and pick depth without a word: refused by both oracles
+    e_nan = e_r.copy()
+    e_nan[2, 3] = np.nan
+    with pytest.raises(ValueError, match=r"joint_oracle: the branches' errors must be finite.*got 1 NaN"):
+        joint_oracle(xr, xd, e_nan, e_d)
+    with pytest.raises(ValueError, match=r"oracle_scores: the branches' errors must be finite.*got 1 NaN"):
+        oracle_scores(e_d, e_nan)
 
 
 def test_keypoint_table_against_numpy_means():

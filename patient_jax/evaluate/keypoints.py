@@ -46,8 +46,18 @@ def fuse(hm_rgb: np.ndarray, hm_depth: np.ndarray, score: np.ndarray) -> np.ndar
     return s * hm_rgb + (1.0 - s) * hm_depth
 
 
+def _check_finite(who: str, err_rgb: np.ndarray, err_depth: np.ndarray) -> None:
+    bad = int(np.sum(~np.isfinite(err_rgb)) + np.sum(~np.isfinite(err_depth)))
+    if bad:
+        raise ValueError(f"{who}: the branches' errors must be finite to choose between them; got {bad} "
+                         f"NaN or infinite entries (RGB {err_rgb.shape}, depth {err_depth.shape})")
+
+
 def oracle_scores(err_rgb: np.ndarray, err_depth: np.ndarray) -> np.ndarray:
-    """The oracle's score `[N]`: 1 where the RGB branch's mean error `[N, K]` is lower, else 0."""
+    """The oracle's score `[N]`: 1 where the RGB branch's mean error `[N, K]` is lower, else 0.
+    The errors must be finite: a NaN would compare as "not lower" and pick depth silently."""
+    err_rgb, err_depth = np.asarray(err_rgb), np.asarray(err_depth)
+    _check_finite("oracle_scores", err_rgb, err_depth)
     return (np.mean(err_rgb, -1) < np.mean(err_depth, -1)).astype(np.float32)
 
 
@@ -55,13 +65,15 @@ def joint_oracle(xy_rgb: np.ndarray, xy_depth: np.ndarray, err_rgb: np.ndarray,
                  err_depth: np.ndarray) -> np.ndarray:
     """Keypoints `[N, K, 2]` taking each joint from the branch whose error `[N, K]` is lower
     there (depth at a tie): the fused keypoints of a per-joint score of 0 or 1, the bound of
-    any score per joint, as `oracle_scores` is for one score a crop."""
+    any score per joint, as `oracle_scores` is for one score a crop. The errors must be finite
+    (hide the joints left out after choosing, not before)."""
     xy_rgb, xy_depth = np.asarray(xy_rgb), np.asarray(xy_depth)
     err_rgb, err_depth = np.asarray(err_rgb), np.asarray(err_depth)
     if xy_rgb.shape != xy_depth.shape or xy_rgb.ndim != 3 or xy_rgb.shape[-1] != 2 \
             or err_rgb.shape != err_depth.shape or err_rgb.shape != xy_rgb.shape[:2]:
         raise ValueError(f"joint_oracle: expected keypoints [N, K, 2] twice and errors [N, K] twice, got "
                          f"{xy_rgb.shape}, {xy_depth.shape}, {err_rgb.shape}, {err_depth.shape}")
+    _check_finite("joint_oracle", err_rgb, err_depth)
     return np.where((err_rgb < err_depth)[..., None], xy_rgb, xy_depth)
 
 
