@@ -64,6 +64,8 @@ def test_fuse_and_the_oracle():
         joint_oracle(xr, xd, e_nan, e_d)
     with pytest.raises(ValueError, match=r"oracle_scores: the branches' errors must be finite.*got 1 NaN"):
         oracle_scores(e_d, e_nan)
+    with pytest.raises(ValueError, match=r"oracle_scores: expected errors \[N, K\] twice"):
+        oracle_scores(e_r, e_d[:1])  # [1, K] would broadcast against [N, K] without a word
 
 
 def test_keypoint_table_against_numpy_means():

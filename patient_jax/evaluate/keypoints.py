@@ -57,6 +57,8 @@ def oracle_scores(err_rgb: np.ndarray, err_depth: np.ndarray) -> np.ndarray:
     """The oracle's score `[N]`: 1 where the RGB branch's mean error `[N, K]` is lower, else 0.
     The errors must be finite: a NaN would compare as "not lower" and pick depth silently."""
     err_rgb, err_depth = np.asarray(err_rgb), np.asarray(err_depth)
+    if err_rgb.ndim != 2 or err_rgb.shape != err_depth.shape:
+        raise ValueError(f"oracle_scores: expected errors [N, K] twice, got {err_rgb.shape}, {err_depth.shape}")
     _check_finite("oracle_scores", err_rgb, err_depth)
     return (np.mean(err_rgb, -1) < np.mean(err_depth, -1)).astype(np.float32)
 
