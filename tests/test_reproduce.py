@@ -66,11 +66,12 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     assert "flip_prob" not in ssl[big] and "crop_scale_min" not in ssl[big]  # the cpu config's 0.5 and 0.2
     # Table 3: per label fraction, every fine-tune on the same scarce labels and steps, one from scratch
     # and one from each SimSiam backbone; the fractions include 10% and 1%
-    assert set(rp.SCARCE_FRACTIONS) == {0.1, 0.01}
+    assert set(rp.SCARCE_FRACTIONS) == {0.1, 0.01} == set(rp.SCARCE_STEPS)
     for frac in rp.SCARCE_FRACTIONS:
         scarce = [_sets(s) for s in steps if s.name.startswith(f"scarce_{rp._pct(frac)}_")]
         assert len(scarce) == 2 + len(rp.SSL_CROPS)
-        assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS))}
+        assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS[frac]))}
+        assert rp.SCARCE_STEPS[frac] >= 1500  # RESULTS.md: 500 steps had not converged
         assert sum("init" not in x for x in scarce) == 1
         # every fine-tune of a fraction the same batch: the cpu config's, or every labelled crop when fewer
         labelled = round(frac * 1440)
@@ -99,7 +100,7 @@ def test_the_parts_of_the_plan_cover_it_and_each_makes_what_it_reads(tmp_path):
     steps = rp.plan(tmp_path)
     names = [s.name for s in steps]
     parts = rp.plan_parts(tmp_path)
-    assert set(parts) == {"small_ssl", "tables", "large_ssl"}
+    assert set(parts) == {"small_ssl", "scratch", "tables", "large_ssl"}
     assert set().union(*parts.values()) == set(names)  # together, every step
     runs = str(tmp_path / "runs")
     for part, todo in parts.items():

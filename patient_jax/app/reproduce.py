@@ -1,6 +1,6 @@
 """Every experiment behind RESULTS.md, from nothing, in order; run it again to go on.
 
-    python experiments/reproduce.py --out out/repro            # about 8 h on a 2-core CPU (from a clone's root)
+    python experiments/reproduce.py --out out/repro            # about 7.7 h on a 2-core CPU (from a clone's root)
     python experiments/reproduce.py --out out/repro --list     # the plan, and what is done
 
 The steps of the paper plan (all on synthetic data, rendered here; `--plan shipped` and
@@ -25,8 +25,9 @@ The steps of the paper plan (all on synthetic data, rendered here; `--plan shipp
 6. `evaluate.py` on the runs and the test splits, then `REPORT.md`: the machine, each step's
    command, commit and wall time, and the tables.
 
-`--part` runs one of three parts of the paper plan from nothing (`plan_parts`), each within
-3 h on the 2-core CPU: `small_ssl`, `tables`, `large_ssl`; together they make every figure.
+`--part` runs one of four parts of the paper plan from nothing (`plan_parts`), each within
+3 h on the 2-core CPU: `small_ssl`, `scratch`, `tables`, `large_ssl`; together they make every
+figure.
 
 A step that finished is skipped (a marker in `OUT/steps/`). A training step that was cut off
 resumes from its last checkpoint (the training loop's own resume); a data chunk that was
@@ -57,7 +58,10 @@ ROOT = Path.cwd()  # the steps run here (a clone's root when `git` can tell the 
 SSL_CROPS = (360, 1440, 2880)
 SSL_STEPS = 1500  # every SimSiam run the same steps: its loss falls from about step 300 (RESULTS.md)
 SCARCE_FRACTIONS = (0.1, 0.01)  # of the 1,440 training crops: 144 and 14 labelled crops
-SCARCE_STEPS = 500  # the same for every fine-tune
+# the same for every fine-tune of a fraction: the shortest of 500, 1,500 and 3,000 steps after which the
+# scratch fine-tune's last validation error fell by less than 1 px (one evaluation's wobble) on the
+# next length (RESULTS.md, at 02016dd: 10% 21.5 -> 13.1 -> 11.1 px, 1% 33.5 -> 29.0 -> 28.3 px)
+SCARCE_STEPS = {0.1: 3000, 0.01: 1500}
 SCARCE_BATCH = 32  # the cpu config's; a fraction with fewer labelled crops takes them all as its batch
 # Table 3's ablation of the views (RESULTS.md: the default views, mirrored with 0.5 and cut from
 # 20-100% of the crop, teach invariance to a mirror and to position, which a keypoint detector
@@ -311,10 +315,13 @@ def plan(out: Path) -> list[Step]:
         tag = name.removeprefix("ssl_") if name else "0"
         return Step(f"scarce_{_pct(frac)}_{tag}",
                     train("keypoints", f"table3/scarce_{_pct(frac)}_{tag}", "modality=depth", jitter,
-                          f"label_fraction={frac}", f"steps={SCARCE_STEPS}", "eval_every=250", "checkpoint_every=250",
-                          *init),
-                    f"Table 3: depth detector on {_pct(frac)}% of the labels, " + (f"from {name}" if name else
-                                                                                 "from scratch"), 6)
+                          f"label_fraction={frac}", f"steps={SCARCE_STEPS[frac]}", "eval_every=250",
+                          "checkpoint_every=250", *init),
+                    f"Table 3: depth detector on {_pct(frac)}% of the labels, {SCARCE_STEPS[frac]} steps, "
+                    + (f"from {name}" if name else "from scratch"),
+                    # out/repro49's and out/check49's runs: 0.55 s a step at 10% (batch 32), 0.33 s at 1% (batch
+                    # 14), an evaluation and a checkpoint every 250 steps included, and 1.5 min of start and compiles
+                    round(SCARCE_STEPS[frac] * (0.55 if labelled >= SCARCE_BATCH else 0.33) / 60 + 1.5))
 
     steps += [scarce(frac, f"ssl_{n}" if n else "") for frac in SCARCE_FRACTIONS for n in (0, *SSL_CROPS)]
     keep = f"ssl_{max(SSL_CROPS)}_keep"
@@ -332,11 +339,12 @@ def plan(out: Path) -> list[Step]:
 def plan_parts(out: Path) -> dict[str, list[str]]:
     """The paper plan in parts (`--part`), each of which runs from nothing into its own `OUT`:
     the steps it trains and evaluates, after the data and measurements they read, rendered and
-    measured again (the renders are deterministic). The plan takes about 5.5 h on the 2-core
-    CPU; the parts about 2.0, 2.6 and 1.7 h there (out/repro24's step times), each within a 3 h
-    session that keeps nothing between sessions. `small_ssl`: Table 3's rows from scratch and from the
-    smaller SimSiam runs; `tables`: the largest SimSiam run, the detectors, the fusion score and
-    both regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`: Table 3's
+    measured again (the renders are deterministic). The plan takes about 7.7 h on the 2-core
+    CPU; the parts about 2.4, 0.8, 2.1 and 2.3 h there (out/repro49's step times, the fine-tunes
+    at `SCARCE_STEPS`), each within a 3 h session that keeps nothing between sessions.
+    `small_ssl`: Table 3's rows from the smaller SimSiam runs; `scratch`: Table 3's rows from
+    scratch; `tables`: the largest SimSiam run, the detectors, the fusion score and both
+    regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`: Table 3's
     rows from the largest SimSiam run and its views' ablation. Together they cover the plan."""
     names = [s.name for s in plan(out)]
     data = [n for n in names if n.startswith("data_") and n not in ("data_simlab", "data_heldout")]
@@ -347,7 +355,8 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
     def fine(*ssl):  # Table 3's fine-tunes from these SimSiam runs ("" = from scratch): scarce_<pct>_<tag>
         tags = {n.removeprefix("ssl_") or "0" for n in ssl}
         return [n for n in names if n.startswith("scarce_") and n.split("_", 2)[2] in tags]
-    parts = {"small_ssl": [*data, "finder", *small, *fine("", *small), "evaluate"],
+    parts = {"small_ssl": [*data, "finder", *small, *fine(*small), "evaluate"],
+             "scratch": [*data, "finder", *fine(""), "evaluate"],
              "tables": [*data, "data_simlab", "data_heldout", *unlabeled, "finder", big, "depth", "rgb", "fusion",
                         "errors", "regressor", "regressor_noaug", "evaluate"],
              "large_ssl": [*data, *unlabeled, "finder", big, f"{big}_keep", *fine(big, f"{big}_keep"), "evaluate"]}
@@ -414,7 +423,7 @@ PLANS = {"paper": "plan", "shipped": "plan_shipped", "refine": "plan_refine"}  #
 REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md", "refine": "REPORT_refine.md"}
 TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": (), "refine": ()}
 PART_TABLES = {"small_ssl": ("table3",), "tables": ("table1_2a", "table4", "table2b", "regressor"),
-               "large_ssl": ("table3",)}  # the tables each part's evaluate writes (`plan_parts`)
+               "scratch": ("table3",), "large_ssl": ("table3",)}  # the tables each part's evaluate writes (`plan_parts`)
 
 
 def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
@@ -458,7 +467,7 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
     p.add_argument("--part", default=None, metavar="PART",
-                   help="the paper plan's part (small_ssl, tables or large_ssl; `plan_parts`), from nothing into "
+                   help="the paper plan's part (small_ssl, scratch, tables or large_ssl; `plan_parts`), from nothing into "
                         "its own --out")
     a = p.parse_args(argv)
     out = Path(a.out).absolute()
