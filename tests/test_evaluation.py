@@ -211,3 +211,32 @@ def test_crop_heatmaps_against_numpy_gaussians_with_amplitudes():
     for bad in (0.0, 1.5, np.nan):
         with pytest.raises(ValueError, match=r"amplitudes must be in \(0, 1\]"):
             crop_heatmaps(kp, cfg, amplitude=np.full((3, 14), bad))
+
+
+def _t3_row(run, frac, n, seed, px, flip=0.5):
+    views = None if n == 0 else {"flip_prob": flip, "crop_scale_min": 0.2}
+    return {"run": run, "label_fraction": frac, "unlabeled_frames": n, "views": views, "seed": seed,
+            "mpjpe_px": {"all": px}}
+
+
+def test_table3_seeds_pairs_each_start_with_scratch_on_the_same_draws():
+    from patient_jax.evaluate.paper import table3_seeds
+
+    rows = [_t3_row("s0", 0.01, 0, 0, 28.0), _t3_row("s1", 0.01, 0, 1, 23.0), _t3_row("s2", 0.01, 0, 2, 26.0),
+            _t3_row("b0", 0.01, 2880, 0, 29.5), _t3_row("b1", 0.01, 2880, 1, 22.0),
+            _t3_row("b2", 0.01, 2880, 2, 25.0),
+            _t3_row("k0", 0.01, 2880, 0, 27.0, flip=0.0),  # one draw only: left out
+            _t3_row("t0", 0.1, 0, 0, 11.0), _t3_row("t1", 0.1, 360, 0, 10.0)]  # one draw at 10%
+    seeds = table3_seeds(rows)
+    assert [(e["label_fraction"], e["unlabeled_frames"]) for e in seeds] == [(0.01, 0), (0.01, 2880)]
+    scratch, big = seeds
+    assert scratch["seeds"] == [0, 1, 2] and scratch["mpjpe_px"] == [28.0, 23.0, 26.0]
+    assert scratch["mean_px"] == pytest.approx(25.666666, abs=1e-5)
+    assert scratch["sd_px"] == pytest.approx(np.sqrt(((28 - 77 / 3) ** 2 + (23 - 77 / 3) ** 2 + (26 - 77 / 3) ** 2) / 2))
+    assert scratch["minus_scratch_px"] is None
+    assert big["minus_scratch_px"] == pytest.approx([1.5, -1.0, -1.0]) and big["better_than_scratch"] == 2
+    # a start on draws scratch lacks is not paired
+    assert table3_seeds(rows[3:6] + rows[:2])[1]["minus_scratch_px"] is None
+    # two runs of one start on one draw: a clear error naming both
+    with pytest.raises(ValueError, match="s0 and s0b"):
+        table3_seeds(rows + [_t3_row("s0b", 0.01, 0, 0, 27.0)])

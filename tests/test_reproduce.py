@@ -68,11 +68,22 @@ def test_plan_runs_every_step_after_what_it_reads(tmp_path):
     # and one from each SimSiam backbone; the fractions include 10% and 1%
     assert set(rp.SCARCE_FRACTIONS) == {0.1, 0.01} == set(rp.SCARCE_STEPS)
     for frac in rp.SCARCE_FRACTIONS:
-        scarce = [_sets(s) for s in steps if s.name.startswith(f"scarce_{rp._pct(frac)}_")]
+        every = [_sets(s) for s in steps if s.name.startswith(f"scarce_{rp._pct(frac)}_")]
+        scarce = [x for x in every if "seed" not in x]  # label draw 0: every start
         assert len(scarce) == 2 + len(rp.SSL_CROPS)
-        assert {(x["label_fraction"], x["steps"]) for x in scarce} == {(str(frac), str(rp.SCARCE_STEPS[frac]))}
+        assert {(x["label_fraction"], x["steps"]) for x in every} == {(str(frac), str(rp.SCARCE_STEPS[frac]))}
         assert rp.SCARCE_STEPS[frac] >= 1500  # RESULTS.md: 500 steps had not converged
         assert sum("init" not in x for x in scarce) == 1
+        # more label draws at the scarcest fraction only: scratch and the largest backbone on each, paired
+        drawn = [x for x in every if "seed" in x]
+        if frac != min(rp.SCARCE_FRACTIONS):
+            assert drawn == []
+        else:
+            assert len(rp.SCARCE_SEEDS) >= 2 and 0 not in rp.SCARCE_SEEDS
+            assert sorted((x["seed"], x.get("init", "")) for x in drawn) == sorted(
+                (str(k), i) for k in rp.SCARCE_SEEDS for i in ("", str(tmp_path / "runs" / "ssl" / big)))
+            scratch = next(x for x in scarce if "init" not in x)  # otherwise the same fine-tune
+            assert all({k: v for k, v in x.items() if k not in ("seed", "init")} == scratch for x in drawn)
         # every fine-tune of a fraction the same batch: the cpu config's, or every labelled crop when fewer
         labelled = round(frac * 1440)
         assert {x.get("batch_size") for x in scarce} == {None if labelled >= rp.SCARCE_BATCH else str(labelled)}

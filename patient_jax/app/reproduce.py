@@ -1,6 +1,6 @@
 """Every experiment behind RESULTS.md, from nothing, in order; run it again to go on.
 
-    python experiments/reproduce.py --out out/repro            # about 7.7 h on a 2-core CPU (from a clone's root)
+    python experiments/reproduce.py --out out/repro            # about 8.3 h on a 2-core CPU (from a clone's root)
     python experiments/reproduce.py --out out/repro --list     # the plan, and what is done
 
 The steps of the paper plan (all on synthetic data, rendered here; `--plan shipped` and
@@ -19,7 +19,8 @@ The steps of the paper plan (all on synthetic data, rendered here; `--plan shipp
    regressor (`shipped` config: 332,800 pairs) with the measured input noise and, for the
    ablation, on clean heatmaps (`regressor_noaug`);
 5. Table 3: the depth detector fine-tuned on each of `SCARCE_FRACTIONS` of the training
-   labels (the same `SCARCE_STEPS`) from scratch and from each SimSiam backbone, then the
+   labels (the same `SCARCE_STEPS`) from scratch and from each SimSiam backbone, at the scarcest
+   on more label draws (`SCARCE_SEEDS`) from scratch and from the largest backbone, then the
    views' ablation: SimSiam on the largest amount with views that keep left and right
    (`SSL_KEEP`), fine-tuned the same way;
 6. `evaluate.py` on the runs and the test splits, then `REPORT.md`: the machine, each step's
@@ -42,6 +43,7 @@ import dataclasses
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -62,6 +64,11 @@ SCARCE_FRACTIONS = (0.1, 0.01)  # of the 1,440 training crops: 144 and 14 labell
 # scratch fine-tune's last validation error fell by less than 1 px (one evaluation's wobble) on the
 # next length (RESULTS.md, at 02016dd: 10% 21.5 -> 13.1 -> 11.1 px, 1% 33.5 -> 29.0 -> 28.3 px)
 SCARCE_STEPS = {0.1: 3000, 0.01: 1500}
+# Table 3's label draws (the config's `seed`: which crops are labelled, and the training's keys): seed 0
+# for every fine-tune, and these as well at the scarcest fraction, from scratch and from the largest
+# backbone, whose difference there is smaller than one draw's (RESULTS.md, validation at 02016dd: 28.95
+# and 23.03 px from scratch on draws 0 and 1)
+SCARCE_SEEDS = (1, 2)
 SCARCE_BATCH = 32  # the cpu config's; a fraction with fewer labelled crops takes them all as its batch
 # Table 3's ablation of the views (RESULTS.md: the default views, mirrored with 0.5 and cut from
 # 20-100% of the crop, teach invariance to a mirror and to position, which a keypoint detector
@@ -307,23 +314,26 @@ def plan(out: Path) -> list[Step]:
                                       config="shipped"),
              "ablation: the same regressor on clean heatmaps (no input augmentation)", 35),  # 31.6 min alone
     ]
-    def scarce(frac, name):  # name: an ssl/ run, or "" (from scratch)
+    def scarce(frac, name, seed=0):  # name: an ssl/ run, or "" (from scratch); seed: the label draw
         # a batch of at most the labelled crops (1%: 14 of the 1,440, every one a step)
         labelled = max(1, int(round(frac * n_labelled)))
         batch = (f"batch_size={labelled}",) if labelled < SCARCE_BATCH else ()
         init = (*batch, f"init={runs / 'ssl' / name}") if name else batch
-        tag = name.removeprefix("ssl_") if name else "0"
+        init = (*init, f"seed={seed}") if seed else init
+        tag = (name.removeprefix("ssl_") if name else "0") + (f"_seed{seed}" if seed else "")
         return Step(f"scarce_{_pct(frac)}_{tag}",
                     train("keypoints", f"table3/scarce_{_pct(frac)}_{tag}", "modality=depth", jitter,
                           f"label_fraction={frac}", f"steps={SCARCE_STEPS[frac]}", "eval_every=250",
                           "checkpoint_every=250", *init),
                     f"Table 3: depth detector on {_pct(frac)}% of the labels, {SCARCE_STEPS[frac]} steps, "
-                    + (f"from {name}" if name else "from scratch"),
+                    + (f"from {name}" if name else "from scratch") + (f", label draw {seed}" if seed else ""),
                     # out/repro49's and out/check49's runs: 0.55 s a step at 10% (batch 32), 0.33 s at 1% (batch
                     # 14), an evaluation and a checkpoint every 250 steps included, and 1.5 min of start and compiles
                     round(SCARCE_STEPS[frac] * (0.55 if labelled >= SCARCE_BATCH else 0.33) / 60 + 1.5))
 
     steps += [scarce(frac, f"ssl_{n}" if n else "") for frac in SCARCE_FRACTIONS for n in (0, *SSL_CROPS)]
+    steps += [scarce(min(SCARCE_FRACTIONS), name, seed) for name in ("", f"ssl_{max(SSL_CROPS)}")
+              for seed in SCARCE_SEEDS]
     keep = f"ssl_{max(SSL_CROPS)}_keep"
     steps.append(Step(keep, train("simsiam", f"ssl/{keep}", f"num_frames={max(SSL_CROPS)}", f"steps={SSL_STEPS}",
                                   f"unlabeled_root={unlabeled}", *SSL_KEEP),
@@ -339,11 +349,11 @@ def plan(out: Path) -> list[Step]:
 def plan_parts(out: Path) -> dict[str, list[str]]:
     """The paper plan in parts (`--part`), each of which runs from nothing into its own `OUT`:
     the steps it trains and evaluates, after the data and measurements they read, rendered and
-    measured again (the renders are deterministic). The plan takes about 7.7 h on the 2-core
-    CPU; the parts about 2.4, 0.8, 2.1 and 2.3 h there (out/repro49's step times, the fine-tunes
+    measured again (the renders are deterministic). The plan takes about 8.3 h on the 2-core
+    CPU; the parts about 2.4, 1.2, 2.1 and 2.6 h there (out/repro49's step times, the fine-tunes
     at `SCARCE_STEPS`), each within a 3 h session that keeps nothing between sessions.
     `small_ssl`: Table 3's rows from the smaller SimSiam runs; `scratch`: Table 3's rows from
-    scratch; `tables`: the largest SimSiam run, the detectors, the fusion score and both
+    scratch, on every label draw; `tables`: the largest SimSiam run, the detectors, the fusion score and both
     regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`: Table 3's
     rows from the largest SimSiam run and its views' ablation. Together they cover the plan."""
     names = [s.name for s in plan(out)]
@@ -354,7 +364,7 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
 
     def fine(*ssl):  # Table 3's fine-tunes from these SimSiam runs ("" = from scratch): scarce_<pct>_<tag>
         tags = {n.removeprefix("ssl_") or "0" for n in ssl}
-        return [n for n in names if n.startswith("scarce_") and n.split("_", 2)[2] in tags]
+        return [n for n in names if n.startswith("scarce_") and re.sub(r"_seed\d+$", "", n.split("_", 2)[2]) in tags]
     parts = {"small_ssl": [*data, "finder", *small, *fine(*small), "evaluate"],
              "scratch": [*data, "finder", *fine(""), "evaluate"],
              "tables": [*data, "data_simlab", "data_heldout", *unlabeled, "finder", big, "depth", "rgb", "fusion",

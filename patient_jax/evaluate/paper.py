@@ -28,7 +28,9 @@ Written to --out:
   regressor alone on its held-out pairs (clean and augmented heatmaps) and on each lab's
   test crops from the true and the RGBD keypoints;
 - `table3.md/json` (with `table3/scarce_<n>/` runs, as reproduce.py makes them): the depth
-  detector fine-tuned on the same scarce labels from SimSiam on n unlabeled frames;
+  detector fine-tuned on the same scarce labels from SimSiam on n unlabeled frames, per
+  label draw (the run's `seed`), and a start's mean over several draws paired with scratch's
+  (`table3_seeds`);
 - pictures per lab: `meshes_<lab>.png` (with a regressor: the true mesh and the one from
   the RGBD keypoints over the depth crop, per cover), `overlays_<lab>.png` (per cover:
   true keypoints green, predicted red, on the depth and RGB crops, for RGBD and each branch), `score_hist_<lab>.png` (the
@@ -64,7 +66,7 @@ from patient_jax.viz import depth_image, draw_keypoints, label, render_mesh_came
 from patient_jax.xla import jit
 
 __all__ = ["main", "run_evaluation", "evaluate_keypoints", "evaluate_meshes", "evaluate_regressor_alone",
-           "evaluate_table3", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS", "PAPER_T1"]
+           "evaluate_table3", "table3_seeds", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS", "PAPER_T1"]
 
 METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle", "RGBD per-joint oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
@@ -273,15 +275,49 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
         ssl = _ssl_run(rc.get("init", ""))
         probe = ssl["probe"]
         rows.append({"run": d.name, "unlabeled_frames": ssl["unlabeled"], "views": ssl["views"],
-                     "label_fraction": rc["label_fraction"],
+                     "label_fraction": rc["label_fraction"], "seed": int(rc.get("seed", 0)),
                      "labelled_crops": max(1, int(round(rc["label_fraction"] * n_train))),
                      "steps": rc["steps"], "mpjpe_px": t["mpjpe"], "pck03": t["pck"],
                      "probe_mpjpe_px": None if probe is None else probe["backbone"]["mpjpe_px"]["all"],
                      "probe_baselines": None if probe is None else {
                          k: probe[k]["mpjpe_px"]["all"] for k in ("random_init", "input")}})
     rows.sort(key=lambda r: (-r["label_fraction"], r["unlabeled_frames"],
-                             -(r["views"] or {}).get("flip_prob", 1.0), r["run"]))
-    return {"rows": rows} if rows else {}
+                             -(r["views"] or {}).get("flip_prob", 1.0), r["seed"], r["run"]))
+    return {"rows": rows, "seeds": table3_seeds(rows)} if rows else {}
+
+
+def table3_seeds(rows: list[dict]) -> list[dict]:
+    """Table 3's starts fine-tuned on several label draws (`seed`: which crops are labelled),
+    per label fraction: the draws, each draw's all-crop 2D MPJPE px, their mean and standard
+    deviation (ddof 1), and, against the start from scratch on the same draws (paired), each
+    draw's difference (this start minus scratch; negative: better) and on how many draws this
+    start is better. A start on one draw only is left out. `rows`: `evaluate_table3`'s."""
+    def start(r):
+        v = r["views"]
+        return r["unlabeled_frames"], None if v is None else (v["flip_prob"], v["crop_scale_min"])
+
+    groups: dict = {}
+    for r in rows:
+        g = groups.setdefault((r["label_fraction"], start(r)), {})
+        if r["seed"] in g:
+            raise ValueError(f"Table 3: two runs of one start on label draw {r['seed']}: {g[r['seed']]['run']} "
+                             f"and {r['run']}")
+        g[r["seed"]] = r
+    out = []
+    for (frac, st), g in groups.items():
+        if len(g) < 2:
+            continue
+        seeds = sorted(g)
+        err = [float(g[k]["mpjpe_px"]["all"]) for k in seeds]
+        e = {"label_fraction": frac, "unlabeled_frames": st[0], "views": g[seeds[0]]["views"], "seeds": seeds,
+             "mpjpe_px": err, "mean_px": float(np.mean(err)), "sd_px": float(np.std(err, ddof=1)),
+             "minus_scratch_px": None, "better_than_scratch": None}
+        base = groups.get((frac, (0, None)), {})
+        if st != (0, None) and all(k in base for k in seeds):
+            diff = [x - float(base[k]["mpjpe_px"]["all"]) for x, k in zip(err, seeds)]
+            e["minus_scratch_px"], e["better_than_scratch"] = diff, int(sum(d < 0 for d in diff))
+        out.append(e)
+    return out
 
 
 def write_table3(t3: dict, out: Path, data: Path) -> None:
@@ -292,26 +328,39 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
              "Each block fine-tunes the depth detector on the same labelled training crops for the same steps, from a "
              "SimSiam backbone pretrained on that many unlabeled depth crops of patients (0: from scratch); danaLab "
              "test split, depth-frame px. `views`: how each SimSiam view was cut, the probability it was mirrored "
-             "and the range of the crop's area. `probe px`: the backbone's k-NN probe on the validation crops "
+             "and the range of the crop's area. `label draw`: the fine-tune's seed, which picks the labelled crops "
+             "(the same crops for every start on one draw). `probe px`: the backbone's k-NN probe on the validation crops "
              "(`train.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
              "256 x 256 input.", ""]
     for frac in sorted({r["label_fraction"] for r in rows}, reverse=True):
         block = [r for r in rows if r["label_fraction"] == frac]
         base = next((r["probe_baselines"] for r in block if r["probe_baselines"]), None)
         lines += [f"## {100 * frac:g}% of the labels: {block[0]['labelled_crops']} crops, {block[0]['steps']} steps", "",
-                  "| unlabeled crops | views | all px | " + " | ".join(f"{c} px" for c in covers)
+                  "| unlabeled crops | views | label draw | all px | " + " | ".join(f"{c} px" for c in covers)
                   + " | PCK@0.3 (14 joints) | probe px |",
-                  "|---" * (5 + len(covers)) + "|"]
+                  "|---" * (6 + len(covers)) + "|"]
         for r in block:
             probe = "" if r["probe_mpjpe_px"] is None else f"{r['probe_mpjpe_px']:.2f}"
             v = r["views"]
             views = "" if v is None else f"mirrored {v['flip_prob']:g}, {100 * v['crop_scale_min']:g}-100% crops"
-            lines.append(f"| {r['unlabeled_frames']} | {views} | {r['mpjpe_px']['all']:.2f} | "
+            lines.append(f"| {r['unlabeled_frames']} | {views} | {r['seed']} | {r['mpjpe_px']['all']:.2f} | "
                          + " | ".join(f"{r['mpjpe_px'][c]:.2f}" for c in covers)
                          + f" | {100 * r['pck03']['all']:.1f} | {probe} |")
         if base:
             lines += ["", f"The probe's baselines: the raw input {base['input']:.2f} px, a random initialisation "
                           f"{base['random_init']:.2f} px."]
+        for e in (e for e in t3.get("seeds", []) if e["label_fraction"] == frac):
+            v = e["views"]
+            who = "from scratch" if v is None else (f"from {e['unlabeled_frames']} crops (mirrored {v['flip_prob']:g}, "
+                                                    f"{100 * v['crop_scale_min']:g}-100% crops)")
+            text = (f"Over label draws {', '.join(map(str, e['seeds']))}: {who} {e['mean_px']:.2f} px on average "
+                    f"(standard deviation {e['sd_px']:.2f})")
+            if e["minus_scratch_px"] is not None:
+                m = float(np.mean(e["minus_scratch_px"]))
+                text += (f", on the same draws {abs(m):.2f} px {'below' if m < 0 else 'above'} scratch on average "
+                         f"(this start minus scratch, per draw: {', '.join(f'{d:+.2f}' for d in e['minus_scratch_px'])}"
+                         f"), below it on {e['better_than_scratch']} of {len(e['seeds'])}")
+            lines += ["", text + "."]
         lines.append("")
     save_table(out, "table3", {"data": tag, **t3}, lines)
 
