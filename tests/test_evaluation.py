@@ -232,11 +232,13 @@ def test_table3_seeds_pairs_each_start_with_scratch_on_the_same_draws():
     scratch, big = seeds
     assert scratch["seeds"] == [0, 1, 2] and scratch["mpjpe_px"] == [28.0, 23.0, 26.0]
     assert scratch["mean_px"] == pytest.approx(25.666666, abs=1e-5)
-    assert scratch["sd_px"] == pytest.approx(np.sqrt(((28 - 77 / 3) ** 2 + (23 - 77 / 3) ** 2 + (26 - 77 / 3) ** 2) / 2))
+    m = 77 / 3
+    assert scratch["sd_px"] == pytest.approx(np.sqrt(((28 - m) ** 2 + (23 - m) ** 2 + (26 - m) ** 2) / 2))
     assert scratch["minus_scratch_px"] is None
     assert big["minus_scratch_px"] == pytest.approx([1.5, -1.0, -1.0]) and big["better_than_scratch"] == 2
-    # a start on draws scratch lacks is not paired
-    assert table3_seeds(rows[3:6] + rows[:2])[1]["minus_scratch_px"] is None
+    # a start on draws scratch lacks (scratch on draws 0 and 1 only) is not paired
+    unpaired = table3_seeds(rows[3:6] + rows[:2])
+    assert [e["unlabeled_frames"] for e in unpaired] == [2880, 0] and unpaired[0]["minus_scratch_px"] is None
     # two runs of one start on one draw: a clear error naming both
     with pytest.raises(ValueError, match="s0 and s0b"):
         table3_seeds(rows + [_t3_row("s0b", 0.01, 0, 0, 27.0)])

@@ -353,9 +353,10 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
     CPU; the parts about 2.4, 1.2, 2.1 and 2.6 h there (out/repro49's step times, the fine-tunes
     at `SCARCE_STEPS`), each within a 3 h session that keeps nothing between sessions.
     `small_ssl`: Table 3's rows from the smaller SimSiam runs; `scratch`: Table 3's rows from
-    scratch, on every label draw; `tables`: the largest SimSiam run, the detectors, the fusion score and both
-    regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`: Table 3's
-    rows from the largest SimSiam run and its views' ablation. Together they cover the plan."""
+    scratch, on every label draw; `tables`: the largest SimSiam run, the detectors, the fusion
+    score and both regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`:
+    Table 3's rows from the largest SimSiam run (on every label draw) and its views' ablation.
+    Together they cover the plan."""
     names = [s.name for s in plan(out)]
     data = [n for n in names if n.startswith("data_") and n not in ("data_simlab", "data_heldout")]
     unlabeled = [n for n in names if n.startswith("unlabeled_")]
@@ -364,7 +365,8 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
 
     def fine(*ssl):  # Table 3's fine-tunes from these SimSiam runs ("" = from scratch): scarce_<pct>_<tag>
         tags = {n.removeprefix("ssl_") or "0" for n in ssl}
-        return [n for n in names if n.startswith("scarce_") and re.sub(r"_seed\d+$", "", n.split("_", 2)[2]) in tags]
+        return [n for n in names
+                if n.startswith("scarce_") and re.sub(r"_seed\d+$", "", n.split("_", 2)[2]) in tags]
     parts = {"small_ssl": [*data, "finder", *small, *fine(*small), "evaluate"],
              "scratch": [*data, "finder", *fine(""), "evaluate"],
              "tables": [*data, "data_simlab", "data_heldout", *unlabeled, "finder", big, "depth", "rgb", "fusion",
@@ -433,7 +435,7 @@ PLANS = {"paper": "plan", "shipped": "plan_shipped", "refine": "plan_refine"}  #
 REPORTS = {"paper": "REPORT.md", "shipped": "REPORT_shipped.md", "refine": "REPORT_refine.md"}
 TABLES = {"paper": ("table1_2a", "table4", "table2b", "regressor", "table3"), "shipped": (), "refine": ()}
 PART_TABLES = {"small_ssl": ("table3",), "tables": ("table1_2a", "table4", "table2b", "regressor"),
-               "scratch": ("table3",), "large_ssl": ("table3",)}  # the tables each part's evaluate writes (`plan_parts`)
+               "scratch": ("table3",), "large_ssl": ("table3",)}  # what each part's evaluate writes (`plan_parts`)
 
 
 def write_report(out: Path, steps: list[Step], name: str = "REPORT.md",
@@ -477,8 +479,8 @@ def main(argv=None) -> int:
     p.add_argument("--only", nargs="+", default=None, metavar="STEP", help="run these steps only")
     p.add_argument("--force", action="store_true", help="with --only: redo the steps even when done")
     p.add_argument("--part", default=None, metavar="PART",
-                   help="the paper plan's part (small_ssl, scratch, tables or large_ssl; `plan_parts`), from nothing into "
-                        "its own --out")
+                   help="the paper plan's part (small_ssl, scratch, tables or large_ssl; `plan_parts`), from nothing "
+                        "into its own --out")
     a = p.parse_args(argv)
     out = Path(a.out).absolute()
     steps = globals()[PLANS[a.plan]](out)

@@ -66,7 +66,8 @@ from patient_jax.viz import depth_image, draw_keypoints, label, render_mesh_came
 from patient_jax.xla import jit
 
 __all__ = ["main", "run_evaluation", "evaluate_keypoints", "evaluate_meshes", "evaluate_regressor_alone",
-           "evaluate_table3", "table3_seeds", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS", "PAPER_T1"]
+           "evaluate_table3", "table3_seeds", "regressor_errors", "score_by_cover", "PARTS", "weak_K", "METHODS",
+           "PAPER_T1"]
 
 METHODS = ("RGB", "D", "RGBD", "RGBD mean (s = 0.5)", "RGBD oracle", "RGBD per-joint oracle")
 PAPER_T1 = {"RGB": 17.1, "D": 14.2, "RGBD": 13.2}  # 2D MPJPE px on SLP (REFERENCE.md)
@@ -329,8 +330,8 @@ def write_table3(t3: dict, out: Path, data: Path) -> None:
              "SimSiam backbone pretrained on that many unlabeled depth crops of patients (0: from scratch); danaLab "
              "test split, depth-frame px. `views`: how each SimSiam view was cut, the probability it was mirrored "
              "and the range of the crop's area. `label draw`: the fine-tune's seed, which picks the labelled crops "
-             "(the same crops for every start on one draw). `probe px`: the backbone's k-NN probe on the validation crops "
-             "(`train.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
+             "(the same crops for every start on one draw). `probe px`: the backbone's k-NN probe on the validation "
+             "crops (`train.probe`; lower is better) before fine-tuning. The paper's Table 3 is on real SLP with "
              "256 x 256 input.", ""]
     for frac in sorted({r["label_fraction"] for r in rows}, reverse=True):
         block = [r for r in rows if r["label_fraction"] == frac]
