@@ -242,3 +242,77 @@ def test_table3_seeds_pairs_each_start_with_scratch_on_the_same_draws():
     # two runs of one start on one draw: a clear error naming both
     with pytest.raises(ValueError, match="s0 and s0b"):
         table3_seeds(rows + [_t3_row("s0b", 0.01, 0, 0, 27.0)])
+
+
+def _t3_full(run, frac, n, seed, px, steps=1500, probe=None):
+    r = _t3_row(run, frac, n, seed, px)
+    covers = {"uncover": px - 1, "cover1": px, "cover2": px + 1}
+    r.update(labelled_crops=14 if frac == 0.01 else 144, steps=steps, mpjpe_px={"all": px, **covers},
+             pck03={"all": 0.5, "uncover": 0.5, "cover1": 0.5, "cover2": 0.5}, probe_mpjpe_px=probe,
+             probe_baselines=None if probe is None else {"random_init": 25.9, "input": 25.2})
+    return r
+
+
+def test_merge_table3_joins_the_parts_and_pairs_their_draws(tmp_path):
+    """Table 3 from two parts' table3.json files (scratch in one, the backbone in the other): the
+    rows of both in Table 3's order, the backbone paired with scratch across the files (the
+    differences by hand), the Markdown with every row and the paired line; bad files refused."""
+    import json
+
+    from patient_jax.evaluate.paper import main, merge_table3
+
+    tag = "synthetic SLP, rendered by patient-jax synth-slp"
+    a = [_t3_full("scarce_1_0", 0.01, 0, 0, 24.0), _t3_full("scarce_1_0_seed1", 0.01, 0, 1, 22.5),
+         _t3_full("scarce_10_0", 0.1, 0, 0, 8.8, steps=3000)]
+    b = [_t3_full("scarce_1_2880_seed1", 0.01, 2880, 1, 21.5, probe=24.0),
+         _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0, probe=24.0)]
+    fa, fb = tmp_path / "a.json", tmp_path / "b.json"
+    fa.write_text(json.dumps({"data": tag, "rows": a, "seeds": []}))
+    fb.write_text(json.dumps({"data": tag, "rows": b, "seeds": []}))
+    t3, got_tag = merge_table3([fa, fb])
+    assert got_tag == tag
+    assert [r["run"] for r in t3["rows"]] == ["scarce_10_0", "scarce_1_0", "scarce_1_0_seed1", "scarce_1_2880",
+                                              "scarce_1_2880_seed1"]
+    scratch, big = t3["seeds"]
+    assert scratch["mean_px"] == pytest.approx(23.25) and scratch["sd_px"] == pytest.approx(1.5 / np.sqrt(2))
+    assert big["minus_scratch_px"] == pytest.approx([1.0, -1.0]) and big["better_than_scratch"] == 1
+    out = tmp_path / "merged"
+    assert main(["--merge-table3", str(fa), str(fb), "--out", str(out)]) == 0
+    md = (out / "table3.md").read_text()
+    assert tag in md and "## 1% of the labels: 14 crops, 1500 steps" in md and "3000 steps" in md
+    assert "| 2880 | mirrored 0.5, 20-100% crops | 1 | 21.50 | 20.50 | 21.50 | 22.50 | 50.0 | 24.00 |" in md
+    assert ("0.00 px above scratch on average (this start minus scratch, per draw: +1.00, -1.00), below it on 1 "
+            "of 2") in md
+    assert json.loads((out / "table3.json").read_text())["rows"] == t3["rows"]
+
+    def refused(rows_b, match, data=tag, err=ValueError):
+        fb.write_text(json.dumps({"data": data, "rows": rows_b}))
+        with pytest.raises(err, match=match):
+            merge_table3([fa, fb])
+
+    refused(b + [_t3_full("scarce_1_0", 0.01, 0, 2, 23.0)], r"run scarce_1_0 is in both .*a\.json and .*b\.json")
+    refused(b, r"on different data: .*a\.json: synthetic .*b\.json: SLP at /x", data="SLP at /x")
+    refused([_t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0, steps=500)],
+            r"at 1% of the labels the rows differ in \(steps, labelled crops\): scarce_1_0 \(1500, 14\), "
+            r"scarce_1_2880 \(500, 14\)")
+    bad = _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0)
+    del bad["pck03"]
+    refused([bad], r"a row of .*b\.json lacks \['pck03'\]")
+    bad = _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0)
+    bad["mpjpe_px"] = {"all": "25"}
+    refused([bad], r"row scarce_1_2880 of .*b\.json: mpjpe_px must map 'all' and each cover to a number")
+    bad = _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0)
+    del bad["mpjpe_px"]["cover2"]
+    refused([bad], r"row scarce_1_2880 of .*b\.json has the covers \['all', 'cover1', 'uncover'\]")
+    # two runs of one start on one draw, across the files
+    refused([_t3_full("scarce_1_0_again", 0.01, 0, 0, 23.0)], "scarce_1_0 and scarce_1_0_again")
+    fb.write_text("{not json")
+    with pytest.raises(ValueError, match=r"b\.json is not JSON"):
+        merge_table3([fa, fb])
+    fb.write_text(json.dumps([1, 2]))
+    with pytest.raises(ValueError, match=r"b\.json is not a table3\.json: expected an object with 'data'"):
+        merge_table3([fa, fb])
+    with pytest.raises(FileNotFoundError, match=r"no file .*missing\.json"):
+        merge_table3([fa, tmp_path / "missing.json"])
+    # the command line reports it and exits 2
+    assert main(["--merge-table3", str(fa), str(tmp_path / "missing.json"), "--out", str(out)]) == 2

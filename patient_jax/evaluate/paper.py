@@ -2,6 +2,7 @@
 
     python experiments/evaluate.py --runs out/runs --data out/slp --out out/eval
     run_evaluation(runs, data, out)                       # the same, from Python
+    python experiments/evaluate.py --merge-table3 A/table3.json B/table3.json --out out/t3
 
 `--runs` holds the runs of the training scripts: `rgb/` and `depth/` (train_keypoints.py),
 `fusion/` (train_fusion.py) and, optionally, `regressor/` (train_regressor.py) and the
@@ -30,7 +31,8 @@ Written to --out:
 - `table3.md/json` (with `table3/scarce_<n>/` runs, as reproduce.py makes them): the depth
   detector fine-tuned on the same scarce labels from SimSiam on n unlabeled frames, per
   label draw (the run's `seed`), and a start's mean over several draws paired with scratch's
-  (`table3_seeds`);
+  (`table3_seeds`); `--merge-table3` joins the table3.json files of several evaluations
+  (reproduce.py's parts) into one, evaluating nothing again (`merge_table3`);
 - pictures per lab: `meshes_<lab>.png` (with a regressor: the true mesh and the one from
   the RGBD keypoints over the depth crop, per cover), `overlays_<lab>.png` (per cover:
   true keypoints green, predicted red, on the depth and RGB crops, for RGBD and each branch), `score_hist_<lab>.png` (the
@@ -282,9 +284,75 @@ def evaluate_table3(runs: Path, data: Path, out: Path, batch: int = 32) -> dict:
                      "probe_mpjpe_px": None if probe is None else probe["backbone"]["mpjpe_px"]["all"],
                      "probe_baselines": None if probe is None else {
                          k: probe[k]["mpjpe_px"]["all"] for k in ("random_init", "input")}})
-    rows.sort(key=lambda r: (-r["label_fraction"], r["unlabeled_frames"],
-                             -(r["views"] or {}).get("flip_prob", 1.0), r["seed"], r["run"]))
+    rows.sort(key=_table3_order)
     return {"rows": rows, "seeds": table3_seeds(rows)} if rows else {}
+
+
+def _table3_order(r: dict) -> tuple:
+    """Table 3's row order: by label fraction (most first), unlabeled crops, mirrored views
+    before unmirrored, label draw."""
+    return -r["label_fraction"], r["unlabeled_frames"], -(r["views"] or {}).get("flip_prob", 1.0), r["seed"], r["run"]
+
+
+TABLE3_ROW_KEYS = ("run", "unlabeled_frames", "views", "label_fraction", "seed", "labelled_crops", "steps",
+                   "mpjpe_px", "pck03", "probe_mpjpe_px", "probe_baselines")
+
+
+def merge_table3(paths: list) -> tuple[dict, str]:
+    """Table 3 from several `table3.json` files (reproduce.py's `--part`s each write the rows
+    of their own fine-tunes): the rows of all, in Table 3's order, and `table3_seeds` over
+    them, so that a start is paired with scratch although the two ran in different parts.
+    No run is evaluated again: the rows are the files' numbers. Returns `(table, data tag)`.
+    Refused with a ValueError (naming the files): a file that is not such a table, tables on
+    different data, one run name in two files, and a label fraction whose rows differ in
+    their steps or labelled crops (the block would compare unequal fine-tunes)."""
+    if not paths:
+        raise ValueError("merge_table3: no table3.json files given")
+    rows, tags, where = [], {}, {}
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise FileNotFoundError(f"merge_table3: no file {path} (a table3.json of evaluate.paper)")
+        try:
+            t = json.loads(path.read_text())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"merge_table3: {path} is not JSON ({e})") from None
+        if not isinstance(t, dict) or not isinstance(t.get("rows"), list) or not isinstance(t.get("data"), str):
+            raise ValueError(f"merge_table3: {path} is not a table3.json: expected an object with 'data' (a string) "
+                             "and 'rows' (a list)")
+        for r in t["rows"]:
+            missing = [k for k in TABLE3_ROW_KEYS if not isinstance(r, dict) or k not in r]
+            if missing:
+                raise ValueError(f"merge_table3: a row of {path} lacks {missing} (expected the keys "
+                                 f"{list(TABLE3_ROW_KEYS)})")
+            for k in ("mpjpe_px", "pck03"):
+                v = r[k]
+                if (not isinstance(v, dict) or "all" not in v
+                        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())):
+                    raise ValueError(f"merge_table3: row {r['run']} of {path}: {k} must map 'all' and each cover to "
+                                     f"a number, got {v!r}")
+            if rows and set(r["mpjpe_px"]) != set(rows[0]["mpjpe_px"]):
+                raise ValueError(f"merge_table3: row {r['run']} of {path} has the covers {sorted(r['mpjpe_px'])}, "
+                                 f"row {rows[0]['run']} {sorted(rows[0]['mpjpe_px'])}")
+            if r["run"] in where:
+                raise ValueError(f"merge_table3: run {r['run']} is in both {where[r['run']]} and {path}")
+            where[r["run"]] = path
+            rows.append({k: r[k] for k in TABLE3_ROW_KEYS})
+        tags[t["data"]] = path
+    if len(tags) > 1:
+        raise ValueError("merge_table3: the tables are on different data: "
+                         + "; ".join(f"{p}: {tag}" for tag, p in tags.items()))
+    if not rows:
+        raise ValueError(f"merge_table3: no rows in {', '.join(map(str, paths))}")
+    for frac in {r["label_fraction"] for r in rows}:
+        kinds: dict = {}
+        for r in rows:
+            if r["label_fraction"] == frac:
+                kinds.setdefault((r["steps"], r["labelled_crops"]), r["run"])  # the first run of each kind
+        if len(kinds) > 1:
+            raise ValueError(f"merge_table3: at {100 * frac:g}% of the labels the rows differ in (steps, labelled "
+                             "crops): " + ", ".join(f"{run} {k}" for k, run in kinds.items()))
+    rows.sort(key=_table3_order)
+    return {"rows": rows, "seeds": table3_seeds(rows)}, next(iter(tags))
 
 
 def table3_seeds(rows: list[dict]) -> list[dict]:
@@ -321,8 +389,10 @@ def table3_seeds(rows: list[dict]) -> list[dict]:
     return out
 
 
-def write_table3(t3: dict, out: Path, data: Path) -> None:
-    tag = _data_tag(data)
+def write_table3(t3: dict, out: Path, data: Path | None = None, tag: str | None = None) -> None:
+    """`out/table3.md/json` from `evaluate_table3`'s or `merge_table3`'s table; `tag` (what the
+    figures are on) from `data`'s root unless given."""
+    tag = _data_tag(data) if tag is None else tag
     rows = t3["rows"]
     covers = [c for c in COVERS if c in rows[0]["mpjpe_px"]]
     lines = [f"# Table 3: SimSiam pretraining data against the depth detector's 2D MPJPE ({tag})", "",
@@ -633,10 +703,20 @@ def main(argv=None) -> int:
     p.add_argument("--visible-only", action="store_true",
                    help="2D tables over the joints the labels flag visible (default: all 14, as SLP labels "
                         "occluded joints too)")
-    p.add_argument("--only", choices=PARTS, default=None,
-                   help="one part: keypoints (Tables 1/2A/4, 2B, the regressor, the pictures) or table3")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--only", choices=PARTS, default=None,
+                       help="one part: keypoints (Tables 1/2A/4, 2B, the regressor, the pictures) or table3")
+    which.add_argument("--merge-table3", nargs="+", default=None, metavar="TABLE3_JSON",
+                       help="no evaluation: Table 3 into --out from the table3.json files of several runs of this "
+                            "tool (reproduce.py's parts), its label draws paired across them")
     a = p.parse_args(argv)
     try:
+        if a.merge_table3:
+            t3, tag = merge_table3(a.merge_table3)
+            write_table3(t3, Path(a.out), tag=tag)
+            n = len(a.merge_table3)
+            print(f"Table 3 from {n} file{'s' * (n != 1)}, {len(t3['rows'])} rows -> {a.out}/table3.md (and .json)")
+            return 0
         run_evaluation(a.runs, a.data, a.out, a.batch, a.visible_only, parts=(a.only,) if a.only else PARTS)
     except (FileNotFoundError, ValueError) as e:
         print(f"evaluate: {e}", file=sys.stderr)
