@@ -327,9 +327,10 @@ def plan(out: Path) -> list[Step]:
                           "checkpoint_every=250", *init),
                     f"Table 3: depth detector on {_pct(frac)}% of the labels, {SCARCE_STEPS[frac]} steps, "
                     + (f"from {name}" if name else "from scratch") + (f", label draw {seed}" if seed else ""),
-                    # out/repro49's and out/check49's runs: 0.55 s a step at 10% (batch 32), 0.33 s at 1% (batch
-                    # 14), an evaluation and a checkpoint every 250 steps included, and 1.5 min of start and compiles
-                    round(SCARCE_STEPS[frac] * (0.55 if labelled >= SCARCE_BATCH else 0.33) / 60 + 1.5))
+                    # out/repro52_{scratch,large_ssl}'s runs, alone on the CPU: 0.42 s a step at 10% (batch
+                    # 32), 0.23-0.29 s at 1% (batch 14), an evaluation and a checkpoint every 250 steps
+                    # included, and 1.5 min of start and compiles
+                    round(SCARCE_STEPS[frac] * (0.45 if labelled >= SCARCE_BATCH else 0.3) / 60 + 1.5))
 
     steps += [scarce(frac, f"ssl_{n}" if n else "") for frac in SCARCE_FRACTIONS for n in (0, *SSL_CROPS)]
     steps += [scarce(min(SCARCE_FRACTIONS), name, seed) for name in ("", f"ssl_{max(SSL_CROPS)}")
@@ -356,7 +357,8 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
     scratch, on every label draw; `tables`: the largest SimSiam run, the detectors, the fusion
     score and both regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`:
     Table 3's rows from the largest SimSiam run (on every label draw) and its views' ablation.
-    Together they cover the plan."""
+    Together they cover the plan; `evaluate.paper --merge-table3` joins the Table 3 rows of
+    `small_ssl`, `scratch` and `large_ssl` (their `eval/table3.json`) into one table."""
     names = [s.name for s in plan(out)]
     data = [n for n in names if n.startswith("data_") and n not in ("data_simlab", "data_heldout")]
     unlabeled = [n for n in names if n.startswith("unlabeled_")]
