@@ -351,8 +351,9 @@ def plan_parts(out: Path) -> dict[str, list[str]]:
     """The paper plan in parts (`--part`), each of which runs from nothing into its own `OUT`:
     the steps it trains and evaluates, after the data and measurements they read, rendered and
     measured again (the renders are deterministic). The plan takes about 8.3 h on the 2-core
-    CPU; the parts about 2.4, 1.2, 2.1 and 2.6 h there (out/repro49's step times, the fine-tunes
-    at `SCARCE_STEPS`), each within a 3 h session that keeps nothing between sessions.
+    CPU; the parts about 2.0, 0.9, 2.1 and 2.3 h there (scratch and large_ssl measured at
+    e4c62b1, tables at 02016dd, small_ssl from those step times), each within a 3 h session
+    that keeps nothing between sessions.
     `small_ssl`: Table 3's rows from the smaller SimSiam runs; `scratch`: Table 3's rows from
     scratch, on every label draw; `tables`: the largest SimSiam run, the detectors, the fusion
     score and both regressors, for Tables 1, 2A, 4, 2B and the regressor alone; `large_ssl`:
