@@ -300,7 +300,9 @@ def test_merge_table3_joins_the_parts_and_pairs_their_draws(tmp_path):
     refused([bad], r"a row of .*b\.json lacks \['pck03'\]")
     bad = _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0)
     bad["mpjpe_px"] = {"all": "25"}
-    refused([bad], r"row scarce_1_2880 of .*b\.json: mpjpe_px must map 'all' and each cover to a number")
+    refused([bad], r"row scarce_1_2880 of .*b\.json: mpjpe_px must map 'all' and each cover to a finite number")
+    bad["mpjpe_px"] = {"all": float("nan"), "uncover": 1.0, "cover1": 1.0, "cover2": 1.0}
+    refused([bad], r"row scarce_1_2880 of .*b\.json: mpjpe_px must map 'all' and each cover to a finite number")
     bad = _t3_full("scarce_1_2880", 0.01, 2880, 0, 25.0)
     del bad["mpjpe_px"]["cover2"]
     refused([bad], r"row scarce_1_2880 of .*b\.json has the covers \['all', 'cover1', 'uncover'\]")

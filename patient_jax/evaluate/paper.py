@@ -327,9 +327,10 @@ def merge_table3(paths: list) -> tuple[dict, str]:
             for k in ("mpjpe_px", "pck03"):
                 v = r[k]
                 if (not isinstance(v, dict) or "all" not in v
-                        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v.values())):
+                        or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and np.isfinite(x)
+                                   for x in v.values())):
                     raise ValueError(f"merge_table3: row {r['run']} of {path}: {k} must map 'all' and each cover to "
-                                     f"a number, got {v!r}")
+                                     f"a finite number, got {v!r}")
             if rows and set(r["mpjpe_px"]) != set(rows[0]["mpjpe_px"]):
                 raise ValueError(f"merge_table3: row {r['run']} of {path} has the covers {sorted(r['mpjpe_px'])}, "
                                  f"row {rows[0]['run']} {sorted(rows[0]['mpjpe_px'])}")
@@ -343,11 +344,10 @@ def merge_table3(paths: list) -> tuple[dict, str]:
                          + "; ".join(f"{p}: {tag}" for tag, p in tags.items()))
     if not rows:
         raise ValueError(f"merge_table3: no rows in {', '.join(map(str, paths))}")
-    for frac in {r["label_fraction"] for r in rows}:
-        kinds: dict = {}
-        for r in rows:
-            if r["label_fraction"] == frac:
-                kinds.setdefault((r["steps"], r["labelled_crops"]), r["run"])  # the first run of each kind
+    blocks: dict = {}  # label fraction -> (steps, labelled crops) -> the first run of that kind
+    for r in rows:
+        blocks.setdefault(r["label_fraction"], {}).setdefault((r["steps"], r["labelled_crops"]), r["run"])
+    for frac, kinds in blocks.items():
         if len(kinds) > 1:
             raise ValueError(f"merge_table3: at {100 * frac:g}% of the labels the rows differ in (steps, labelled "
                              "crops): " + ", ".join(f"{run} {k}" for k, run in kinds.items()))
